@@ -1,0 +1,58 @@
+cmake_minimum_required(VERSION 3.25)
+project(tensorcast VERSION 0.1.0 LANGUAGES CXX)
+
+# C++23 for std::expected (libstdc++ 12 provides it).
+set(CMAKE_CXX_STANDARD 23)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+
+option(TENSORCAST_WERROR "Treat compiler warnings as errors (CI turns this on)" OFF)
+option(TENSORCAST_SANITIZE
+       "Build with AddressSanitizer + UndefinedBehaviorSanitizer; only the targets that need no GL context"
+       OFF)
+option(TENSORCAST_BUILD_TESTS "Build the test suite" ON)
+option(TENSORCAST_BUILD_BENCHMARKS "Build the benchmarks" ON)
+
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+    set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type" FORCE)
+endif()
+
+add_compile_options(-Wall -Wextra -Wpedantic -Wshadow -Wnon-virtual-dtor)
+if(TENSORCAST_WERROR)
+    add_compile_options(-Werror)
+endif()
+if(TENSORCAST_SANITIZE)
+    add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all)
+    add_link_options(-fsanitize=address,undefined)
+endif()
+
+find_package(Threads REQUIRED)
+find_package(Boost 1.74 REQUIRED COMPONENTS program_options)
+find_package(nlohmann_json 3.10 REQUIRED)
+find_package(glm REQUIRED)
+# fmt: libstdc++ 12 has no <format>.
+find_package(fmt 9 REQUIRED)
+# OpenImageIO through pkg-config: Debian's CMake package config also demands the command-line
+# tools and the Python Imath bindings, which the project does not use.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(OpenImageIO REQUIRED IMPORTED_TARGET OpenImageIO)
+# GLVND: libOpenGL (core GL entry points) + libEGL; no GLX, no window system.
+set(OpenGL_GL_PREFERENCE GLVND)
+find_package(OpenGL REQUIRED COMPONENTS OpenGL EGL)
+
+# The GL-free pieces every target may use.
+add_library(tensorcast_warnings INTERFACE)
+target_link_libraries(tensorcast_warnings INTERFACE fmt::fmt)
+target_compile_definitions(tensorcast_warnings INTERFACE GLM_FORCE_XYZW_ONLY GLM_ENABLE_EXPERIMENTAL
+                                                         TENSORCAST_VERSION="${PROJECT_VERSION}")
+
+add_subdirectory(shaders)
+add_subdirectory(protocol)
+add_subdirectory(server)
+add_subdirectory(client_cli)
+
+if(TENSORCAST_BUILD_TESTS)
+    enable_testing()
+    add_subdirectory(tests)
+endif()

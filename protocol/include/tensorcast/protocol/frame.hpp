@@ -1,0 +1,44 @@
+#pragma once
+// The binary frame message: a fixed little-endian header followed by the encoded image.
+// Layout (byte offsets) is specified in PROTOCOL.md and checked by the unit tests.
+
+#include <cstdint>
+#include <expected>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "tensorcast/protocol/messages.hpp"
+
+namespace tc::protocol {
+
+inline constexpr std::uint32_t kFrameMagic = 0x31464354;  // bytes "TCF1"
+inline constexpr std::uint16_t kFrameHeaderSize = 64;
+inline constexpr std::uint16_t kFrameVersion = 1;
+
+struct FrameHeader {
+    std::uint64_t frame_number = 0;  // per connection, from 1
+    std::uint64_t state_seq = 0;     // seq of the newest update the frame shows (0: none)
+    std::uint32_t width = 0;
+    std::uint32_t height = 0;
+    Encoding encoding = Encoding::png;
+    bool lossless = true;
+    std::uint32_t payload_size = 0;
+    float render_ms = 0.0f;
+    float readback_ms = 0.0f;
+    float encode_ms = 0.0f;
+    std::uint64_t request_seq = 0;  // seq of the render request (0: none given)
+};
+
+/// Header followed by `payload`, ready to send as one binary WebSocket message.
+std::vector<std::uint8_t> encode_frame(const FrameHeader& header,
+                                       std::span<const std::uint8_t> payload);
+
+struct DecodedFrame {
+    FrameHeader header;
+    std::span<const std::uint8_t> payload;  // points into the input
+};
+/// Validates magic, version, header size and payload size.
+std::expected<DecodedFrame, std::string> decode_frame(std::span<const std::uint8_t> message);
+
+}  // namespace tc::protocol

@@ -1,0 +1,136 @@
+#pragma once
+// Control messages: JSON text frames with a string "type". The client-message surface and the
+// error codes are each declared once (X-macros below); the type names, the decoder and the
+// dispatch all come from these lists.
+
+#include <cstdint>
+#include <expected>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <variant>
+#include <vector>
+
+#include <glm/vec3.hpp>
+#include <nlohmann/json.hpp>
+
+#include "tensorcast/protocol/scene.hpp"
+
+namespace tc::protocol {
+
+inline constexpr int kProtocolVersion = 1;
+inline constexpr std::string_view kWebSocketPath = "/v1";
+/// Largest text message the server reads; longer ones close the connection (1009).
+inline constexpr std::size_t kMaxMessageBytes = 64 * 1024;
+
+// X(code, fatal, description)
+#define TC_PROTOCOL_ERRORS(X)                                                        \
+    X(bad_json, false, "the message is not valid JSON")                              \
+    X(bad_message, false, "the message is not a JSON object with a string \"type\"") \
+    X(unknown_type, false, "the message type is not known")                          \
+    X(bad_field, false, "a field is missing, of the wrong type or out of range")     \
+    X(hello_required, false, "the first message must be hello")                      \
+    X(protocol_mismatch, false, "the client speaks a protocol version we do not")    \
+    X(unknown_dataset, false, "no dataset with that id")                             \
+    X(load_failed, false, "the dataset could not be loaded")                         \
+    X(no_dataset, false, "render before any dataset was loaded")                     \
+    X(stale_seq, false, "an update's seq is not greater than the last one")          \
+    X(busy, false, "too many renders in flight on this connection")                  \
+    X(render_failed, false, "the renderer failed")                                   \
+    X(internal, false, "an unexpected server error")
+
+enum class ErrorCode {
+#define TC_X(code, fatal, text) code,
+    TC_PROTOCOL_ERRORS(TC_X)
+#undef TC_X
+};
+std::string_view to_string(ErrorCode code);
+
+enum class Encoding : std::uint8_t { png = 1, jpeg = 2 };
+std::string_view to_string(Encoding e);
+std::optional<Encoding> encoding_from_string(std::string_view s);
+
+struct Hello {
+    int protocol = kProtocolVersion;
+    std::string client;
+    std::optional<std::string> token;
+};
+struct Load {
+    std::string dataset;
+    std::optional<std::uint64_t> seq;
+};
+struct Update {
+    std::uint64_t seq = 0;
+    nlohmann::json scene;  // a merge patch, validated when applied
+};
+struct Render {
+    std::optional<std::uint64_t> seq;
+    Encoding encoding = Encoding::png;
+    /// JPEG quality 1..100 (ignored for PNG).
+    int quality = 90;
+};
+
+// X(type name, struct)
+#define TC_CLIENT_MESSAGES(X) \
+    X(hello, Hello)           \
+    X(load, Load)             \
+    X(update, Update)         \
+    X(render, Render)
+
+using ClientMessage = std::variant<
+#define TC_X(name, type) type,
+    TC_CLIENT_MESSAGES(TC_X)
+#undef TC_X
+        std::monostate>;
+
+/// An error reply. `seq` is the offending message's seq when it had one; `field` names the
+/// offending field when there is one.
+struct ProtocolError {
+    ErrorCode code = ErrorCode::internal;
+    std::string message;
+    std::optional<std::uint64_t> seq;
+    std::string field;
+};
+
+/// Decodes one client text message. Never throws.
+std::expected<ClientMessage, ProtocolError> parse_client_message(std::string_view text);
+
+/// Encodes a client message (used by the client and by tests).
+nlohmann::json to_json(const ClientMessage& message);
+
+// ---- server -> client -------------------------------------------------------------------
+
+struct DatasetInfo {
+    std::string id;
+    std::string title;
+};
+
+struct Welcome {
+    int protocol = kProtocolVersion;
+    std::string server;
+    std::string renderer;    // GL_RENDERER
+    std::string gl_version;  // GL_VERSION
+    std::vector<DatasetInfo> datasets;
+};
+
+struct Loaded {
+    std::string id;
+    std::string title;
+    glm::vec3 bounds_min{0.0f};
+    glm::vec3 bounds_max{0.0f};
+    std::array<int, 3> dims{0, 0, 0};
+    glm::vec3 spacing_mm{0.0f};
+    Camera default_camera;
+    std::optional<std::uint64_t> seq;
+};
+
+nlohmann::json to_json(const Welcome& w);
+nlohmann::json to_json(const Loaded& l);
+nlohmann::json to_json(const ProtocolError& e);
+
+/// Decoders for the client side; errors are plain text.
+std::expected<Welcome, std::string> welcome_from_json(const nlohmann::json& j);
+std::expected<Loaded, std::string> loaded_from_json(const nlohmann::json& j);
+std::expected<ProtocolError, std::string> error_from_json(const nlohmann::json& j);
+
+}  // namespace tc::protocol

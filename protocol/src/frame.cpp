@@ -1,0 +1,124 @@
+#include "tensorcast/protocol/frame.hpp"
+
+#include <fmt/format.h>
+#include <bit>
+#include <cstring>
+
+namespace tc::protocol {
+namespace {
+
+class Writer {
+  public:
+    explicit Writer(std::span<std::uint8_t> out) : out_(out) {}
+    template <class T>
+    void put(T v) {
+        using U = std::conditional_t<
+            sizeof(T) == 8, std::uint64_t,
+            std::conditional_t<sizeof(T) == 4, std::uint32_t,
+                               std::conditional_t<sizeof(T) == 2, std::uint16_t, std::uint8_t>>>;
+        const U u = std::bit_cast<U>(v);
+        for (size_t i = 0; i < sizeof(U); ++i) {
+            out_[pos_++] = static_cast<std::uint8_t>((u >> (8 * i)) & 0xFFu);
+        }
+    }
+
+  private:
+    std::span<std::uint8_t> out_;
+    size_t pos_ = 0;
+};
+
+class Reader {
+  public:
+    explicit Reader(std::span<const std::uint8_t> in) : in_(in) {}
+    template <class T>
+    T get() {
+        using U = std::conditional_t<
+            sizeof(T) == 8, std::uint64_t,
+            std::conditional_t<sizeof(T) == 4, std::uint32_t,
+                               std::conditional_t<sizeof(T) == 2, std::uint16_t, std::uint8_t>>>;
+        U u = 0;
+        for (size_t i = 0; i < sizeof(U); ++i) {
+            u = static_cast<U>(u | (static_cast<U>(in_[pos_++]) << (8 * i)));
+        }
+        return std::bit_cast<T>(u);
+    }
+
+  private:
+    std::span<const std::uint8_t> in_;
+    size_t pos_ = 0;
+};
+
+}  // namespace
+
+std::vector<std::uint8_t> encode_frame(const FrameHeader& h,
+                                       std::span<const std::uint8_t> payload) {
+    std::vector<std::uint8_t> out(kFrameHeaderSize + payload.size(), 0);
+    Writer w(std::span<std::uint8_t>(out.data(), kFrameHeaderSize));
+    w.put(kFrameMagic);                                    // 0
+    w.put(kFrameHeaderSize);                               // 4
+    w.put(kFrameVersion);                                  // 6
+    w.put(h.frame_number);                                 // 8
+    w.put(h.state_seq);                                    // 16
+    w.put(h.width);                                        // 24
+    w.put(h.height);                                       // 28
+    w.put(static_cast<std::uint8_t>(h.encoding));          // 32
+    w.put(static_cast<std::uint8_t>(h.lossless ? 1 : 0));  // 33 flags, bit 0 = lossless
+    w.put(std::uint16_t{0});                               // 34 reserved
+    w.put(static_cast<std::uint32_t>(payload.size()));     // 36
+    w.put(h.render_ms);                                    // 40
+    w.put(h.readback_ms);                                  // 44
+    w.put(h.encode_ms);                                    // 48
+    w.put(h.request_seq);                                  // 52; 60..63 reserved, zero
+    if (!payload.empty()) {
+        std::memcpy(out.data() + kFrameHeaderSize, payload.data(), payload.size());
+    }
+    return out;
+}
+
+std::expected<DecodedFrame, std::string> decode_frame(std::span<const std::uint8_t> message) {
+    if (message.size() < 8) {
+        return std::unexpected(
+            fmt::format("frame of {} bytes is shorter than a header", message.size()));
+    }
+    Reader r(message);
+    const auto magic = r.get<std::uint32_t>();
+    if (magic != kFrameMagic) {
+        return std::unexpected(fmt::format("bad frame magic 0x{:08x}", magic));
+    }
+    const auto header_size = r.get<std::uint16_t>();
+    const auto version = r.get<std::uint16_t>();
+    if (version != kFrameVersion) {
+        return std::unexpected(fmt::format("unsupported frame version {}", version));
+    }
+    if (header_size < kFrameHeaderSize || header_size > message.size()) {
+        return std::unexpected(fmt::format("bad frame header size {}", header_size));
+    }
+    DecodedFrame f;
+    auto& h = f.header;
+    h.frame_number = r.get<std::uint64_t>();
+    h.state_seq = r.get<std::uint64_t>();
+    h.width = r.get<std::uint32_t>();
+    h.height = r.get<std::uint32_t>();
+    const auto enc = r.get<std::uint8_t>();
+    if (enc != static_cast<std::uint8_t>(Encoding::png) &&
+        enc != static_cast<std::uint8_t>(Encoding::jpeg)) {
+        return std::unexpected(fmt::format("unknown frame encoding {}", enc));
+    }
+    h.encoding = static_cast<Encoding>(enc);
+    h.lossless = (r.get<std::uint8_t>() & 1u) != 0;
+    (void)r.get<std::uint16_t>();
+    h.payload_size = r.get<std::uint32_t>();
+    h.render_ms = r.get<float>();
+    h.readback_ms = r.get<float>();
+    h.encode_ms = r.get<float>();
+    h.request_seq = r.get<std::uint64_t>();
+    if (static_cast<std::size_t>(header_size) + h.payload_size != message.size()) {
+        return std::unexpected(
+            fmt::format("frame payload size {} does not match message of {} bytes", h.payload_size,
+                        message.size()));
+    }
+    f.payload = message.subspan(header_size, h.payload_size);
+    return f;
+}
+
+}  // namespace tc::protocol
