@@ -1,0 +1,32 @@
+# tensorcast_core: everything without GL or networking (tests link it under the sanitizers).
+add_library(tensorcast_core STATIC
+    core/camera.cpp
+    core/cpu_raycast.cpp
+    core/datasets.cpp
+    core/encoder.cpp
+    core/log.cpp
+    core/phantom.cpp
+    core/shader_source.cpp
+    core/volume.cpp)
+target_include_directories(tensorcast_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
+target_link_libraries(tensorcast_core
+    PUBLIC tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
+    PRIVATE PkgConfig::OpenImageIO)
+
+# tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL).
+add_library(tensorcast_net STATIC net/render_service.cpp net/server.cpp)
+target_link_libraries(tensorcast_net PUBLIC tensorcast_core Boost::headers)
+
+if(NOT TENSORCAST_SANITIZE)
+    # tensorcast_gl: headless EGL, GL objects, programs, the GPU ray caster.
+    add_library(tensorcast_gl STATIC
+        gl/egl_platform.cpp
+        gl/gl.cpp
+        gl/gl_backend.cpp
+        gl/program.cpp
+        gl/renderer.cpp)
+    target_link_libraries(tensorcast_gl PUBLIC tensorcast_net OpenGL::OpenGL OpenGL::EGL)
+
+    add_executable(tensorcast-server main.cpp)
+    target_link_libraries(tensorcast-server PRIVATE tensorcast_gl Boost::program_options)
+endif()

@@ -1,0 +1,156 @@
+#include "core/datasets.hpp"
+
+#include <fmt/format.h>
+#include <algorithm>
+#include <fstream>
+#include <set>
+
+#include <nlohmann/json.hpp>
+
+#include "core/camera.hpp"
+
+namespace tc {
+
+protocol::Loaded Dataset::describe() const {
+    protocol::Loaded l;
+    l.id = id;
+    l.title = title;
+    l.bounds_min = glm::vec3(bounds_lo);
+    l.bounds_max = glm::vec3(bounds_hi);
+    const auto& g = phantom.dti.grid;
+    l.dims = {g.dims.x, g.dims.y, g.dims.z};
+    l.spacing_mm = glm::vec3(g.spacing());
+    l.default_camera = default_camera;
+    return l;
+}
+
+DatasetEntry builtin_phantom_entry() {
+    return {"phantom", "Synthetic brain phantom (2 mm DTI, 1 mm T1)", PhantomParams{}};
+}
+
+std::shared_ptr<const Dataset> build_dataset(const DatasetEntry& entry) {
+    auto d = std::make_shared<Dataset>();
+    d->id = entry.id;
+    d->title = entry.title;
+    d->phantom = make_phantom(entry.phantom);
+    d->phantom.dti.grid.world_bounds(d->bounds_lo, d->bounds_hi);
+    d->default_camera = frame_box(d->bounds_lo, d->bounds_hi);
+    return d;
+}
+
+namespace {
+
+bool valid_id(const std::string& id) {
+    return !id.empty() && id.size() <= 64 && std::all_of(id.begin(), id.end(), [](char c) {
+        return std::isalnum(static_cast<unsigned char>(c)) || c == '-' || c == '_' || c == '.';
+    });
+}
+
+}  // namespace
+
+std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::string& path) {
+    std::ifstream in(path);
+    if (!in) {
+        return std::unexpected(fmt::format("catalogue {}: cannot open the file", path));
+    }
+    const nlohmann::json j = nlohmann::json::parse(in, nullptr, false);
+    if (j.is_discarded()) {
+        return std::unexpected(fmt::format("catalogue {}: not valid JSON", path));
+    }
+    if (!j.is_object() || !j.contains("datasets") || !j["datasets"].is_array()) {
+        return std::unexpected(
+            fmt::format("catalogue {}: expected an object with an array \"datasets\"", path));
+    }
+    std::vector<DatasetEntry> out;
+    std::set<std::string> ids{"phantom"};
+    for (std::size_t n = 0; n < j["datasets"].size(); ++n) {
+        const auto& e = j["datasets"][n];
+        auto err = [&](std::string what) {
+            return std::unexpected(fmt::format("catalogue {}: datasets[{}]: {}", path, n, what));
+        };
+        if (!e.is_object())
+            return err("must be an object");
+        DatasetEntry d;
+        if (!e.contains("id") || !e["id"].is_string() || !valid_id(e["id"].get<std::string>())) {
+            return err("\"id\" must be 1-64 characters of [A-Za-z0-9._-]");
+        }
+        d.id = e["id"].get<std::string>();
+        if (!ids.insert(d.id).second)
+            return err(fmt::format("id \"{}\" is used twice", d.id));
+        d.title = e.value("title", d.id);
+        const std::string kind = e.value("kind", "");
+        if (kind != "phantom") {
+            return err(fmt::format("kind \"{}\" is not supported (supported: \"phantom\")", kind));
+        }
+        if (auto it = e.find("dims"); it != e.end()) {
+            if (!it->is_array() || it->size() != 3)
+                return err("\"dims\" must be [x, y, z]");
+            for (int a = 0; a < 3; ++a) {
+                const auto& v = (*it)[static_cast<std::size_t>(a)];
+                if (!v.is_number_integer() || v.get<int>() < 2 || v.get<int>() > 512) {
+                    return err("\"dims\" entries must be integers in [2, 512]");
+                }
+                d.phantom.dims[a] = v.get<int>();
+            }
+        }
+        if (auto it = e.find("spacing_mm"); it != e.end()) {
+            if (!it->is_number() || !(it->get<double>() > 0.05) || it->get<double>() > 20.0) {
+                return err("\"spacing_mm\" must be a number in (0.05, 20]");
+            }
+            d.phantom.spacing_mm = it->get<double>();
+        }
+        if (auto it = e.find("mri_factor"); it != e.end()) {
+            if (!it->is_number_integer() || it->get<int>() < 1 || it->get<int>() > 4) {
+                return err("\"mri_factor\" must be an integer in [1, 4]");
+            }
+            d.phantom.mri_factor = it->get<int>();
+        }
+        out.push_back(std::move(d));
+    }
+    return out;
+}
+
+DatasetStore::DatasetStore(std::vector<DatasetEntry> extra) {
+    slots_.push_back({builtin_phantom_entry(), nullptr});
+    for (auto& e : extra)
+        slots_.push_back({std::move(e), nullptr});
+}
+
+std::vector<protocol::DatasetInfo> DatasetStore::list() const {
+    std::lock_guard lock(mutex_);
+    std::vector<protocol::DatasetInfo> out;
+    for (const auto& s : slots_)
+        out.push_back({s.entry.id, s.entry.title});
+    return out;
+}
+
+bool DatasetStore::contains(std::string_view id) const {
+    std::lock_guard lock(mutex_);
+    return std::any_of(slots_.begin(), slots_.end(),
+                       [&](const Slot& s) { return s.entry.id == id; });
+}
+
+std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError> DatasetStore::get(
+    std::string_view id) {
+    std::lock_guard lock(mutex_);
+    for (auto& s : slots_) {
+        if (s.entry.id != id)
+            continue;
+        if (!s.dataset) {
+            try {
+                s.dataset = build_dataset(s.entry);
+            } catch (const std::exception& e) {
+                return std::unexpected(protocol::ProtocolError{
+                    protocol::ErrorCode::load_failed,
+                    fmt::format("dataset \"{}\" could not be built: {}", id, e.what()),
+                    {},
+                    "dataset"});
+            }
+        }
+        return s.dataset;
+    }
+    return std::unexpected(protocol::ProtocolError{
+        protocol::ErrorCode::unknown_dataset, fmt::format("no dataset \"{}\"", id), {}, "dataset"});
+}
+
+}  // namespace tc

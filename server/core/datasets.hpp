@@ -1,0 +1,62 @@
+#pragma once
+// The datasets a server offers: the built-in phantom plus those of a catalogue file. Clients
+// name datasets by id only. (The volumes issue adds file formats; for now a catalogue entry is a
+// phantom with its own parameters.)
+
+#include <expected>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "core/phantom.hpp"
+#include "tensorcast/protocol/messages.hpp"
+
+namespace tc {
+
+struct DatasetEntry {
+    std::string id;
+    std::string title;
+    PhantomParams phantom;
+};
+
+struct Dataset {
+    std::string id;
+    std::string title;
+    Phantom phantom;
+    glm::dvec3 bounds_lo{0.0}, bounds_hi{0.0};
+    protocol::Camera default_camera;
+
+    protocol::Loaded describe() const;
+};
+
+/// The built-in default dataset.
+DatasetEntry builtin_phantom_entry();
+
+/// Reads a catalogue (JSON, see README "Catalogue"). Errors name the file and the entry.
+std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::string& path);
+
+/// Builds a dataset from its entry (generates the phantom).
+std::shared_ptr<const Dataset> build_dataset(const DatasetEntry& entry);
+
+/// Thread-safe: datasets are built on first use and then shared.
+class DatasetStore {
+  public:
+    /// The built-in phantom comes first; `extra` must not reuse its id.
+    explicit DatasetStore(std::vector<DatasetEntry> extra = {});
+
+    std::vector<protocol::DatasetInfo> list() const;
+    bool contains(std::string_view id) const;
+    std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError> get(std::string_view id);
+
+  private:
+    struct Slot {
+        DatasetEntry entry;
+        std::shared_ptr<const Dataset> dataset;
+    };
+    mutable std::mutex mutex_;
+    std::vector<Slot> slots_;
+};
+
+}  // namespace tc

@@ -1,0 +1,81 @@
+#include "core/encoder.hpp"
+
+#include <fmt/format.h>
+
+#include <OpenImageIO/filesystem.h>
+#include <OpenImageIO/imageio.h>
+
+namespace tc {
+
+std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
+                                                                   const EncodeOptions& options) {
+    if (image.width <= 0 || image.height <= 0 ||
+        image.rgba.size() != static_cast<std::size_t>(image.width) * image.height * 4) {
+        return std::unexpected("encode: image is empty or its size is inconsistent");
+    }
+    const bool jpeg = options.encoding == protocol::Encoding::jpeg;
+    const char* fake_name = jpeg ? "frame.jpg" : "frame.png";
+    std::vector<unsigned char> bytes;
+    OIIO::Filesystem::IOVecOutput proxy(bytes);
+    auto out = OIIO::ImageOutput::create(fake_name, &proxy);
+    if (!out) {
+        return std::unexpected(
+            fmt::format("encode: no {} writer: {}", fake_name, OIIO::geterror()));
+    }
+    // JPEG has no alpha: send RGB, the alpha of a frame is always opaque over the background.
+    const int channels = jpeg ? 3 : 4;
+    OIIO::ImageSpec spec(image.width, image.height, channels, OIIO::TypeDesc::UINT8);
+    if (jpeg) {
+        spec.attribute("Compression", fmt::format("jpeg:{}", options.jpeg_quality));
+        spec.attribute("jpeg:subsampling", "4:4:4");
+    }
+    if (!out->open(fake_name, spec)) {
+        return std::unexpected(fmt::format("encode: {}", out->geterror()));
+    }
+    const OIIO::stride_t xstride = 4;  // read RGB out of RGBA for JPEG
+    if (!out->write_image(OIIO::TypeDesc::UINT8, image.rgba.data(), xstride,
+                          static_cast<OIIO::stride_t>(image.width) * 4)) {
+        return std::unexpected(fmt::format("encode: {}", out->geterror()));
+    }
+    if (!out->close()) {
+        return std::unexpected(fmt::format("encode: {}", out->geterror()));
+    }
+    return std::vector<std::uint8_t>(bytes.begin(), bytes.end());
+}
+
+std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes) {
+    OIIO::Filesystem::IOMemReader proxy(bytes.data(), bytes.size());
+    const bool png = bytes.size() >= 8 && bytes[0] == 0x89 && bytes[1] == 'P';
+    const char* fake_name = png ? "frame.png" : "frame.jpg";
+    auto in = OIIO::ImageInput::open(fake_name, nullptr, &proxy);
+    if (!in) {
+        return std::unexpected(fmt::format("decode: {}", OIIO::geterror()));
+    }
+    const OIIO::ImageSpec& spec = in->spec();
+    if (spec.nchannels < 3 || spec.nchannels > 4) {
+        return std::unexpected(fmt::format("decode: {} channels", spec.nchannels));
+    }
+    Image img;
+    img.width = spec.width;
+    img.height = spec.height;
+    img.rgba.assign(static_cast<std::size_t>(spec.width) * spec.height * 4, 255);
+    if (!in->read_image(0, 0, 0, spec.nchannels, OIIO::TypeDesc::UINT8, img.rgba.data(), 4)) {
+        return std::unexpected(fmt::format("decode: {}", in->geterror()));
+    }
+    return img;
+}
+
+std::expected<void, std::string> write_image_file(const Image& image, const std::string& path) {
+    auto out = OIIO::ImageOutput::create(path);
+    if (!out) {
+        return std::unexpected(fmt::format("cannot write {}: {}", path, OIIO::geterror()));
+    }
+    OIIO::ImageSpec spec(image.width, image.height, 4, OIIO::TypeDesc::UINT8);
+    if (!out->open(path, spec) || !out->write_image(OIIO::TypeDesc::UINT8, image.rgba.data()) ||
+        !out->close()) {
+        return std::unexpected(fmt::format("cannot write {}: {}", path, out->geterror()));
+    }
+    return {};
+}
+
+}  // namespace tc
