@@ -1,0 +1,6 @@
+add_library(tensorcast_client STATIC ws_client.cpp)
+target_include_directories(tensorcast_client PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
+target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::headers nlohmann_json::nlohmann_json)
+
+add_executable(tensorcast main.cpp)
+target_link_libraries(tensorcast PRIVATE tensorcast_client tensorcast_core Boost::program_options)
