@@ -1,0 +1,61 @@
+find_package(GTest REQUIRED)
+include(GoogleTest)
+
+# tc_add_test(NAME LABEL SOURCES... LIBS ...)
+function(tc_add_test name label)
+    cmake_parse_arguments(T "" "" "SOURCES;LIBS" ${ARGN})
+    add_executable(${name} ${T_SOURCES})
+    target_link_libraries(${name} PRIVATE ${T_LIBS} GTest::gtest GTest::gmock GTest::gtest_main)
+    target_compile_definitions(${name} PRIVATE
+        TENSORCAST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+        TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
+    gtest_discover_tests(${name}
+        PROPERTIES LABELS ${label} ENVIRONMENT "ASAN_OPTIONS=detect_leaks=1:abort_on_error=0"
+        DISCOVERY_TIMEOUT 60)
+endfunction()
+
+# Unit tests: no GL context, no network. Built and run under ASan+UBSan too.
+tc_add_test(unit_tests unit
+    SOURCES
+        unit/camera_test.cpp
+        unit/cpu_raycast_test.cpp
+        unit/datasets_test.cpp
+        unit/encoder_test.cpp
+        unit/frame_test.cpp
+        unit/gl_objects_test.cpp
+        unit/phantom_test.cpp
+        unit/protocol_test.cpp
+        unit/shader_source_test.cpp
+        unit/tensor_math_test.cpp
+    LIBS tensorcast_core OpenGL::OpenGL)
+
+# Protocol tests: the real WebSocket server over loopback with the CPU reference backend.
+tc_add_test(protocol_tests protocol
+    SOURCES protocol/server_protocol_test.cpp
+    LIBS tensorcast_net tensorcast_client)
+
+if(NOT TENSORCAST_SANITIZE)
+    # GL tests on the headless EGL context (llvmpipe in CI).
+    tc_add_test(gl_tests gl
+        SOURCES gl/gl_render_test.cpp
+        LIBS tensorcast_gl)
+
+    # End to end: the real binaries on a free loopback port.
+    tc_add_test(e2e_tests e2e
+        SOURCES e2e/e2e_test.cpp
+        LIBS tensorcast_client tensorcast_core)
+    target_compile_definitions(e2e_tests PRIVATE
+        TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>"
+        TENSORCAST_CLIENT_BIN="$<TARGET_FILE:tensorcast>")
+    add_dependencies(e2e_tests tensorcast-server tensorcast)
+
+    if(TENSORCAST_BUILD_BENCHMARKS)
+        find_package(benchmark REQUIRED)
+        add_executable(render_bench bench/render_bench.cpp)
+        target_link_libraries(render_bench PRIVATE tensorcast_gl benchmark::benchmark)
+        # A smoke run keeps the benchmark working; real figures come from running it by hand.
+        add_test(NAME bench_smoke COMMAND render_bench --benchmark_min_time=0.01
+                 --benchmark_filter=BM_Render/512)
+        set_tests_properties(bench_smoke PROPERTIES LABELS bench)
+    endif()
+endif()

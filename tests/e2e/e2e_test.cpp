@@ -1,0 +1,256 @@
+// The real binaries: tensorcast-server on a free loopback port, the tensorcast client against
+// it, and the frame checked as a user would see it.
+#include <gtest/gtest.h>
+
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+
+#include <fmt/format.h>
+
+#include "core/encoder.hpp"
+#include "tensorcast/protocol/frame.hpp"
+#include "ws_client.hpp"
+
+extern char** environ;
+
+namespace {
+
+using namespace std::chrono_literals;
+
+struct CommandResult {
+    int status = -1;
+    std::string output;
+};
+
+/// Runs a command line through the shell, capturing stdout and stderr together.
+CommandResult run(const std::string& cmd) {
+    CommandResult r;
+    FILE* p = ::popen((cmd + " 2>&1").c_str(), "r");
+    if (!p)
+        return r;
+    char buf[4096];
+    while (std::size_t n = std::fread(buf, 1, sizeof buf, p))
+        r.output.append(buf, n);
+    const int st = ::pclose(p);
+    r.status = WIFEXITED(st) ? WEXITSTATUS(st) : -1;
+    return r;
+}
+
+class Server {
+  public:
+    explicit Server(std::vector<std::string> extra = {}) {
+        int out[2];
+        if (::pipe(out) != 0)
+            return;
+        std::vector<std::string> args{TENSORCAST_SERVER_BIN, "serve", "--listen", "127.0.0.1:0"};
+        args.insert(args.end(), extra.begin(), extra.end());
+        std::vector<char*> argv;
+        for (auto& a : args)
+            argv.push_back(a.data());
+        argv.push_back(nullptr);
+        posix_spawn_file_actions_t fa;
+        posix_spawn_file_actions_init(&fa);
+        posix_spawn_file_actions_adddup2(&fa, out[1], STDOUT_FILENO);
+        posix_spawn_file_actions_addclose(&fa, out[0]);
+        if (posix_spawn(&pid_, argv[0], &fa, nullptr, argv.data(), environ) != 0)
+            pid_ = -1;
+        posix_spawn_file_actions_destroy(&fa);
+        ::close(out[1]);
+        out_ = ::fdopen(out[0], "r");
+        // The first line names the address; a second line says the server is ready.
+        for (int line = 0; line < 2 && out_; ++line) {
+            char buf[512];
+            if (!std::fgets(buf, sizeof buf, out_))
+                break;
+            lines_.emplace_back(buf);
+            if (line == 0) {
+                const std::string l(buf);
+                const auto colon = l.rfind(':');
+                if (l.rfind("tensorcast-server listening on ws://127.0.0.1:", 0) == 0 &&
+                    colon != std::string::npos) {
+                    port_ = std::stoi(l.substr(colon + 1));
+                }
+            }
+            if (lines_.back().rfind("ready", 0) == 0)
+                ready_ = true;
+        }
+    }
+    ~Server() {
+        if (pid_ > 0) {
+            ::kill(pid_, SIGTERM);
+            int st = 0;
+            ::waitpid(pid_, &st, 0);
+        }
+        if (out_)
+            std::fclose(out_);
+    }
+    /// Stops the server and returns its exit status (a clean SIGTERM shutdown is 0).
+    int stop() {
+        if (pid_ <= 0)
+            return -1;
+        ::kill(pid_, SIGTERM);
+        int st = 0;
+        ::waitpid(pid_, &st, 0);
+        pid_ = -1;
+        return WIFEXITED(st) ? WEXITSTATUS(st) : -1;
+    }
+    int port() const { return port_; }
+    bool ready() const { return ready_; }
+    std::string url() const { return fmt::format("ws://127.0.0.1:{}", port_); }
+    const std::vector<std::string>& lines() const { return lines_; }
+
+  private:
+    pid_t pid_ = -1;
+    FILE* out_ = nullptr;
+    int port_ = 0;
+    bool ready_ = false;
+    std::vector<std::string> lines_;
+};
+
+std::string temp_path(const std::string& name) {
+    return (std::filesystem::temp_directory_path() /
+            fmt::format("tensorcast_e2e_{}_{}", ::getpid(), name))
+        .string();
+}
+
+TEST(EndToEnd, ClientRendersThePhantomToAPng) {
+    Server server;
+    ASSERT_GT(server.port(), 0) << "first line: "
+                                << (server.lines().empty() ? "" : server.lines()[0]);
+    ASSERT_TRUE(server.ready());
+    // The ready line tells the user the exact client command to run.
+    EXPECT_NE(server.lines()[1].find("Render a frame"), std::string::npos);
+    const std::string out = temp_path("frame.png");
+    const CommandResult r =
+        run(fmt::format("{} render --server {} --dataset phantom --size 200x150 --out {}",
+                        TENSORCAST_CLIENT_BIN, server.url(), out));
+    ASSERT_EQ(r.status, 0) << r.output;
+    EXPECT_NE(r.output.find("200x150 png"), std::string::npos) << r.output;
+    std::ifstream f(out, std::ios::binary);
+    const std::vector<std::uint8_t> bytes((std::istreambuf_iterator<char>(f)), {});
+    auto img = tc::decode_image(bytes);
+    ASSERT_TRUE(img) << img.error();
+    EXPECT_EQ(img->width, 200);
+    EXPECT_EQ(img->height, 150);
+    // It shows the phantom: lit pixels, among them red-, green- and blue-dominant ones.
+    int lit = 0, red = 0, green = 0, blue = 0;
+    for (std::size_t i = 0; i < img->rgba.size(); i += 4) {
+        const int rr = img->rgba[i], g = img->rgba[i + 1], b = img->rgba[i + 2];
+        if (rr + g + b < 60)
+            continue;
+        ++lit;
+        red += rr > g && rr > b;
+        green += g > rr && g > b;
+        blue += b > rr && b > g;
+    }
+    EXPECT_GT(lit, 200);
+    EXPECT_GT(red, 20);
+    EXPECT_GT(green, 20);
+    EXPECT_GT(blue, 20);
+    std::filesystem::remove(out);
+    EXPECT_EQ(server.stop(), 0);
+}
+
+TEST(EndToEnd, MalformedMessageGetsAnErrorAndTheConnectionRenders) {
+    Server server;
+    ASSERT_GT(server.port(), 0);
+    tc::client::WsClient c;
+    ASSERT_TRUE(c.connect({"127.0.0.1", std::to_string(server.port()), "/v1"}, 10s));
+    ASSERT_TRUE(c.send_text("{\"type\": \"hello\", \"protocol\": 1", 5s));  // truncated JSON
+    auto e = c.read_json(10s);
+    ASSERT_TRUE(e) << e.error();
+    EXPECT_EQ((*e)["type"], "error");
+    EXPECT_EQ((*e)["code"], "bad_json");
+    ASSERT_TRUE(c.send_text(R"({"type":"hello","protocol":1,"client":"e2e"})", 5s));
+    auto w = c.read_json(10s);
+    ASSERT_TRUE(w);
+    EXPECT_EQ((*w)["type"], "welcome");
+    EXPECT_NE((*w)["renderer"].get<std::string>(), "");
+    ASSERT_TRUE(c.send_text(R"({"type":"load","dataset":"phantom"})", 5s));
+    auto l = c.read_json(30s);
+    ASSERT_TRUE(l);
+    ASSERT_EQ((*l)["type"], "loaded") << l->dump();
+    ASSERT_TRUE(c.send_text(
+        R"({"type":"update","seq":5,"scene":{"viewport":{"width":64,"height":48}}})", 5s));
+    ASSERT_TRUE(c.send_text(R"({"type":"render","seq":6})", 5s));
+    auto m = c.read(30s);
+    ASSERT_TRUE(m) << m.error();
+    ASSERT_TRUE(m->binary);
+    auto frame = tc::protocol::decode_frame(m->data);
+    ASSERT_TRUE(frame) << frame.error();
+    EXPECT_EQ(frame->header.width, 64u);
+    EXPECT_EQ(frame->header.state_seq, 5u);
+    auto img = tc::decode_image(frame->payload);
+    ASSERT_TRUE(img);
+    EXPECT_EQ(img->height, 48);
+}
+
+TEST(EndToEnd, ClientExplainsFailures) {
+    // Nothing listens on this port (we bind it, then close it).
+    const CommandResult unreachable =
+        run(fmt::format("{} render --server ws://127.0.0.1:1 --size 8x8 --out {} --timeout 5",
+                        TENSORCAST_CLIENT_BIN, temp_path("none.png")));
+    EXPECT_EQ(unreachable.status, 3) << unreachable.output;
+    EXPECT_NE(unreachable.output.find("cannot connect"), std::string::npos) << unreachable.output;
+
+    Server server;
+    ASSERT_GT(server.port(), 0);
+    const CommandResult unknown =
+        run(fmt::format("{} render --server {} --dataset nope --size 8x8 --out {}",
+                        TENSORCAST_CLIENT_BIN, server.url(), temp_path("n.png")));
+    EXPECT_EQ(unknown.status, 4) << unknown.output;
+    EXPECT_NE(unknown.output.find("unknown_dataset"), std::string::npos) << unknown.output;
+
+    const CommandResult bad_size = run(fmt::format("{} render --server {} --size 0x8 --out x.png",
+                                                   TENSORCAST_CLIENT_BIN, server.url()));
+    EXPECT_EQ(bad_size.status, 2) << bad_size.output;
+    EXPECT_NE(bad_size.output.find("--size"), std::string::npos);
+
+    const CommandResult help = run(fmt::format("{} render --help", TENSORCAST_CLIENT_BIN));
+    EXPECT_EQ(help.status, 0);
+    EXPECT_NE(help.output.find("--eye"), std::string::npos);
+}
+
+TEST(EndToEnd, ServerCommandLine) {
+    const CommandResult help = run(fmt::format("{} serve --help", TENSORCAST_SERVER_BIN));
+    EXPECT_EQ(help.status, 0);
+    EXPECT_NE(help.output.find("--listen"), std::string::npos);
+    EXPECT_NE(help.output.find("--catalog"), std::string::npos);
+    const CommandResult bad = run(fmt::format("{} serve --listen nowhere", TENSORCAST_SERVER_BIN));
+    EXPECT_EQ(bad.status, 2) << bad.output;
+    const std::string cat = temp_path("catalog.json");
+    std::ofstream(cat) << R"({"datasets":[{"id":"x","kind":"bogus"}]})";
+    const CommandResult bad_cat =
+        run(fmt::format("{} serve --listen 127.0.0.1:0 --catalog {}", TENSORCAST_SERVER_BIN, cat));
+    EXPECT_EQ(bad_cat.status, 5) << bad_cat.output;
+    EXPECT_NE(bad_cat.output.find(cat), std::string::npos) << bad_cat.output;
+    std::filesystem::remove(cat);
+    const CommandResult none = run(TENSORCAST_SERVER_BIN);
+    EXPECT_EQ(none.status, 2);
+}
+
+TEST(EndToEnd, CatalogueDatasetsAreOffered) {
+    const std::string cat = temp_path("catalog_ok.json");
+    std::ofstream(cat)
+        << R"({"datasets":[{"id":"coarse","title":"Coarse phantom","kind":"phantom","dims":[20,24,18],"spacing_mm":8}]})";
+    Server server({"--catalog", cat});
+    ASSERT_GT(server.port(), 0);
+    const std::string out = temp_path("coarse.png");
+    const CommandResult r =
+        run(fmt::format("{} render --server {} --dataset coarse --size 32x32 --out {}",
+                        TENSORCAST_CLIENT_BIN, server.url(), out));
+    EXPECT_EQ(r.status, 0) << r.output;
+    EXPECT_TRUE(std::filesystem::exists(out));
+    std::filesystem::remove(out);
+    std::filesystem::remove(cat);
+}
+
+}  // namespace
