@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Installs exactly the Debian 12 packages tensorcast needs to build, run and test.
+# Idempotent: when everything is present it only checks (well under a second).
+# Usage: bash deploy/setup.sh [--runtime-only]
+set -euo pipefail
+
+build_packages=(
+    cmake ninja-build g++ pkg-config
+    libboost-dev libboost-program-options-dev   # Beast/Asio (header-only), program_options
+    nlohmann-json3-dev libfmt-dev libglm-dev    # JSON, formatting (libstdc++ 12 lacks <format>), math
+    libopenimageio-dev                          # PNG/JPEG encoding
+    libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
+)
+runtime_packages=(
+    libegl1 libopengl0                          # GLVND dispatch
+    libegl-mesa0 libgl1-mesa-dri                # Mesa: llvmpipe when no GPU is present
+)
+test_packages=(
+    libgtest-dev libgmock-dev libbenchmark-dev clang-format
+)
+
+wanted=("${runtime_packages[@]}")
+if [[ "${1:-}" != "--runtime-only" ]]; then
+    wanted+=("${build_packages[@]}" "${test_packages[@]}")
+fi
+
+missing=()
+for p in "${wanted[@]}"; do
+    if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed"; then
+        missing+=("$p")
+    fi
+done
+
+if [[ ${#missing[@]} -eq 0 ]]; then
+    echo "setup: all ${#wanted[@]} packages present"
+    exit 0
+fi
+
+if [[ $(id -u) -ne 0 ]]; then
+    SUDO=sudo
+else
+    SUDO=
+fi
+echo "setup: installing ${missing[*]}"
+export DEBIAN_FRONTEND=noninteractive
+$SUDO apt-get update -qq
+$SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+echo "setup: done"

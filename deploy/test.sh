@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Quick start (2): set up this machine, build, and run the whole test suite:
+#   - style check (clang-format),
+#   - a warnings-as-errors build with every test: unit, protocol, GL (llvmpipe), end to end,
+#     and a benchmark smoke run,
+#   - an AddressSanitizer + UndefinedBehaviorSanitizer build of everything that needs no GL
+#     context (unit and protocol tests), run under the sanitizers.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash deploy/setup.sh
+
+echo "== style (clang-format)"
+mapfile -t sources < <(git ls-files '*.cpp' '*.hpp' 2>/dev/null || find . -path ./build\* -prune -o \( -name '*.cpp' -o -name '*.hpp' \) -print)
+clang-format --dry-run -Werror "${sources[@]}"
+
+jobs=$(nproc)
+echo "== build (warnings are errors)"
+bash deploy/build.sh -DTENSORCAST_WERROR=ON
+echo "== build with ASan + UBSan (GL-free targets)"
+TENSORCAST_BUILD_DIR=build-asan bash deploy/build.sh -DTENSORCAST_WERROR=ON -DTENSORCAST_SANITIZE=ON \
+    -DCMAKE_BUILD_TYPE=Debug -DTENSORCAST_BUILD_BENCHMARKS=OFF
+
+# GL tests must not skip here: the suite is only meaningful with a real context.
+export TENSORCAST_REQUIRE_GL=1
+export ASAN_OPTIONS=detect_leaks=1:abort_on_error=0:strict_string_checks=1
+export UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
+echo "== tests under ASan + UBSan"
+ctest --test-dir build-asan --output-on-failure -j "$jobs"
+echo "== all tests"
+ctest --test-dir build --output-on-failure -j "$jobs"
