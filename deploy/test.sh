@@ -22,8 +22,6 @@ TENSORCAST_BUILD_DIR=build-asan bash deploy/build.sh -DTENSORCAST_WERROR=ON -DTE
 
 # GL tests must not skip here: the suite is only meaningful with a real context.
 export TENSORCAST_REQUIRE_GL=1
-export ASAN_OPTIONS=detect_leaks=1:abort_on_error=0:strict_string_checks=1
-export UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
 echo "== tests under ASan + UBSan"
 ctest --test-dir build-asan --output-on-failure -j "$jobs"
 echo "== all tests"

@@ -31,7 +31,8 @@ Tensor sample_tensor(vec3 tex) {
 }
 
 void main() {
-    vec2 pixel = vec2(gl_FragCoord.x, u_viewport.y - gl_FragCoord.y);
+    // Framebuffer row r holds image row r (top row first), so readback needs no flip.
+    vec2 pixel = gl_FragCoord.xy;
     Ray ray = camera_ray(u_inv_view_proj, u_eye, pixel, u_viewport);
     vec3 origin = (u_world_to_tex * vec4(ray.origin, 1.0)).xyz;
     vec3 dir = (u_world_to_tex * vec4(ray.direction, 0.0)).xyz;  // per world millimetre

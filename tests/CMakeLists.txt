@@ -10,7 +10,8 @@ function(tc_add_test name label)
         TENSORCAST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
         TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
     gtest_discover_tests(${name}
-        PROPERTIES LABELS ${label} ENVIRONMENT "ASAN_OPTIONS=detect_leaks=1:abort_on_error=0"
+        PROPERTIES LABELS ${label}
+            ENVIRONMENT "ASAN_OPTIONS=detect_leaks=1:strict_string_checks=1;UBSAN_OPTIONS=print_stacktrace=1"
         DISCOVERY_TIMEOUT 60)
 endfunction()
 

@@ -21,11 +21,15 @@ double ms_since(std::chrono::steady_clock::time_point t0) {
 
 std::expected<Renderer, std::string> Renderer::create(const ShaderLibrary& library) {
     Renderer r;
-    r.library_ = &library;
     auto prog = build_program(library, "fullscreen.vert", "raycast.frag");
     if (!prog)
         return std::unexpected(prog.error());
     r.raycast_ = std::move(*prog);
+    const GLuint p = r.raycast_.name();
+    auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
+    r.u_ = {loc("u_inv_view_proj"), loc("u_eye"),        loc("u_world_to_tex"),
+            loc("u_viewport"),      loc("u_step_mm"),    loc("u_ref_step_mm"),
+            loc("u_fa_ramp"),       loc("u_background"), loc("u_termination")};
     r.empty_vao_ = make_vertex_array();
     if (auto e = check("Renderer::create"); !e)
         return std::unexpected(e.error());
@@ -103,22 +107,18 @@ std::expected<Image, std::string> Renderer::render(const GpuTensorVolume& volume
     glDisable(GL_DEPTH_TEST);
     glDisable(GL_BLEND);
     glUseProgram(p);
-    glProgramUniformMatrix4fv(p, glGetUniformLocation(p, "u_inv_view_proj"), 1, GL_FALSE,
-                              glm::value_ptr(inv_vp));
-    glProgramUniform3f(p, glGetUniformLocation(p, "u_eye"), static_cast<float>(cam.eye.x),
-                       static_cast<float>(cam.eye.y), static_cast<float>(cam.eye.z));
-    glProgramUniformMatrix4fv(p, glGetUniformLocation(p, "u_world_to_tex"), 1, GL_FALSE,
-                              glm::value_ptr(w2t));
-    glProgramUniform2f(p, glGetUniformLocation(p, "u_viewport"), static_cast<float>(w),
-                       static_cast<float>(h));
-    glProgramUniform1f(p, glGetUniformLocation(p, "u_step_mm"), ref_step / scene.samples_per_voxel);
-    glProgramUniform1f(p, glGetUniformLocation(p, "u_ref_step_mm"), ref_step);
-    glProgramUniform3f(p, glGetUniformLocation(p, "u_fa_ramp"), scene.fa_ramp.low,
-                       scene.fa_ramp.high, scene.fa_ramp.max_opacity);
-    glProgramUniform4f(p, glGetUniformLocation(p, "u_background"), scene.background[0],
-                       scene.background[1], scene.background[2], scene.background[3]);
-    glProgramUniform1f(p, glGetUniformLocation(p, "u_termination"),
-                       static_cast<float>(kEarlyTermination));
+    glProgramUniformMatrix4fv(p, u_.inv_view_proj, 1, GL_FALSE, glm::value_ptr(inv_vp));
+    glProgramUniform3f(p, u_.eye, static_cast<float>(cam.eye.x), static_cast<float>(cam.eye.y),
+                       static_cast<float>(cam.eye.z));
+    glProgramUniformMatrix4fv(p, u_.world_to_tex, 1, GL_FALSE, glm::value_ptr(w2t));
+    glProgramUniform2f(p, u_.viewport, static_cast<float>(w), static_cast<float>(h));
+    glProgramUniform1f(p, u_.step_mm, ref_step / scene.samples_per_voxel);
+    glProgramUniform1f(p, u_.ref_step_mm, ref_step);
+    glProgramUniform3f(p, u_.fa_ramp, scene.fa_ramp.low, scene.fa_ramp.high,
+                       scene.fa_ramp.max_opacity);
+    glProgramUniform4f(p, u_.background, scene.background[0], scene.background[1],
+                       scene.background[2], scene.background[3]);
+    glProgramUniform1f(p, u_.termination, static_cast<float>(kEarlyTermination));
     glBindTextureUnit(0, volume.a.name());
     glBindTextureUnit(1, volume.b.name());
     glBindVertexArray(empty_vao_.name());
@@ -133,16 +133,10 @@ std::expected<Image, std::string> Renderer::render(const GpuTensorVolume& volume
     img.width = w;
     img.height = h;
     img.rgba.resize(static_cast<std::size_t>(w) * h * 4);
-    std::vector<std::uint8_t> raw(img.rgba.size());
     glPixelStorei(GL_PACK_ALIGNMENT, 1);
-    glReadPixels(0, 0, w, h, GL_RGBA, GL_UNSIGNED_BYTE, raw.data());
+    glReadPixels(0, 0, w, h, GL_RGBA, GL_UNSIGNED_BYTE, img.rgba.data());
     if (auto e = check("glReadPixels"); !e)
         return std::unexpected(e.error());
-    const std::size_t row = static_cast<std::size_t>(w) * 4;
-    for (int y = 0; y < h; ++y) {  // GL rows are bottom-up; images are top-down
-        std::memcpy(&img.rgba[static_cast<std::size_t>(y) * row],
-                    &raw[static_cast<std::size_t>(h - 1 - y) * row], row);
-    }
     glBindFramebuffer(GL_FRAMEBUFFER, 0);
     if (timings) {
         timings->render_ms = render_ms;

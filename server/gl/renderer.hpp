@@ -1,6 +1,7 @@
 #pragma once
 // The GPU ray caster: tensor volumes resident as two float textures (RGBA32F xx xy xz yy, and
 // RG32F yz zz), one fragment-shader pass into an offscreen RGBA8 framebuffer, readback.
+// The framebuffer holds the image top row first, so readback is a single copy.
 
 #include <expected>
 #include <map>
@@ -42,8 +43,13 @@ class Renderer {
     Renderer() = default;
     std::expected<void, std::string> ensure_target(int width, int height);
 
-    const ShaderLibrary* library_ = nullptr;
+    struct Uniforms {
+        GLint inv_view_proj = -1, eye = -1, world_to_tex = -1, viewport = -1, step_mm = -1,
+              ref_step_mm = -1, fa_ramp = -1, background = -1, termination = -1;
+    };
+
     Program raycast_;
+    Uniforms u_;
     VertexArray empty_vao_;
     Framebuffer fbo_;
     Renderbuffer colour_;

@@ -194,7 +194,7 @@ TEST(EndToEnd, MalformedMessageGetsAnErrorAndTheConnectionRenders) {
 }
 
 TEST(EndToEnd, ClientExplainsFailures) {
-    // Nothing listens on this port (we bind it, then close it).
+    // Nothing listens on port 1 (tcpmux) on these machines.
     const CommandResult unreachable =
         run(fmt::format("{} render --server ws://127.0.0.1:1 --size 8x8 --out {} --timeout 5",
                         TENSORCAST_CLIENT_BIN, temp_path("none.png")));
