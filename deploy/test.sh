@@ -23,6 +23,6 @@ TENSORCAST_BUILD_DIR=build-asan bash deploy/build.sh -DTENSORCAST_WERROR=ON -DTE
 # GL tests must not skip here: the suite is only meaningful with a real context.
 export TENSORCAST_REQUIRE_GL=1
 echo "== tests under ASan + UBSan"
-ctest --test-dir build-asan --output-on-failure -j "$jobs"
+ctest --test-dir build-asan --output-on-failure -j "$jobs" --timeout 300
 echo "== all tests"
-ctest --test-dir build --output-on-failure -j "$jobs"
+ctest --test-dir build --output-on-failure -j "$jobs" --timeout 300

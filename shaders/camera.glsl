@@ -17,7 +17,9 @@ Ray camera_ray(mat4 inv_view_proj, vec3 eye, vec2 pixel, vec2 viewport) {
 
 // Entry and exit distances of a ray with the unit box [0,1]^3; t_exit < t_entry when it misses.
 vec2 intersect_unit_box(vec3 origin, vec3 direction) {
-    vec3 inv = 1.0 / direction;  // IEEE: +-inf for zero components, handled by min/max
+    // A zero component would give 0 * inf = NaN for an origin on a face plane: use a tiny one.
+    vec3 safe = mix(direction, vec3(1e-20), lessThan(abs(direction), vec3(1e-20)));
+    vec3 inv = 1.0 / safe;
     vec3 ta = (vec3(0.0) - origin) * inv;
     vec3 tb = (vec3(1.0) - origin) * inv;
     vec3 tmin = min(ta, tb);

@@ -60,5 +60,8 @@ void main() {
             }
         }
     }
-    o_colour = vec4(acc + (1.0 - alpha) * u_background.rgb, alpha + (1.0 - alpha) * u_background.a);
+    // Over the background; the output has straight (unassociated) alpha, as PNG defines it.
+    vec3 premultiplied = acc + (1.0 - alpha) * u_background.a * u_background.rgb;
+    float out_alpha = alpha + (1.0 - alpha) * u_background.a;
+    o_colour = vec4(out_alpha > 0.0 ? premultiplied / out_alpha : vec3(0.0), out_alpha);
 }

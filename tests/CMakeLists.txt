@@ -10,7 +10,7 @@ function(tc_add_test name label)
         TENSORCAST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
         TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
     gtest_discover_tests(${name}
-        PROPERTIES LABELS ${label}
+        PROPERTIES LABELS ${label} TIMEOUT 120
             ENVIRONMENT "ASAN_OPTIONS=detect_leaks=1:strict_string_checks=1;UBSAN_OPTIONS=print_stacktrace=1"
         DISCOVERY_TIMEOUT 60)
 endfunction()
@@ -57,6 +57,6 @@ if(NOT TENSORCAST_SANITIZE)
         # A smoke run keeps the benchmark working; real figures come from running it by hand.
         add_test(NAME bench_smoke COMMAND render_bench --benchmark_min_time=0.01
                  --benchmark_filter=BM_Render/512)
-        set_tests_properties(bench_smoke PROPERTIES LABELS bench)
+        set_tests_properties(bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
     endif()
 endif()

@@ -1,5 +1,7 @@
 #include "tensorcast/protocol/messages.hpp"
 
+#include <algorithm>
+
 #include <fmt/format.h>
 
 namespace tc::protocol {
@@ -48,7 +50,9 @@ std::expected<ClientMessage, ProtocolError> decode_hello(const json& j) {
         return fail(ErrorCode::bad_field, "hello.protocol must be an integer", std::nullopt,
                     "protocol");
     }
-    h.protocol = p->get<int>();
+    // Compare wide: a huge value must not wrap onto a supported version.
+    const auto version = p->get<std::int64_t>();
+    h.protocol = version >= 0 && version <= 1000000 ? static_cast<int>(version) : -1;
     if (auto c = j.find("client"); c != j.end()) {
         if (!c->is_string()) {
             return fail(ErrorCode::bad_field, "hello.client must be a string", std::nullopt,
@@ -87,6 +91,10 @@ std::expected<ClientMessage, ProtocolError> decode_update(const json& j) {
         return std::unexpected(seq.error());
     Update u;
     u.seq = **seq;
+    if (u.seq == 0) {
+        return fail(ErrorCode::bad_field, "update.seq must be at least 1 (0 means \"no update\")",
+                    std::nullopt, "seq");
+    }
     auto s = j.find("scene");
     if (s == j.end() || !s->is_object()) {
         return fail(ErrorCode::bad_field, "update.scene must be an object", u.seq, "scene");
@@ -163,7 +171,35 @@ std::optional<Encoding> encoding_from_string(std::string_view s) {
     return std::nullopt;
 }
 
+int json_nesting_depth(std::string_view text) {
+    int depth = 0, deepest = 0;
+    bool in_string = false, escaped = false;
+    for (const char c : text) {
+        if (in_string) {
+            if (escaped) {
+                escaped = false;
+            } else if (c == '\\') {
+                escaped = true;
+            } else if (c == '"') {
+                in_string = false;
+            }
+        } else if (c == '"') {
+            in_string = true;
+        } else if (c == '{' || c == '[') {
+            deepest = std::max(deepest, ++depth);
+        } else if (c == '}' || c == ']') {
+            --depth;
+        }
+    }
+    return deepest;
+}
+
 std::expected<ClientMessage, ProtocolError> parse_client_message(std::string_view text) {
+    // Copying and merging JSON recurses; refuse pathological nesting before parsing.
+    if (json_nesting_depth(text) > kMaxJsonDepth) {
+        return fail(ErrorCode::bad_json,
+                    fmt::format("the message nests deeper than {} levels", kMaxJsonDepth));
+    }
     json j = json::parse(text, nullptr, /*allow_exceptions=*/false);
     if (j.is_discarded()) {
         return fail(ErrorCode::bad_json, "the message is not valid JSON");

@@ -30,11 +30,13 @@ Ray pixel_ray(const CameraModel& cam, double x, double y) {
     return {cam.eye, glm::normalize(glm::dvec3(far) - cam.eye)};
 }
 
-protocol::Camera frame_box(const glm::dvec3& lo, const glm::dvec3& hi, const glm::dvec3& view_from,
-                           const glm::dvec3& up, double fov_deg) {
+protocol::Camera frame_box(const glm::dvec3& lo, const glm::dvec3& hi, double aspect,
+                           const glm::dvec3& view_from, const glm::dvec3& up, double fov_deg) {
     const glm::dvec3 centre = 0.5 * (lo + hi);
     const double radius = 0.5 * glm::length(hi - lo);
-    const double distance = radius / std::sin(0.5 * fov_deg * std::numbers::pi / 180.0) * 1.02;
+    const double half_v = 0.5 * fov_deg * std::numbers::pi / 180.0;
+    const double half_h = std::atan(std::tan(half_v) * std::max(aspect, 1e-6));
+    const double distance = radius / std::sin(std::min(half_v, half_h)) * 1.02;
     protocol::Camera c;
     c.target = glm::vec3(centre);
     c.eye = glm::vec3(centre + glm::normalize(view_from) * distance);

@@ -29,8 +29,9 @@ struct Ray {
 Ray pixel_ray(const CameraModel& cam, double x, double y);
 
 /// A camera that looks at the centre of the box [lo, hi] from the given direction (pointing
-/// from the target to the eye) and fits the whole box's bounding sphere in view.
-protocol::Camera frame_box(const glm::dvec3& lo, const glm::dvec3& hi,
+/// from the target to the eye) and fits the whole box's bounding sphere in a viewport of the
+/// given aspect ratio (width / height), horizontally and vertically.
+protocol::Camera frame_box(const glm::dvec3& lo, const glm::dvec3& hi, double aspect = 1.0,
                            const glm::dvec3& view_from = {0.45, 0.75, 0.5},
                            const glm::dvec3& up = {0.0, 0.0, 1.0}, double fov_deg = 35.0);
 

@@ -67,8 +67,10 @@ Image render_reference(const TensorVolume& volume, const protocol::Scene& scene,
                         break;
                 }
             }
-            const glm::dvec4 out(acc + (1.0 - alpha) * glm::dvec3(bg),
-                                 alpha + (1.0 - alpha) * bg.w);
+            const glm::dvec3 premultiplied = acc + (1.0 - alpha) * bg.w * glm::dvec3(bg);
+            const double out_alpha = alpha + (1.0 - alpha) * bg.w;
+            const glm::dvec4 out(out_alpha > 0.0 ? premultiplied / out_alpha : glm::dvec3(0.0),
+                                 out_alpha);
             std::uint8_t* px = &img.rgba[(static_cast<std::size_t>(y) * w + x) * 4];
             for (int c = 0; c < 4; ++c) {
                 px[c] =

@@ -77,8 +77,13 @@ std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::st
         d.id = e["id"].get<std::string>();
         if (!ids.insert(d.id).second)
             return err(fmt::format("id \"{}\" is used twice", d.id));
-        d.title = e.value("title", d.id);
-        const std::string kind = e.value("kind", "");
+        if (e.contains("title") && !e["title"].is_string())
+            return err("\"title\" must be a string");
+        d.title = e.contains("title") ? e["title"].get<std::string>() : d.id;
+        if (!e.contains("kind") || !e["kind"].is_string()) {
+            return err("\"kind\" must be a string (supported: \"phantom\")");
+        }
+        const std::string kind = e["kind"].get<std::string>();
         if (kind != "phantom") {
             return err(fmt::format("kind \"{}\" is not supported (supported: \"phantom\")", kind));
         }
@@ -111,34 +116,37 @@ std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::st
 }
 
 DatasetStore::DatasetStore(std::vector<DatasetEntry> extra) {
-    slots_.push_back({builtin_phantom_entry(), nullptr});
+    auto add = [&](DatasetEntry e) {
+        auto slot = std::make_unique<Slot>();
+        slot->entry = std::move(e);
+        slots_.push_back(std::move(slot));
+    };
+    add(builtin_phantom_entry());
     for (auto& e : extra)
-        slots_.push_back({std::move(e), nullptr});
+        add(std::move(e));
 }
 
 std::vector<protocol::DatasetInfo> DatasetStore::list() const {
-    std::lock_guard lock(mutex_);
     std::vector<protocol::DatasetInfo> out;
     for (const auto& s : slots_)
-        out.push_back({s.entry.id, s.entry.title});
+        out.push_back({s->entry.id, s->entry.title});
     return out;
 }
 
 bool DatasetStore::contains(std::string_view id) const {
-    std::lock_guard lock(mutex_);
     return std::any_of(slots_.begin(), slots_.end(),
-                       [&](const Slot& s) { return s.entry.id == id; });
+                       [&](const auto& s) { return s->entry.id == id; });
 }
 
 std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError> DatasetStore::get(
     std::string_view id) {
-    std::lock_guard lock(mutex_);
     for (auto& s : slots_) {
-        if (s.entry.id != id)
+        if (s->entry.id != id)
             continue;
-        if (!s.dataset) {
+        std::lock_guard lock(s->mutex);
+        if (!s->dataset) {
             try {
-                s.dataset = build_dataset(s.entry);
+                s->dataset = build_dataset(s->entry);
             } catch (const std::exception& e) {
                 return std::unexpected(protocol::ProtocolError{
                     protocol::ErrorCode::load_failed,
@@ -147,7 +155,7 @@ std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError> DatasetSt
                     "dataset"});
             }
         }
-        return s.dataset;
+        return s->dataset;
     }
     return std::unexpected(protocol::ProtocolError{
         protocol::ErrorCode::unknown_dataset, fmt::format("no dataset \"{}\"", id), {}, "dataset"});

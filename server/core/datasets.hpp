@@ -40,7 +40,8 @@ std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::st
 /// Builds a dataset from its entry (generates the phantom).
 std::shared_ptr<const Dataset> build_dataset(const DatasetEntry& entry);
 
-/// Thread-safe: datasets are built on first use and then shared.
+/// Thread-safe: datasets are built on first use and then shared. The list of entries never
+/// changes after construction, so list() and contains() never wait for a build.
 class DatasetStore {
   public:
     /// The built-in phantom comes first; `extra` must not reuse its id.
@@ -53,10 +54,10 @@ class DatasetStore {
   private:
     struct Slot {
         DatasetEntry entry;
+        std::mutex mutex;  // guards `dataset`, held while building it
         std::shared_ptr<const Dataset> dataset;
     };
-    mutable std::mutex mutex_;
-    std::vector<Slot> slots_;
+    std::vector<std::unique_ptr<Slot>> slots_;  // fixed after construction
 };
 
 }  // namespace tc

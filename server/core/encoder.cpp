@@ -25,6 +25,8 @@ std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& 
     // JPEG has no alpha: send RGB, the alpha of a frame is always opaque over the background.
     const int channels = jpeg ? 3 : 4;
     OIIO::ImageSpec spec(image.width, image.height, channels, OIIO::TypeDesc::UINT8);
+    // Our pixels have straight alpha: OpenImageIO must not un-premultiply them.
+    spec.attribute("oiio:UnassociatedAlpha", 1);
     if (jpeg) {
         spec.attribute("Compression", fmt::format("jpeg:{}", options.jpeg_quality));
         spec.attribute("jpeg:subsampling", "4:4:4");
@@ -47,9 +49,19 @@ std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> byt
     OIIO::Filesystem::IOMemReader proxy(bytes.data(), bytes.size());
     const bool png = bytes.size() >= 8 && bytes[0] == 0x89 && bytes[1] == 'P';
     const char* fake_name = png ? "frame.png" : "frame.jpg";
-    auto in = OIIO::ImageInput::open(fake_name, nullptr, &proxy);
+    // Create the reader for the known format (never probe others on an in-memory proxy),
+    // then open it with the proxy and keep straight alpha as stored.
+    auto in = OIIO::ImageInput::create(png ? "png" : "jpeg");
     if (!in) {
         return std::unexpected(fmt::format("decode: {}", OIIO::geterror()));
+    }
+    OIIO::ImageSpec config;
+    config.attribute("oiio:UnassociatedAlpha", 1);
+    OIIO::Filesystem::IOProxy* proxy_ptr = &proxy;  // a PTR attribute copies the pointer value
+    config.attribute("oiio:ioproxy", OIIO::TypeDesc::PTR, &proxy_ptr);
+    OIIO::ImageSpec opened;
+    if (!in->open(fake_name, opened, config)) {
+        return std::unexpected(fmt::format("decode: {}", in->geterror()));
     }
     const OIIO::ImageSpec& spec = in->spec();
     if (spec.nchannels < 3 || spec.nchannels > 4) {
@@ -71,6 +83,7 @@ std::expected<void, std::string> write_image_file(const Image& image, const std:
         return std::unexpected(fmt::format("cannot write {}: {}", path, OIIO::geterror()));
     }
     OIIO::ImageSpec spec(image.width, image.height, 4, OIIO::TypeDesc::UINT8);
+    spec.attribute("oiio:UnassociatedAlpha", 1);
     if (!out->open(path, spec) || !out->write_image(OIIO::TypeDesc::UINT8, image.rgba.data()) ||
         !out->close()) {
         return std::unexpected(fmt::format("cannot write {}: {}", path, out->geterror()));

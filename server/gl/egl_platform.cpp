@@ -51,6 +51,17 @@ std::string egl_error_name(EGLint e) {
     }
 }
 
+bool has_gl_extension(const char* name) {
+    GLint n = 0;
+    glGetIntegerv(GL_NUM_EXTENSIONS, &n);
+    for (GLint i = 0; i < n; ++i) {
+        const auto* e = glGetStringi(GL_EXTENSIONS, static_cast<GLuint>(i));
+        if (e && std::strcmp(reinterpret_cast<const char*>(e), name) == 0)
+            return true;
+    }
+    return false;
+}
+
 struct Candidate {
     std::string description;
     EGLenum platform;
@@ -111,6 +122,16 @@ std::string try_candidate(const Candidate& c, PFNEGLGETPLATFORMDISPLAYEXTPROC ge
                                  egl_error_name(eglGetError()));
             eglDestroyContext(dpy, ctx);
             continue;
+        }
+        // The renderer uses direct state access: core in 4.5, an extension before that.
+        GLint got_major = 0, got_minor = 0;
+        glGetIntegerv(GL_MAJOR_VERSION, &got_major);
+        glGetIntegerv(GL_MINOR_VERSION, &got_minor);
+        if (got_major == 4 && got_minor < 5 && !has_gl_extension("GL_ARB_direct_state_access")) {
+            tried += fmt::format(" {}.{}:no GL_ARB_direct_state_access", got_major, got_minor);
+            eglMakeCurrent(dpy, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT);
+            eglDestroyContext(dpy, ctx);
+            break;
         }
         dpy_out = dpy;
         ctx_out = ctx;

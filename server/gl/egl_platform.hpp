@@ -1,8 +1,8 @@
 #pragma once
 // Headless OpenGL through EGL, without a window system: prefer a hardware EGL device
 // (EGL_EXT_device_enumeration + EGL_EXT_platform_device), else Mesa's surfaceless platform
-// (llvmpipe). The context is a core profile of at least 4.3 and is current on the thread that
-// created it.
+// (llvmpipe). The context is a core profile of at least 4.3 with direct state access (core in
+// 4.5, GL_ARB_direct_state_access before) and is current on the thread that created it.
 
 #include <expected>
 #include <string>

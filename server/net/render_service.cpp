@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 #include <chrono>
 
+#include "core/camera.hpp"
 #include "core/cpu_raycast.hpp"
 #include "core/log.hpp"
 
@@ -106,54 +107,72 @@ void RenderService::post(std::function<void(RenderBackend&)> job) {
 
 void RenderService::load(std::string dataset_id, LoadDone done) {
     post([this, id = std::move(dataset_id), done = std::move(done)](RenderBackend& backend) {
-        auto ds = store_.get(id);
-        if (!ds) {
-            done(std::unexpected(ds.error()));
-            return;
-        }
-        if (auto ok = backend.prepare(**ds); !ok) {
-            done(std::unexpected(error(protocol::ErrorCode::load_failed,
-                                       fmt::format("dataset \"{}\": {}", id, ok.error()))));
-            return;
-        }
-        done(*ds);
+        auto result =
+            [&]() -> std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError> {
+            try {
+                auto ds = store_.get(id);
+                if (!ds)
+                    return std::unexpected(ds.error());
+                if (auto ok = backend.prepare(**ds); !ok) {
+                    return std::unexpected(
+                        error(protocol::ErrorCode::load_failed,
+                              fmt::format("dataset \"{}\": {}", id, ok.error())));
+                }
+                return *ds;
+            } catch (const std::exception& e) {
+                return std::unexpected(error(protocol::ErrorCode::load_failed,
+                                             fmt::format("dataset \"{}\": {}", id, e.what())));
+            }
+        }();
+        done(std::move(result));
     });
 }
 
+namespace {
+
+std::expected<std::vector<std::uint8_t>, protocol::ProtocolError> render_frame(
+    RenderBackend& backend, const RenderService::FrameRequest& req) {
+    const auto& sc = req.scene;
+    const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
+    const protocol::Camera camera =
+        sc.camera ? *sc.camera : frame_box(req.dataset->bounds_lo, req.dataset->bounds_hi, aspect);
+    BackendTimings t;
+    auto img = backend.render(*req.dataset, sc, camera, t);
+    if (!img)
+        return std::unexpected(error(protocol::ErrorCode::render_failed, img.error()));
+    const auto t0 = std::chrono::steady_clock::now();
+    auto bytes = encode_image(*img, req.encode);
+    const double encode_ms = ms_since(t0);
+    if (!bytes)
+        return std::unexpected(error(protocol::ErrorCode::render_failed, bytes.error()));
+    protocol::FrameHeader h;
+    h.frame_number = req.frame_number;
+    h.state_seq = req.state_seq;
+    h.request_seq = req.request_seq;
+    h.width = static_cast<std::uint32_t>(img->width);
+    h.height = static_cast<std::uint32_t>(img->height);
+    h.encoding = req.encode.encoding;
+    h.lossless = req.encode.encoding == protocol::Encoding::png;
+    h.render_ms = static_cast<float>(t.render_ms);
+    h.readback_ms = static_cast<float>(t.readback_ms);
+    h.encode_ms = static_cast<float>(encode_ms);
+    return protocol::encode_frame(h, *bytes);
+}
+
+}  // namespace
+
 void RenderService::render(FrameRequest req, FrameDone done) {
     post([req = std::move(req), done = std::move(done)](RenderBackend& backend) {
-        const protocol::Camera camera = req.scene.camera.value_or(req.dataset->default_camera);
-        BackendTimings t;
-        std::expected<Image, std::string> img = [&]() -> std::expected<Image, std::string> {
+        if (req.owner.expired())
+            return;  // nobody is waiting for this frame any more
+        auto result = [&]() -> std::expected<std::vector<std::uint8_t>, protocol::ProtocolError> {
             try {
-                return backend.render(*req.dataset, req.scene, camera, t);
+                return render_frame(backend, req);
             } catch (const std::exception& e) {
-                return std::unexpected(std::string(e.what()));
+                return std::unexpected(error(protocol::ErrorCode::render_failed, e.what()));
             }
         }();
-        if (!img) {
-            done(std::unexpected(error(protocol::ErrorCode::render_failed, img.error())));
-            return;
-        }
-        const auto t0 = std::chrono::steady_clock::now();
-        auto bytes = encode_image(*img, req.encode);
-        const double encode_ms = ms_since(t0);
-        if (!bytes) {
-            done(std::unexpected(error(protocol::ErrorCode::render_failed, bytes.error())));
-            return;
-        }
-        protocol::FrameHeader h;
-        h.frame_number = req.frame_number;
-        h.state_seq = req.state_seq;
-        h.request_seq = req.request_seq;
-        h.width = static_cast<std::uint32_t>(img->width);
-        h.height = static_cast<std::uint32_t>(img->height);
-        h.encoding = req.encode.encoding;
-        h.lossless = req.encode.encoding == protocol::Encoding::png;
-        h.render_ms = static_cast<float>(t.render_ms);
-        h.readback_ms = static_cast<float>(t.readback_ms);
-        h.encode_ms = static_cast<float>(encode_ms);
-        done(protocol::encode_frame(h, *bytes));
+        done(std::move(result));
     });
 }
 

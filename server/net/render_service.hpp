@@ -76,8 +76,11 @@ class RenderService {
         std::uint64_t request_seq = 0;
         std::uint64_t frame_number = 0;
         EncodeOptions encode;
+        /// When this has expired (the requesting connection is gone) the job is skipped.
+        std::weak_ptr<const void> owner;
     };
-    /// `done` receives the complete binary frame message (header + encoded image).
+    /// `done` receives the complete binary frame message (header + encoded image). Every job
+    /// calls `done` exactly once, unless its owner expired first or the service stopped.
     using FrameDone =
         std::function<void(std::expected<std::vector<std::uint8_t>, protocol::ProtocolError>)>;
     void render(FrameRequest request, FrameDone done);

@@ -1,6 +1,7 @@
 #include "net/server.hpp"
 
 #include <fmt/format.h>
+#include <atomic>
 #include <charconv>
 #include <chrono>
 #include <deque>
@@ -10,6 +11,7 @@
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/ip/tcp.hpp>
 #include <boost/asio/post.hpp>
+#include <boost/asio/steady_timer.hpp>
 #include <boost/asio/strand.hpp>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
@@ -33,8 +35,10 @@ namespace {
 
 class Session : public std::enable_shared_from_this<Session> {
   public:
-    Session(tcp::socket&& socket, RenderService& renderer, const ServerConfig& config)
-        : ws_(std::move(socket)),
+    Session(tcp::socket&& socket, RenderService& renderer, const ServerConfig& config,
+            std::shared_ptr<std::atomic<std::size_t>> connections)
+        : connections_(std::move(connections)),
+          ws_(std::move(socket)),
           renderer_(renderer),
           config_(config),
           doc_(protocol::default_scene_json()) {
@@ -51,6 +55,7 @@ class Session : public std::enable_shared_from_this<Session> {
   private:
     struct Outgoing {
         bool text;
+        bool frame;  // counts against renders_in_flight_ until written
         std::shared_ptr<const std::vector<std::uint8_t>> bytes;
     };
 
@@ -191,7 +196,10 @@ class Session : public std::enable_shared_from_this<Session> {
                         fmt::format("no dataset \"{}\"", l.dataset), l.seq, "dataset"});
             return;
         }
-        renderer_.load(l.dataset, [self = shared_from_this(), seq = l.seq](auto result) {
+        renderer_.load(l.dataset, [weak = weak_from_this(), seq = l.seq](auto result) {
+            auto self = weak.lock();
+            if (!self)
+                return;  // the connection is gone
             asio::post(self->ws_.get_executor(), [self, seq, result = std::move(result)]() mutable {
                 if (!result) {
                     result.error().seq = seq;
@@ -209,7 +217,7 @@ class Session : public std::enable_shared_from_this<Session> {
     void on_message(protocol::Update& u) {
         if (!require_hello(u.seq))
             return;
-        if (state_seq_ != 0 && u.seq <= state_seq_) {
+        if (u.seq <= state_seq_) {
             send_error({protocol::ErrorCode::stale_seq,
                         fmt::format("update seq {} is not greater than the last applied seq {}",
                                     u.seq, state_seq_),
@@ -255,16 +263,23 @@ class Session : public std::enable_shared_from_this<Session> {
         req.frame_number = ++frame_number_;
         req.encode.encoding = r.encoding;
         req.encode.jpeg_quality = r.quality;
-        renderer_.render(std::move(req), [self = shared_from_this(), seq = r.seq](auto result) {
+        req.owner = weak_from_this();
+        renderer_.render(std::move(req), [weak = weak_from_this(), seq = r.seq](auto result) {
+            auto self = weak.lock();
+            if (!self)
+                return;  // the connection is gone
             asio::post(self->ws_.get_executor(), [self, seq, result = std::move(result)]() mutable {
-                --self->renders_in_flight_;
                 if (!result) {
+                    --self->renders_in_flight_;
                     result.error().seq = seq;
                     self->send_error(result.error());
                     return;
                 }
+                // Still in flight until written: a client that does not read cannot make the
+                // server hold more than max_renders_in_flight frames for it.
                 self->send(false,
-                           std::make_shared<const std::vector<std::uint8_t>>(std::move(*result)));
+                           std::make_shared<const std::vector<std::uint8_t>>(std::move(*result)),
+                           true);
             });
         });
     }
@@ -279,7 +294,8 @@ class Session : public std::enable_shared_from_this<Session> {
         send(true, std::make_shared<const std::vector<std::uint8_t>>(s.begin(), s.end()));
     }
 
-    void send(bool text, std::shared_ptr<const std::vector<std::uint8_t>> bytes) {
+    void send(bool text, std::shared_ptr<const std::vector<std::uint8_t>> bytes,
+              bool frame = false) {
         if (closing_)
             return;
         if (queue_.size() >= config_.max_queued_messages) {
@@ -289,7 +305,7 @@ class Session : public std::enable_shared_from_this<Session> {
             beast::get_lowest_layer(ws_).close();
             return;
         }
-        queue_.push_back({text, std::move(bytes)});
+        queue_.push_back({text, frame, std::move(bytes)});
         if (queue_.size() == 1)
             do_write();
     }
@@ -308,11 +324,21 @@ class Session : public std::enable_shared_from_this<Session> {
             queue_.clear();
             return;
         }
+        if (queue_.front().frame)
+            --renders_in_flight_;
         queue_.pop_front();
         if (!queue_.empty())
             do_write();
     }
 
+    std::shared_ptr<std::atomic<std::size_t>> connections_;  // counts live sessions
+    struct Counted {
+        explicit Counted(std::atomic<std::size_t>& c) : count(c) { ++count; }
+        ~Counted() { --count; }
+        Counted(const Counted&) = delete;
+        Counted& operator=(const Counted&) = delete;
+        std::atomic<std::size_t>& count;
+    } counted_{*connections_};
     websocket::stream<beast::tcp_stream> ws_;
     beast::flat_buffer buffer_;
     http::request_parser<http::string_body> request_;
@@ -335,27 +361,46 @@ class Session : public std::enable_shared_from_this<Session> {
 
 struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
     Impl(asio::io_context& io_, ServerConfig c)
-        : io(io_), acceptor(asio::make_strand(io_)), config(std::move(c)) {}
+        : io(io_),
+          acceptor(asio::make_strand(io_)),
+          retry(acceptor.get_executor()),
+          config(std::move(c)) {}
 
     void accept() {
         acceptor.async_accept(asio::make_strand(io), [self = shared_from_this()](
                                                          beast::error_code ec, tcp::socket s) {
+            if (ec == asio::error::operation_aborted)
+                return;  // stopped
             if (ec) {
-                if (ec != asio::error::operation_aborted) {
-                    log_warn("accept: {}", ec.message());
-                    self->accept();
-                }
+                // E.g. out of file descriptors: retry shortly instead of spinning.
+                log_warn("accept: {}; retrying in 100 ms", ec.message());
+                self->retry.expires_after(std::chrono::milliseconds(100));
+                self->retry.async_wait([self](beast::error_code e) {
+                    if (!e)
+                        self->accept();
+                });
                 return;
             }
-            std::make_shared<Session>(std::move(s), *self->renderer, self->config)->run();
+            if (self->connections->load() >= self->config.max_connections) {
+                log_warn("refusing a connection: {} open (the limit)", self->connections->load());
+                beast::error_code ignored;
+                s.close(ignored);
+            } else {
+                std::make_shared<Session>(std::move(s), *self->renderer, self->config,
+                                          self->connections)
+                    ->run();
+            }
             self->accept();
         });
     }
 
     asio::io_context& io;
     tcp::acceptor acceptor;
+    asio::steady_timer retry;
     RenderService* renderer = nullptr;
     ServerConfig config;
+    std::shared_ptr<std::atomic<std::size_t>> connections =
+        std::make_shared<std::atomic<std::size_t>>(0);
 };
 
 WsServer::WsServer(asio::io_context& io, ServerConfig config)

@@ -20,6 +20,7 @@ struct ServerConfig {
     std::string server_name = "tensorcast-server/" TENSORCAST_VERSION;
     std::size_t max_renders_in_flight = 4;  // per connection; more get `busy`
     std::size_t max_queued_messages = 64;   // per connection; beyond this it is closed
+    std::size_t max_connections = 256;      // beyond this, new connections are closed at once
 };
 
 class WsServer {

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <array>
 #include <cstdlib>
 #include <vector>
 
@@ -227,8 +228,14 @@ TEST(GlRender, MatchesTheCpuReferenceRenderer) {
     REQUIRE_GL();
     protocol::Scene s;
     s.viewport = {96, 96};
+    int n = 0;
     for (const auto& c : {camera({150, 200, 120}, {0, 0, 1}), camera({0, 0, 400}, {0, 1, 0}),
                           camera({-300, 40, -60}, {0, 0, 1})}) {
+        // Opaque, then a transparent and a half-transparent coloured background (components
+        // chosen away from 8-bit rounding ties, where fp32 and fp64 may round apart).
+        const std::array<std::array<float, 4>, 3> backgrounds{
+            {{0.0f, 0.0f, 0.0f, 1.0f}, {0.0f, 0.0f, 0.0f, 0.0f}, {0.81f, 0.62f, 0.33f, 0.5f}}};
+        s.background = backgrounds[static_cast<std::size_t>(n++)];
         const Image gpu = render_gpu(s, c);
         const Image cpu = render_reference(world().phantom.dti, s, c);
         ASSERT_EQ(gpu.rgba.size(), cpu.rgba.size());

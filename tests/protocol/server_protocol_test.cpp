@@ -229,6 +229,35 @@ TEST_F(ServerProtocol, WrongPathIsRefused) {
     EXPECT_NE(ok.error().find("handshake"), std::string::npos) << ok.error();
 }
 
+TEST_F(ServerProtocol, ConnectionLimitRefusesTheExtraOnesOnly) {
+    ServerConfig config;
+    config.max_connections = 1;
+    WsServer limited(*io_, config);
+    auto port = limited.listen("127.0.0.1", 0);
+    ASSERT_TRUE(port) << port.error();
+    limited.start(*service_);
+    const client::Url url{"127.0.0.1", std::to_string(*port), "/v1"};
+    {
+        client::WsClient first;
+        ASSERT_TRUE(first.connect(url, 5s));
+        ASSERT_EQ(roundtrip(first, R"({"type":"hello","protocol":1})")["type"], "welcome");
+        client::WsClient second;
+        EXPECT_FALSE(second.connect(url, 5s)) << "over the limit: closed at once";
+        EXPECT_EQ(roundtrip(first, R"({"type":"hello","protocol":1})")["type"], "welcome");
+    }
+    // Once the first has gone, a new connection is accepted again.
+    bool accepted = false;
+    for (int attempt = 0; attempt < 50 && !accepted; ++attempt) {
+        client::WsClient again;
+        accepted = again.connect(url, 5s).has_value() &&
+                   roundtrip(again, R"({"type":"hello","protocol":1})")["type"] == "welcome";
+        if (!accepted)
+            std::this_thread::sleep_for(20ms);
+    }
+    EXPECT_TRUE(accepted);
+    limited.stop();
+}
+
 TEST_F(ServerProtocol, ManyClientsAtOnce) {
     std::vector<std::jthread> workers;
     std::atomic<int> frames{0};

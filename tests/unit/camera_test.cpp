@@ -21,14 +21,16 @@ TEST(Camera, CentrePixelLooksAtTheTarget) {
 
 TEST(Camera, FrameBoxKeepsEveryCornerInView) {
     const glm::dvec3 lo{-80, -96, -72}, hi{80, 96, 72};
-    const protocol::Camera c = frame_box(lo, hi);
-    const auto cam = make_camera(c, 640, 480);
-    for (int k = 0; k < 8; ++k) {
-        const glm::dvec3 p{(k & 1) ? hi.x : lo.x, (k & 2) ? hi.y : lo.y, (k & 4) ? hi.z : lo.z};
-        glm::dvec4 clip = cam.projection * cam.view * glm::dvec4(p, 1.0);
-        clip /= clip.w;
-        EXPECT_LE(std::abs(clip.x), 1.0);
-        EXPECT_LE(std::abs(clip.y), 1.0);
+    for (auto [w, h] : {std::pair{640, 480}, std::pair{200, 600}, std::pair{512, 512}}) {
+        const protocol::Camera c = frame_box(lo, hi, static_cast<double>(w) / h);
+        const auto cam = make_camera(c, w, h);
+        for (int k = 0; k < 8; ++k) {
+            const glm::dvec3 p{(k & 1) ? hi.x : lo.x, (k & 2) ? hi.y : lo.y, (k & 4) ? hi.z : lo.z};
+            glm::dvec4 clip = cam.projection * cam.view * glm::dvec4(p, 1.0);
+            clip /= clip.w;
+            EXPECT_LE(std::abs(clip.x), 1.0);
+            EXPECT_LE(std::abs(clip.y), 1.0);
+        }
     }
 }
 

@@ -44,6 +44,9 @@ TEST(Catalogue, ErrorsNameTheFileAndTheEntry) {
              Case{R"({"datasets":[{"id":"a","kind":"phantom"},{"id":"a","kind":"phantom"}]})",
                   "datasets[1]: id \"a\" is used twice"},
              Case{R"({"datasets":[{"id":"a","kind":"nifti"}]})", "kind \"nifti\""},
+             Case{R"({"datasets":[{"id":"a"}]})", "\"kind\" must be a string"},
+             Case{R"({"datasets":[{"id":"a","kind":7}]})", "\"kind\" must be a string"},
+             Case{R"({"datasets":[{"id":"a","kind":"phantom","title":[1]}]})", "\"title\""},
              Case{R"({"datasets":[{"id":"a","kind":"phantom","dims":[1,2,3]}]})", "\"dims\""},
              Case{R"({"datasets":[{"id":"a","kind":"phantom","spacing_mm":-1}]})", "spacing_mm"},
          }) {

@@ -18,13 +18,13 @@ Image gradient(int w, int h) {
             p[0] = static_cast<std::uint8_t>(x * 255 / (w - 1));
             p[1] = static_cast<std::uint8_t>(y * 255 / (h - 1));
             p[2] = static_cast<std::uint8_t>((x + y) % 256);
-            p[3] = 255;
+            p[3] = static_cast<std::uint8_t>(255 - (x * 7 + y * 3) % 200);  // varied alpha
         }
     }
     return img;
 }
 
-TEST(Encoder, PngIsLossless) {
+TEST(Encoder, PngIsLosslessIncludingStraightAlpha) {
     const Image img = gradient(37, 21);
     auto bytes = encode_image(img, {protocol::Encoding::png, 90});
     ASSERT_TRUE(bytes) << bytes.error();
@@ -47,10 +47,14 @@ TEST(Encoder, JpegIsCloseAtHighQuality) {
     ASSERT_EQ(back->rgba.size(), img.rgba.size());
     double err = 0.0;
     for (std::size_t i = 0; i < img.rgba.size(); ++i) {
+        if (i % 4 == 3) {
+            EXPECT_EQ(back->rgba[i], 255);  // JPEG has no alpha: decoded as opaque
+            continue;
+        }
         err += std::abs(int(img.rgba[i]) - int(back->rgba[i]));
     }
-    // q95 4:4:4 on a smooth gradient: well under 2 levels per channel on average.
-    EXPECT_LT(err / static_cast<double>(img.rgba.size()), 2.0);
+    // q95 4:4:4 on a smooth gradient: well under 2 levels per colour channel on average.
+    EXPECT_LT(err / (0.75 * static_cast<double>(img.rgba.size())), 2.0);
 }
 
 TEST(Encoder, RejectsInconsistentImagesAndGarbage) {

@@ -4,6 +4,8 @@
 
 #include <gtest/gtest.h>
 
+#include <ostream>
+
 namespace tc::protocol {
 namespace {
 
@@ -74,6 +76,20 @@ TEST(Messages, MalformedInputGetsSpecificErrors) {
     EXPECT_EQ(parse_error(R"({"type":"render","seq":"x"})").field, "seq");
 }
 
+TEST(Messages, RefusesPathologicalInput) {
+    EXPECT_EQ(json_nesting_depth(R"({"a":[1,{"b":[]}]})"), 4);
+    EXPECT_EQ(json_nesting_depth(R"({"s":"[[[[{{{{\"]]]"})"), 1);  // brackets in strings
+    const std::string deep(40, '[');
+    EXPECT_EQ(parse_error(R"({"type":"update","seq":1,"scene":{"x":)" + deep + "}").code,
+              ErrorCode::bad_json);
+    // A JSON number that does not fit an int must not wrap onto protocol 1.
+    auto h = parse_client_message(R"({"type":"hello","protocol":4294967297})");
+    ASSERT_TRUE(h);
+    EXPECT_NE(std::get<Hello>(*h).protocol, kProtocolVersion);
+    // seq 0 is reserved for "no update yet".
+    EXPECT_EQ(parse_error(R"({"type":"update","seq":0,"scene":{}})").field, "seq");
+}
+
 TEST(Messages, ErrorReplyCarriesCodeFieldAndSeq) {
     const json j = to_json(ProtocolError{ErrorCode::bad_field, "nope", 12, "scene.viewport"});
     EXPECT_EQ(j["type"], "error");
@@ -98,6 +114,10 @@ struct BadPatch {
     const char* patch;
     const char* field;
 };
+
+void PrintTo(const BadPatch& p, std::ostream* os) {
+    *os << p.patch;
+}
 
 class SceneRejects : public ::testing::TestWithParam<BadPatch> {};
 

@@ -22,6 +22,8 @@ inline constexpr int kProtocolVersion = 1;
 inline constexpr std::string_view kWebSocketPath = "/v1";
 /// Largest text message the server reads; longer ones close the connection (1009).
 inline constexpr std::size_t kMaxMessageBytes = 64 * 1024;
+/// Deepest nesting of objects/arrays accepted in a message (bad_json beyond).
+inline constexpr int kMaxJsonDepth = 32;
 
 // X(code, fatal, description)
 #define TC_PROTOCOL_ERRORS(X)                                                        \
@@ -91,6 +93,9 @@ struct ProtocolError {
     std::optional<std::uint64_t> seq;
     std::string field;
 };
+
+/// Deepest {}/[] nesting in a JSON text (brackets inside strings do not count).
+int json_nesting_depth(std::string_view text);
 
 /// Decodes one client text message. Never throws.
 std::expected<ClientMessage, ProtocolError> parse_client_message(std::string_view text);
