@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 #include <algorithm>
 #include <fstream>
+#include <limits>
 #include <set>
 
 #include <nlohmann/json.hpp>
@@ -28,13 +29,44 @@ DatasetEntry builtin_phantom_entry() {
     return {"phantom", "Synthetic brain phantom (2 mm DTI, 1 mm T1)", PhantomParams{}};
 }
 
+bool anisotropic_bounds(const TensorVolume& v, double min_fa, glm::dvec3& lo, glm::dvec3& hi) {
+    const glm::ivec3 n = v.grid.dims;
+    glm::ivec3 first(n), last(-1);
+    for (int k = 0; k < n.z; ++k) {
+        for (int j = 0; j < n.y; ++j) {
+            for (int i = 0; i < n.x; ++i) {
+                if (fractional_anisotropy(v.at(v.grid.index(i, j, k))) >= min_fa) {
+                    first = glm::min(first, glm::ivec3(i, j, k));
+                    last = glm::max(last, glm::ivec3(i, j, k));
+                }
+            }
+        }
+    }
+    if (last.x < 0)
+        return false;
+    lo = glm::dvec3(std::numeric_limits<double>::max());
+    hi = glm::dvec3(std::numeric_limits<double>::lowest());
+    for (int c = 0; c < 8; ++c) {  // corners of the voxel cells, through the grid's affine
+        const glm::dvec3 ijk{(c & 1) ? last.x + 0.5 : first.x - 0.5,
+                             (c & 2) ? last.y + 0.5 : first.y - 0.5,
+                             (c & 4) ? last.z + 0.5 : first.z - 0.5};
+        lo = glm::min(lo, v.grid.world(ijk));
+        hi = glm::max(hi, v.grid.world(ijk));
+    }
+    return true;
+}
+
 std::shared_ptr<const Dataset> build_dataset(const DatasetEntry& entry) {
     auto d = std::make_shared<Dataset>();
     d->id = entry.id;
     d->title = entry.title;
     d->phantom = make_phantom(entry.phantom);
     d->phantom.dti.grid.world_bounds(d->bounds_lo, d->bounds_hi);
-    d->default_camera = frame_box(d->bounds_lo, d->bounds_hi);
+    if (!anisotropic_bounds(d->phantom.dti, kContentFa, d->content_lo, d->content_hi)) {
+        d->content_lo = d->bounds_lo;
+        d->content_hi = d->bounds_hi;
+    }
+    d->default_camera = frame_box(d->content_lo, d->content_hi);
     return d;
 }
 

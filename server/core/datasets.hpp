@@ -25,11 +25,20 @@ struct Dataset {
     std::string id;
     std::string title;
     Phantom phantom;
-    glm::dvec3 bounds_lo{0.0}, bounds_hi{0.0};
+    glm::dvec3 bounds_lo{0.0}, bounds_hi{0.0};  // world box of the tensor voxel cells
+    /// World box of the anisotropic content (voxel cells with FA >= kContentFa); the whole box
+    /// when there is none. The default view frames this.
+    glm::dvec3 content_lo{0.0}, content_hi{0.0};
     protocol::Camera default_camera;
 
     protocol::Loaded describe() const;
 };
+
+/// FA above which a voxel counts as content for the default view.
+inline constexpr double kContentFa = 0.1;
+
+/// World box of the voxel cells of `volume` whose FA is at least `min_fa`; false when none.
+bool anisotropic_bounds(const TensorVolume& volume, double min_fa, glm::dvec3& lo, glm::dvec3& hi);
 
 /// The built-in default dataset.
 DatasetEntry builtin_phantom_entry();

@@ -22,7 +22,17 @@ class GlBackend final : public RenderBackend {
         auto gpu = renderer_.upload(dataset.phantom.dti);
         if (!gpu)
             return std::unexpected(gpu.error());
-        volumes_.emplace(dataset.id, std::move(*gpu));
+        const auto& resident = volumes_.emplace(dataset.id, std::move(*gpu)).first->second;
+        if (!warmed_up_) {
+            // Drivers (llvmpipe among them) compile a program at its first draw: pay that here,
+            // not in the first frame a user asked for.
+            protocol::Scene tiny;
+            tiny.viewport = {1, 1};
+            if (auto w = renderer_.render(resident, tiny, dataset.default_camera); !w) {
+                return std::unexpected(w.error());
+            }
+            warmed_up_ = true;
+        }
         log_info("uploaded dataset \"{}\" ({}x{}x{} tensors)", dataset.id,
                  dataset.phantom.dti.grid.dims.x, dataset.phantom.dti.grid.dims.y,
                  dataset.phantom.dti.grid.dims.z);
@@ -46,6 +56,7 @@ class GlBackend final : public RenderBackend {
     EglPlatform platform_;
     Renderer renderer_;
     std::map<std::string, GpuTensorVolume, std::less<>> volumes_;
+    bool warmed_up_ = false;
 };
 
 }  // namespace

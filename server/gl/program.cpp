@@ -1,29 +1,30 @@
 #include "gl/program.hpp"
 
-#include <fmt/format.h>
+#include <algorithm>
 #include <vector>
+
+#include <fmt/format.h>
 
 namespace tc::gl {
 namespace {
 
-std::string shader_log(GLuint s) {
+/// The info log of a shader or program (glGetShaderiv/glGetShaderInfoLog or the program pair).
+template <auto GetIv, auto GetLog>
+std::string info_log(GLuint object) {
     GLint len = 0;
-    glGetShaderiv(s, GL_INFO_LOG_LENGTH, &len);
+    GetIv(object, GL_INFO_LOG_LENGTH, &len);
     std::string log(static_cast<size_t>(std::max(len, 1)), '\0');
-    glGetShaderInfoLog(s, len, nullptr, log.data());
+    GetLog(object, len, nullptr, log.data());
     while (!log.empty() && (log.back() == '\0' || log.back() == '\n'))
         log.pop_back();
     return log;
 }
 
+std::string shader_log(GLuint s) {
+    return info_log<glGetShaderiv, glGetShaderInfoLog>(s);
+}
 std::string program_log(GLuint p) {
-    GLint len = 0;
-    glGetProgramiv(p, GL_INFO_LOG_LENGTH, &len);
-    std::string log(static_cast<size_t>(std::max(len, 1)), '\0');
-    glGetProgramInfoLog(p, len, nullptr, log.data());
-    while (!log.empty() && (log.back() == '\0' || log.back() == '\n'))
-        log.pop_back();
-    return log;
+    return info_log<glGetProgramiv, glGetProgramInfoLog>(p);
 }
 
 }  // namespace

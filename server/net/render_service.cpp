@@ -135,7 +135,8 @@ std::expected<std::vector<std::uint8_t>, protocol::ProtocolError> render_frame(
     const auto& sc = req.scene;
     const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
     const protocol::Camera camera =
-        sc.camera ? *sc.camera : frame_box(req.dataset->bounds_lo, req.dataset->bounds_hi, aspect);
+        sc.camera ? *sc.camera
+                  : frame_box(req.dataset->content_lo, req.dataset->content_hi, aspect);
     BackendTimings t;
     auto img = backend.render(*req.dataset, sc, camera, t);
     if (!img)

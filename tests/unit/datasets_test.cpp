@@ -62,6 +62,34 @@ TEST(Catalogue, ErrorsNameTheFileAndTheEntry) {
     EXPECT_NE(missing.error().find("/nonexistent/catalog.json"), std::string::npos);
 }
 
+TEST(Datasets, AnisotropicBoundsAreTheCellsOfTheAnisotropicVoxels) {
+    TensorVolume v;
+    v.grid = centred_grid({5, 6, 4}, 2.0);  // centres at x = -4..4, y = -5..5, z = -3..3
+    v.components.assign(v.grid.voxel_count() * 6, 0.0f);
+    for (std::size_t i = 0; i < v.grid.voxel_count(); ++i) {
+        v.set(i, isotropic_tensor(1e-3f));  // isotropic everywhere: not content
+    }
+    glm::dvec3 lo, hi;
+    EXPECT_FALSE(anisotropic_bounds(v, kContentFa, lo, hi));
+    v.set(v.grid.index(1, 2, 3), prolate_tensor(glm::vec3(0, 0, 1), 1.7e-3f, 0.3e-3f));
+    v.set(v.grid.index(3, 4, 3), prolate_tensor(glm::vec3(1, 0, 0), 1.7e-3f, 0.3e-3f));
+    ASSERT_TRUE(anisotropic_bounds(v, kContentFa, lo, hi));
+    EXPECT_EQ(lo, glm::dvec3(-3.0, -2.0, 2.0));  // cell of voxel (1, 2, 3)
+    EXPECT_EQ(hi, glm::dvec3(3.0, 4.0, 4.0));    // cell of voxel (3, 4, 3)
+}
+
+TEST(Datasets, DefaultViewFramesThePhantomsBundles) {
+    const auto d = build_dataset(builtin_phantom_entry());
+    const PhantomGeometry g;
+    EXPECT_LE(d->content_lo.z, g.cst_z0);
+    EXPECT_GE(d->content_hi.z, g.cst_z1);
+    EXPECT_LE(d->content_lo.x, -g.cst_x - g.cst_tube + 1.0);
+    EXPECT_LE(d->content_lo.y, -g.cing_half);
+    EXPECT_GE(d->content_hi.y, g.cing_half);
+    // Much tighter than the grid: the bundles, not the empty head around them.
+    EXPECT_LT(d->content_hi.x - d->content_lo.x, 0.6 * (d->bounds_hi.x - d->bounds_lo.x));
+}
+
 TEST(DatasetStore, OffersThePhantomAndBuildsOnFirstUse) {
     DatasetEntry small{"small", "Small", {}};
     small.phantom.dims = {12, 14, 10};
@@ -80,6 +108,11 @@ TEST(DatasetStore, OffersThePhantomAndBuildsOnFirstUse) {
     const auto info = (*a)->describe();
     EXPECT_EQ(info.dims, (std::array<int, 3>{12, 14, 10}));
     EXPECT_NEAR(info.bounds_max.x, 72.0f, 1e-4f);
+    // The default view frames the anisotropic content, which lies inside the grid's box.
+    for (int axis = 0; axis < 3; ++axis) {
+        EXPECT_GE((*a)->content_lo[axis], (*a)->bounds_lo[axis]);
+        EXPECT_LE((*a)->content_hi[axis], (*a)->bounds_hi[axis]);
+    }
     auto none = store.get("nope");
     ASSERT_FALSE(none);
     EXPECT_EQ(none.error().code, protocol::ErrorCode::unknown_dataset);
