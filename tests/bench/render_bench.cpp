@@ -1,6 +1,7 @@
 // Frame cost of the GPU ray caster on the default phantom: a 36-frame orbit at 512x512 and
-// 1024x768 (the sizes of the design notes' reference table), and the encoders on a rendered
-// frame. Run: build/tests/render_bench  (add --benchmark_repetitions=3 for spread).
+// 1024x768 (the sizes of the design notes' reference table), the server's default view, and
+// the encoders on a rendered frame. Run: build/tests/render_bench  (add --benchmark_repetitions=3
+// for spread).
 #include <benchmark/benchmark.h>
 
 #include <cmath>
@@ -8,8 +9,8 @@
 #include <numbers>
 #include <optional>
 
+#include "core/datasets.hpp"
 #include "core/encoder.hpp"
-#include "core/phantom.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/renderer.hpp"
 
@@ -19,7 +20,7 @@ struct World {
     std::optional<tc::gl::EglPlatform> platform;
     std::optional<tc::gl::Renderer> renderer;
     std::optional<tc::gl::GpuTensorVolume> volume;
-    glm::dvec3 lo, hi;
+    tc::protocol::Camera default_camera;  // what a client gets without a camera
 };
 
 World* world() {
@@ -37,9 +38,9 @@ World* world() {
         if (!r)
             return x;
         x->renderer.emplace(std::move(*r));
-        const tc::Phantom ph = tc::make_phantom();
-        ph.dti.grid.world_bounds(x->lo, x->hi);
-        auto v = x->renderer->upload(ph.dti);
+        const auto dataset = tc::build_dataset(tc::builtin_phantom_entry());
+        x->default_camera = dataset->default_camera;
+        auto v = x->renderer->upload(dataset->phantom.dti);
         if (v)
             x->volume.emplace(std::move(*v));
         return x;
@@ -87,6 +88,26 @@ BENCHMARK(BM_Render)
     ->Args({1024, 768})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
+
+// The server's default view of the phantom (framing its bundles): every ray crosses the box.
+void BM_RenderDefaultView(benchmark::State& state) {
+    World* w = world();
+    if (!w->volume) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    tc::protocol::Scene s;
+    s.viewport = {static_cast<int>(state.range(0)), static_cast<int>(state.range(0))};
+    for (auto _ : state) {
+        auto img = w->renderer->render(*w->volume, s, w->default_camera);
+        if (!img) {
+            state.SkipWithError(img.error().c_str());
+            return;
+        }
+        benchmark::DoNotOptimize(img->rgba.data());
+    }
+}
+BENCHMARK(BM_RenderDefaultView)->Arg(512)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_Encode(benchmark::State& state) {
     World* w = world();
