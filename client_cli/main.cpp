@@ -188,16 +188,22 @@ int render_command(int argc, char** argv) {
     if (auto ok = ws.send_json(tc::protocol::to_json(hello), timeout); !ok) {
         return fail({kExitConnect, ok.error()});
     }
-    auto welcome = expect("welcome");
+    auto welcome_json = expect("welcome");
+    if (!welcome_json)
+        return fail(welcome_json.error());
+    auto welcome = tc::protocol::welcome_from_json(*welcome_json);
     if (!welcome)
-        return fail(welcome.error());
+        return fail({kExitProtocol, "bad welcome: " + welcome.error()});
     if (auto ok = ws.send_json(tc::protocol::to_json(tc::protocol::Load{dataset, 1}), timeout);
         !ok) {
         return fail({kExitConnect, ok.error()});
     }
-    auto loaded = expect("loaded");
-    if (!loaded)
-        return fail(loaded.error());
+    auto loaded_json = expect("loaded");
+    if (!loaded_json)
+        return fail(loaded_json.error());
+    if (auto loaded = tc::protocol::loaded_from_json(*loaded_json); !loaded) {
+        return fail({kExitProtocol, "bad loaded reply: " + loaded.error()});
+    }
     tc::protocol::Update update{2, scene};
     tc::protocol::Render render;
     render.seq = 3;
@@ -248,7 +254,7 @@ int render_command(int argc, char** argv) {
             "encode {:.1f} ms, {} bytes; renderer: {}\n",
             out, h.width, h.height, tc::protocol::to_string(h.encoding), h.frame_number,
             h.state_seq, h.render_ms, h.readback_ms, h.encode_ms, h.payload_size,
-            welcome->value("renderer", "?"));
+            welcome->renderer);
         ws.close();
         return kExitOk;
     }

@@ -42,7 +42,7 @@ void print_usage(const po::options_description& serve) {
 }
 
 /// The client binary next to this build, for the hint printed at start.
-std::string client_hint(const char* argv0) {
+std::string client_hint() {
     std::error_code ec;
     const auto self = std::filesystem::canonical("/proc/self/exe", ec);
     if (!ec) {
@@ -52,7 +52,6 @@ std::string client_hint(const char* argv0) {
             return ec ? candidate.string() : rel.string();
         }
     }
-    (void)argv0;
     return "tensorcast";
 }
 
@@ -136,9 +135,8 @@ int serve(int argc, char** argv) {
         return kExitData;
     }
     server.start(**renderer);
-    std::cout << "ready. Render a frame to a PNG with:\n  " << client_hint(argv[0])
-              << " render --server " << url << " --dataset phantom --size 512x512 --out frame.png"
-              << std::endl;
+    std::cout << "ready. Render a frame to a PNG with:\n  " << client_hint() << " render --server "
+              << url << " --dataset phantom --size 512x512 --out frame.png" << std::endl;
 
     boost::asio::signal_set signals(io, SIGINT, SIGTERM);
     signals.async_wait([&](const boost::system::error_code& ec, int sig) {

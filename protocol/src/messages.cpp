@@ -284,7 +284,8 @@ json to_json(const ProtocolError& e) {
     return j;
 }
 
-std::expected<Welcome, std::string> welcome_from_json(const json& j) {
+namespace {
+std::expected<Welcome, std::string> welcome_from_json_unchecked(const json& j) {
     if (!j.is_object() || j.value("type", "") != "welcome") {
         return std::unexpected("not a welcome message");
     }
@@ -301,8 +302,18 @@ std::expected<Welcome, std::string> welcome_from_json(const json& j) {
     }
     return w;
 }
+}  // namespace
 
-std::expected<Loaded, std::string> loaded_from_json(const json& j) {
+std::expected<Welcome, std::string> welcome_from_json(const json& j) {
+    try {  // a field of the wrong type must not take the client down
+        return welcome_from_json_unchecked(j);
+    } catch (const json::exception& e) {
+        return std::unexpected(std::string("malformed reply: ") + e.what());
+    }
+}
+
+namespace {
+std::expected<Loaded, std::string> loaded_from_json_unchecked(const json& j) {
     if (!j.is_object() || j.value("type", "") != "loaded") {
         return std::unexpected("not a loaded message");
     }
@@ -334,8 +345,18 @@ std::expected<Loaded, std::string> loaded_from_json(const json& j) {
     l.seq = optional_seq(j);
     return l;
 }
+}  // namespace
 
-std::expected<ProtocolError, std::string> error_from_json(const json& j) {
+std::expected<Loaded, std::string> loaded_from_json(const json& j) {
+    try {  // a field of the wrong type must not take the client down
+        return loaded_from_json_unchecked(j);
+    } catch (const json::exception& e) {
+        return std::unexpected(std::string("malformed reply: ") + e.what());
+    }
+}
+
+namespace {
+std::expected<ProtocolError, std::string> error_from_json_unchecked(const json& j) {
     if (!j.is_object() || j.value("type", "") != "error") {
         return std::unexpected("not an error message");
     }
@@ -350,6 +371,15 @@ std::expected<ProtocolError, std::string> error_from_json(const json& j) {
     e.seq = optional_seq(j);
     e.field = j.value("field", "");
     return e;
+}
+}  // namespace
+
+std::expected<ProtocolError, std::string> error_from_json(const json& j) {
+    try {  // a field of the wrong type must not take the client down
+        return error_from_json_unchecked(j);
+    } catch (const json::exception& e) {
+        return std::unexpected(std::string("malformed reply: ") + e.what());
+    }
 }
 
 }  // namespace tc::protocol

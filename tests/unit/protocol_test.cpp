@@ -102,6 +102,41 @@ TEST(Messages, ErrorReplyCarriesCodeFieldAndSeq) {
     EXPECT_EQ(back->seq, 12u);
 }
 
+TEST(Messages, ServerRepliesRoundTripThroughTheClientDecoders) {
+    Welcome w;
+    w.server = "tensorcast-server/x";
+    w.renderer = "llvmpipe";
+    w.gl_version = "4.5";
+    w.datasets = {{"phantom", "Phantom"}, {"b", "B"}};
+    auto w2 = welcome_from_json(to_json(w));
+    ASSERT_TRUE(w2) << w2.error();
+    EXPECT_EQ(w2->renderer, "llvmpipe");
+    ASSERT_EQ(w2->datasets.size(), 2u);
+    EXPECT_EQ(w2->datasets[1].id, "b");
+    Loaded l;
+    l.id = "phantom";
+    l.bounds_min = {-80, -96, -72};
+    l.bounds_max = {80, 96, 72};
+    l.dims = {80, 96, 72};
+    l.spacing_mm = {2, 2, 2};
+    l.default_camera.eye = {100, 200, 300};
+    l.seq = 5;
+    auto l2 = loaded_from_json(to_json(l));
+    ASSERT_TRUE(l2) << l2.error();
+    EXPECT_EQ(l2->dims, l.dims);
+    EXPECT_EQ(l2->bounds_max, l.bounds_max);
+    EXPECT_EQ(l2->default_camera.eye, l.default_camera.eye);
+    EXPECT_EQ(l2->seq, 5u);
+    EXPECT_FALSE(loaded_from_json(nlohmann::json{{"type", "loaded"}}));
+    EXPECT_FALSE(welcome_from_json(nlohmann::json{{"type", "error"}}));
+    // Wrong types from a broken server are errors, not exceptions.
+    EXPECT_FALSE(welcome_from_json(nlohmann::json::parse(R"({"type":"welcome","server":3})")));
+    auto bad_dims = nlohmann::json::parse(
+        R"({"type":"loaded","bounds":{"min":[0,0,0],"max":[1,1,1]},"dims":["a",2,3]})");
+    EXPECT_FALSE(loaded_from_json(bad_dims));
+    EXPECT_FALSE(error_from_json(nlohmann::json::parse(R"({"type":"error","code":1})")));
+}
+
 TEST(Scene, DefaultsAreValidAndRoundTrip) {
     auto s = scene_from_json(default_scene_json());
     ASSERT_TRUE(s) << s.error().field << ": " << s.error().message;
