@@ -30,6 +30,19 @@ tc_add_test(unit_tests unit
         unit/tensor_math_test.cpp
     LIBS tensorcast_core OpenGL::OpenGL)
 
+# Tensor numerics at the extremes (CPU float and double; the GPU probe joins later).
+tc_add_test(numerics_tests numerics
+    SOURCES numerics/solver_test.cpp
+    LIBS tensorcast_core)
+
+if(TENSORCAST_BUILD_BENCHMARKS)
+    find_package(benchmark REQUIRED)
+    add_executable(numerics_bench bench/numerics_bench.cpp)
+    target_link_libraries(numerics_bench PRIVATE tensorcast_core benchmark::benchmark)
+    add_test(NAME numerics_bench_smoke COMMAND numerics_bench --benchmark_min_time=0.01)
+    set_tests_properties(numerics_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
+endif()
+
 # Protocol tests: the real WebSocket server over loopback with the CPU reference backend.
 tc_add_test(protocol_tests protocol
     SOURCES protocol/server_protocol_test.cpp
