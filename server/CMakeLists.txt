@@ -23,6 +23,7 @@ if(NOT TENSORCAST_SANITIZE)
         gl/egl_platform.cpp
         gl/gl.cpp
         gl/gl_backend.cpp
+        gl/probe.cpp
         gl/program.cpp
         gl/renderer.cpp)
     target_link_libraries(tensorcast_gl PUBLIC tensorcast_net OpenGL::OpenGL OpenGL::EGL)

@@ -4,7 +4,8 @@ set(TENSORCAST_SHADER_FILES
     raycast.frag
     tensor.glsl
     transfer.glsl
-    camera.glsl)
+    camera.glsl
+    probe_eigen.comp)
 
 set(_sources "")
 foreach(_f IN LISTS TENSORCAST_SHADER_FILES)

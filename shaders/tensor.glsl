@@ -64,3 +64,104 @@ vec3 tensor_eigen(Tensor d, out vec3 e1) {
     }
     return vec3(l1, l2, l3);
 }
+
+// ---- the robust solver; mirrors eigen_robust in core/tensor_solvers.hpp ----------------
+
+// A unit vector orthogonal to unit n, from the axis least aligned with it.
+vec3 tensor_any_orthogonal(vec3 n) {
+    vec3 a = abs(n);
+    vec3 axis = (a.x <= a.y && a.x <= a.z) ? vec3(1.0, 0.0, 0.0)
+                : (a.y <= a.z)             ? vec3(0.0, 1.0, 0.0)
+                                           : vec3(0.0, 0.0, 1.0);
+    return normalize(cross(n, axis));
+}
+
+vec3 tensor_apply(Tensor d, vec3 v) {
+    return vec3(d.diag.x * v.x + d.off.x * v.y + d.off.y * v.z,
+                d.off.x * v.x + d.diag.y * v.y + d.off.z * v.z,
+                d.off.y * v.x + d.off.z * v.y + d.diag.z * v.z);
+}
+
+// Eigenvalues (descending) in .xyz, the major eigenvector in e1; valid is false for
+// non-finite input (then the values are 0 and e1 = +x). Never NaN for finite input.
+vec3 tensor_eigen_robust(Tensor d, out vec3 e1, out bool valid) {
+    const float kEps = 1.1920929e-7;
+    const float kTwoThirdsPi = 2.0943951023931957;
+    e1 = vec3(1.0, 0.0, 0.0);
+    valid = !(any(isnan(d.diag)) || any(isnan(d.off)) || any(isinf(d.diag)) || any(isinf(d.off)));
+    if (!valid) {
+        return vec3(0.0);
+    }
+    vec3 ad = abs(d.diag), ao = abs(d.off);
+    float scale = max(max(max(ad.x, ad.y), max(ad.z, ao.x)), max(ao.y, ao.z));
+    if (!(scale > 0.0)) {
+        return vec3(0.0);
+    }
+    Tensor a;
+    a.diag = d.diag / scale;
+    a.off = d.off / scale;
+    float m = (a.diag.x + a.diag.y + a.diag.z) / 3.0;
+    vec3 b = a.diag - vec3(m);
+    float p = sqrt((dot(b, b) + 2.0 * dot(a.off, a.off)) / 6.0);
+    if (!(p > 8.0 * kEps)) {
+        return vec3(m * scale);
+    }
+    vec3 c = b / p;
+    vec3 co = a.off / p;  // xy xz yz
+    float det = c.x * (c.y * c.z - co.z * co.z) - co.x * (co.x * c.z - co.z * co.y) +
+                co.y * (co.x * co.z - c.y * co.y);
+    float q = clamp(det * 0.5, -1.0, 1.0);
+    float phi = acos(q) / 3.0;
+    bool simple_is_major = q >= 0.0;
+    // One Newton step on x^3 - 3x - 2q (f' >= 6 at the separated root) removes the error of
+    // the GPU's approximate acos/cos.
+    float x = simple_is_major ? 2.0 * cos(phi) : 2.0 * cos(phi + kTwoThirdsPi);
+    x -= (x * x * x - 3.0 * x - det) / (3.0 * x * x - 3.0);
+    float ls = m + p * x;
+    vec3 r0 = vec3(a.diag.x - ls, a.off.x, a.off.y);
+    vec3 r1 = vec3(a.off.x, a.diag.y - ls, a.off.z);
+    vec3 r2 = vec3(a.off.y, a.off.z, a.diag.z - ls);
+    vec3 c01 = cross(r0, r1), c02 = cross(r0, r2), c12 = cross(r1, r2);
+    float n01 = dot(c01, c01), n02 = dot(c02, c02), n12 = dot(c12, c12);
+    vec3 vs = c01;
+    float bn = n01;
+    if (n02 > bn) {
+        vs = c02;
+        bn = n02;
+    }
+    if (n12 > bn) {
+        vs = c12;
+        bn = n12;
+    }
+    vs = bn > 0.0 ? vs * inversesqrt(bn) : vec3(1.0, 0.0, 0.0);
+    vec3 u = tensor_any_orthogonal(vs);
+    vec3 w = cross(vs, u);
+    float muu = dot(u, tensor_apply(a, u));
+    float mww = dot(w, tensor_apply(a, w));
+    float muw = dot(u, tensor_apply(a, w));
+    float mean = 0.5 * (muu + mww);
+    float hx = 0.5 * (muu - mww);
+    float half_gap = sqrt(hx * hx + muw * muw);  // |values| <= ~2 here: no overflow
+    float hi = mean + half_gap, lo = mean - half_gap;
+    // atan(y, x) is undefined at (0, 0): a degenerate pair takes theta = 0 (e1 = u).
+    float theta = (abs(muw) > 0.0 || abs(hx) > 0.0) ? 0.5 * atan(2.0 * muw, muu - mww) : 0.0;
+    if (simple_is_major) {
+        e1 = vs;
+        return vec3(ls, min(hi, ls), min(lo, ls)) * scale;
+    }
+    e1 = normalize(cos(theta) * u + sin(theta) * w);
+    return vec3(max(hi, ls), max(lo, ls), ls) * scale;
+}
+
+// FA from eigenvalues, as anisotropy() in core/tensor_solvers.hpp: negative values clamped to
+// 0 and everything at unit scale, so it holds from 1e-30 to 1e30.
+float tensor_fa_from_values(vec3 l) {
+    vec3 c = max(l, vec3(0.0));
+    float s = max(c.x, max(c.y, c.z));
+    if (!(s > 0.0)) {
+        return 0.0;
+    }
+    vec3 n = c / s;
+    vec3 dev = n - vec3((n.x + n.y + n.z) / 3.0);
+    return clamp(sqrt(1.5) * length(dev) / length(n), 0.0, 1.0);
+}

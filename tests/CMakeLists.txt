@@ -6,6 +6,7 @@ function(tc_add_test name label)
     cmake_parse_arguments(T "" "" "SOURCES;LIBS" ${ARGN})
     add_executable(${name} ${T_SOURCES})
     target_link_libraries(${name} PRIVATE ${T_LIBS} GTest::gtest GTest::gmock GTest::gtest_main)
+    target_include_directories(${name} PRIVATE "${CMAKE_CURRENT_SOURCE_DIR}")
     target_compile_definitions(${name} PRIVATE
         TENSORCAST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
         TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
@@ -53,6 +54,13 @@ if(NOT TENSORCAST_SANITIZE)
     tc_add_test(gl_tests gl
         SOURCES gl/gl_render_test.cpp
         LIBS tensorcast_gl)
+
+    # The GLSL tensor math on the GPU through the probe: both a GL and a numerics test.
+    add_executable(gpu_numerics_tests gl/gpu_numerics_test.cpp)
+    target_link_libraries(gpu_numerics_tests PRIVATE tensorcast_gl GTest::gtest GTest::gtest_main)
+    target_include_directories(gpu_numerics_tests PRIVATE "${CMAKE_CURRENT_SOURCE_DIR}")
+    gtest_discover_tests(gpu_numerics_tests PROPERTIES LABELS "gl;numerics" TIMEOUT 120
+        DISCOVERY_TIMEOUT 60)
 
     # End to end: the real binaries on a free loopback port.
     tc_add_test(e2e_tests e2e

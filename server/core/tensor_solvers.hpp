@@ -126,9 +126,13 @@ EigenResult<T> eigen_robust(const Tensor6<T>& d) {
     // Only the root farthest from the other two is well conditioned here (near a repeated
     // root, rounding of q costs sqrt(eps) in acos): l1 when q >= 0, else l3.
     const bool simple_is_major = q >= T(0);
-    const T ls = simple_is_major
-                     ? m + T(2) * p * std::cos(phi)
-                     : m + T(2) * p * std::cos(phi + T(2) * std::numbers::pi_v<T> / T(3));
+    // x = (l - m) / p solves x^3 - 3x - 2q = 0. For the separated root |x| >= sqrt(3), so
+    // f' = 3x^2 - 3 >= 6: one Newton step removes the error of acos/cos (which matters on
+    // GPUs, whose transcendental functions are approximations).
+    T x = simple_is_major ? T(2) * std::cos(phi)
+                          : T(2) * std::cos(phi + T(2) * std::numbers::pi_v<T> / T(3));
+    x -= (x * x * x - T(3) * x - det) / (T(3) * x * x - T(3));
+    const T ls = m + p * x;
     // Its eigenvector: the largest cross product of two rows of (A - ls I), which has rank 2.
     const glm::vec<3, T> r0{a.xx - ls, a.xy, a.xz};
     const glm::vec<3, T> r1{a.xy, a.yy - ls, a.yz};

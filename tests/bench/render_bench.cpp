@@ -12,6 +12,7 @@
 #include "core/datasets.hpp"
 #include "core/encoder.hpp"
 #include "gl/egl_platform.hpp"
+#include "gl/probe.hpp"
 #include "gl/renderer.hpp"
 
 namespace {
@@ -134,6 +135,40 @@ void BM_Encode(benchmark::State& state) {
     state.SetLabel(state.range(0) == 0 ? "png 1024x768" : "jpeg q95 4:4:4 1024x768");
 }
 BENCHMARK(BM_Encode)->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond);
+
+// Tensors per second through the GLSL robust solver (the GPU probe), 1M DTI-like tensors.
+void BM_GpuProbeRobust(benchmark::State& state) {
+    World* w = world();
+    if (!w->platform) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    auto probe = tc::gl::EigenProbe::create();
+    if (!probe) {
+        state.SkipWithError(probe.error().c_str());
+        return;
+    }
+    std::vector<tc::Tensor6<float>> tensors;
+    for (int i = 0; i < (1 << 20); ++i) {
+        const float a = 1e-3f * (1.0f + 0.5f * std::sin(0.001f * static_cast<float>(i)));
+        tensors.push_back({a, 1e-4f, 2e-4f, 0.6e-3f, -1e-4f, 0.3e-3f});
+    }
+    (void)probe->run(tensors);  // compile at the first dispatch
+    double total_ms = 0;
+    for (auto _ : state) {
+        double ms = 0;
+        auto r = probe->run(tensors, &ms);
+        if (!r) {
+            state.SkipWithError(r.error().c_str());
+            return;
+        }
+        total_ms += ms;
+    }
+    state.counters["tensors_per_s_dispatch"] = static_cast<double>(tensors.size()) *
+                                               static_cast<double>(state.iterations()) /
+                                               (total_ms / 1000.0);
+}
+BENCHMARK(BM_GpuProbeRobust)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 }  // namespace
 

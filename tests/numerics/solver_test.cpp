@@ -12,72 +12,10 @@
 #include <glm/gtc/quaternion.hpp>
 
 #include "core/tensor_solvers.hpp"
+#include "numerics/cases.hpp"
 
 namespace tc {
 namespace {
-
-struct Case {
-    std::string klass;
-    Tensor6<double> tensor;
-};
-
-Tensor6<double> compose(const glm::dmat3& r, const glm::dvec3& l) {
-    const glm::dmat3 d = r * glm::dmat3(l.x, 0, 0, 0, l.y, 0, 0, 0, l.z) * glm::transpose(r);
-    return {d[0][0], d[1][0], d[2][0], d[1][1], d[2][1], d[2][2]};
-}
-
-Tensor6<double> scaled(const Tensor6<double>& t, double s) {
-    return t * s;
-}
-
-/// Every extreme class of the issue, each under random rotations (and the identity).
-std::vector<Case> make_cases() {
-    std::mt19937 rng(20261212);
-    std::normal_distribution<double> n(0.0, 1.0);
-    std::vector<glm::dmat3> rotations{glm::dmat3(1.0)};
-    for (int i = 0; i < 24; ++i) {
-        rotations.push_back(
-            glm::mat3_cast(glm::normalize(glm::dquat(n(rng), n(rng), n(rng), n(rng)))));
-    }
-    const std::vector<std::pair<std::string, glm::dvec3>> spectra{
-        {"isotropic", {1.0, 1.0, 1.0}},
-        {"prolate", {1.7, 0.3, 0.3}},
-        {"oblate", {1.2, 1.2, 0.2}},
-        {"general", {1.7, 0.6, 0.2}},
-        {"spread 1e-3", {1.0 + 1e-3, 1.0, 1.0 - 1e-3}},
-        {"spread 1e-6", {1.0 + 1e-6, 1.0, 1.0 - 1e-6}},
-        {"spread 1e-9", {1.0 + 1e-9, 1.0, 1.0 - 1e-9}},
-        {"one negative", {1.5, 0.5, -0.2}},
-        {"two negative", {0.8, -0.3, -0.9}},
-        {"three negative", {-0.1, -0.5, -1.2}},
-    };
-    std::vector<Case> out;
-    for (const auto& [name, l] : spectra) {
-        for (const auto& r : rotations) {
-            for (double s : {1e-3, 1.0})
-                out.push_back({name, compose(r, l * s)});
-        }
-    }
-    out.push_back({"zero", {}});
-    for (int i = 0; i < 50; ++i) {
-        out.push_back({"diagonal only", {n(rng), 0, 0, n(rng), 0, n(rng)}});
-        out.push_back({"off-diagonal only", {0, n(rng), n(rng), 0, n(rng), 0}});
-    }
-    // Whole-tensor scales; and the same tensor in mm^2/s and m^2/s.
-    const Tensor6<double> base = compose(rotations[3], {1.7e-3, 0.5e-3, 0.2e-3});
-    for (double e = -30; e <= 30; e += 5) {
-        out.push_back({"scale 1e" + std::to_string(static_cast<int>(e)),
-                       scaled(base, std::pow(10.0, e) / 1.7e-3)});
-    }
-    out.push_back({"m^2/s", scaled(base, 1e-6)});
-    return out;
-}
-
-template <class T>
-Tensor6<T> cast(const Tensor6<double>& d) {
-    return {static_cast<T>(d.xx), static_cast<T>(d.xy), static_cast<T>(d.xz),
-            static_cast<T>(d.yy), static_cast<T>(d.yz), static_cast<T>(d.zz)};
-}
 
 struct Worst {
     double eig = 0, angle = 0, fa = 0;
@@ -88,7 +26,7 @@ struct Worst {
 /// Errors of one solver on one case against Jacobi on the identical input.
 template <class T, class Solver>
 void measure(const Tensor6<double>& exact, Solver solve, Worst& w, double separated_gap) {
-    const Tensor6<T> in = cast<T>(exact);
+    const Tensor6<T> in = cast_tensor<T>(exact);
     const Tensor6<double> as_given{in.xx, in.xy, in.xz, in.yy, in.yz, in.zz};
     const JacobiResult ref = eigen_jacobi(as_given);
     const EigenResult<T> got = solve(in);
@@ -150,7 +88,7 @@ TEST(Numerics, NonFiniteInputIsInvalidNeverNaN) {
         const auto d = eigen_robust(t);
         EXPECT_FALSE(d.valid);
         EXPECT_TRUE(std::isfinite(d.values.x) && std::isfinite(d.e1.x));
-        const auto f = eigen_robust(cast<float>(t));
+        const auto f = eigen_robust(cast_tensor<float>(t));
         EXPECT_FALSE(f.valid);
         EXPECT_TRUE(std::isfinite(f.values.x) && std::isfinite(f.e1.x));
         EXPECT_FALSE(eigen_jacobi(t).valid);
@@ -219,7 +157,7 @@ TEST(Numerics, RepeatedRootsGiveADefinedStableVector) {
             glm::mat3_cast(glm::normalize(glm::dquat(n(rng), n(rng), n(rng), n(rng))));
         const auto t = compose(r, {1.2, 1.2, 0.2});
         for (const auto& e1 :
-             {glm::dvec3(eigen_robust(t).e1), glm::dvec3(eigen_robust(cast<float>(t)).e1)}) {
+             {glm::dvec3(eigen_robust(t).e1), glm::dvec3(eigen_robust(cast_tensor<float>(t)).e1)}) {
             EXPECT_NEAR(glm::length(e1), 1.0, 1e-6);
             EXPECT_LT(std::abs(glm::dot(e1, r[2])), 2e-3);
         }
