@@ -1,6 +1,7 @@
 #version 430 core
 // Direct volume rendering of the tensor field: per sample, the six components are interpolated
-// trilinearly as a tensor, FA gives opacity, the closed-form major eigenvector gives colour.
+// trilinearly as a tensor, FA gives opacity, the closed-form major eigenvector gives colour
+// (tensor_major_vector, computed only where the sample is not transparent).
 
 #include "camera.glsl"
 #include "tensor.glsl"
@@ -51,8 +52,7 @@ void main() {
                 continue;
             }
             a = 1.0 - pow(1.0 - a, exponent);
-            vec3 e1;
-            tensor_eigen(d, e1);
+            vec3 e1 = tensor_major_vector(d);
             acc += (1.0 - alpha) * a * abs(e1);
             alpha += (1.0 - alpha) * a;
             if (alpha >= u_termination) {

@@ -1,4 +1,4 @@
-// Symmetric 3x3 tensors; mirrors core/tensor_math.hpp.
+// Symmetric 3x3 tensors; mirrors core/tensor_math.hpp and core/tensor_solvers.hpp.
 
 struct Tensor {
     vec3 diag;  // xx yy zz
@@ -7,62 +7,20 @@ struct Tensor {
 
 float tensor_trace(Tensor d) { return d.diag.x + d.diag.y + d.diag.z; }
 
-// FA from the invariants, in [0, 1]; 0 for the zero tensor (and for non-finite input).
-float tensor_fa(Tensor d) {
-    float m = tensor_trace(d) / 3.0;
-    vec3 a = d.diag - vec3(m);
-    float off2 = dot(d.off, d.off);
+// FA from the invariants, in [0, 1]; 0 for the zero tensor. For the ray caster's textures,
+// which the renderer stores at unit scale (largest |component| of the volume = 1, non-finite
+// voxels zeroed at upload), so no per-sample rescaling is needed: llvmpipe executes both sides
+// of a branch, so a rare-case path would cost on every sample.
+float tensor_fa(Tensor t) {
+    float m = (t.diag.x + t.diag.y + t.diag.z) / 3.0;
+    vec3 a = t.diag - vec3(m);
+    float off2 = dot(t.off, t.off);
     float dev = dot(a, a) + 2.0 * off2;
-    float norm = dot(d.diag, d.diag) + 2.0 * off2;
+    float norm = dot(t.diag, t.diag) + 2.0 * off2;
     if (!(norm > 0.0)) {
         return 0.0;
     }
     return clamp(sqrt(1.5 * dev / norm), 0.0, 1.0);
-}
-
-// Closed-form eigenvalues (descending) in .xyz; the major eigenvector in `e1`.
-vec3 tensor_eigen(Tensor d, out vec3 e1) {
-    const float kTwoThirdsPi = 2.0943951023931957;
-    float m = tensor_trace(d) / 3.0;
-    vec3 a = d.diag - vec3(m);
-    float p1 = dot(d.off, d.off);
-    float p = sqrt((dot(a, a) + 2.0 * p1) / 6.0);
-    vec3 ad = abs(d.diag), ao = abs(d.off);
-    float scale = max(max(max(ad.x, ad.y), max(ad.z, ao.x)), max(ao.y, ao.z));
-    e1 = vec3(1.0, 0.0, 0.0);
-    if (!(p > scale * 1e-6)) {
-        return vec3(m);
-    }
-    float ip = 1.0 / p;
-    vec3 b = a * ip;
-    vec3 bo = d.off * ip;  // xy xz yz
-    float det = b.x * (b.y * b.z - bo.z * bo.z) - bo.x * (bo.x * b.z - bo.z * bo.y) +
-                bo.y * (bo.x * bo.z - b.y * bo.y);
-    float phi = acos(clamp(det * 0.5, -1.0, 1.0)) / 3.0;
-    float l1 = m + 2.0 * p * cos(phi);
-    float l3 = m + 2.0 * p * cos(phi + kTwoThirdsPi);
-    float l2 = 3.0 * m - l1 - l3;
-    vec3 r0 = vec3(d.diag.x - l1, d.off.x, d.off.y);
-    vec3 r1 = vec3(d.off.x, d.diag.y - l1, d.off.z);
-    vec3 r2 = vec3(d.off.y, d.off.z, d.diag.z - l1);
-    vec3 c01 = cross(r0, r1);
-    vec3 c02 = cross(r0, r2);
-    vec3 c12 = cross(r1, r2);
-    float n01 = dot(c01, c01), n02 = dot(c02, c02), n12 = dot(c12, c12);
-    vec3 best = c01;
-    float bn = n01;
-    if (n02 > bn) {
-        best = c02;
-        bn = n02;
-    }
-    if (n12 > bn) {
-        best = c12;
-        bn = n12;
-    }
-    if (bn > 0.0) {
-        e1 = best * inversesqrt(bn);
-    }
-    return vec3(l1, l2, l3);
 }
 
 // ---- the robust solver; mirrors eigen_robust in core/tensor_solvers.hpp ----------------
@@ -164,4 +122,59 @@ float tensor_fa_from_values(vec3 l) {
     vec3 n = c / s;
     vec3 dev = n - vec3((n.x + n.y + n.z) / 3.0);
     return clamp(sqrt(1.5) * length(dev) / length(n), 0.0, 1.0);
+}
+
+// ---- the renderer's major eigenvector; mirrors major_eigenvector in tensor_solvers.hpp ----
+
+// The largest cross product of two rows of (A - l I), normalised; false when all vanish
+// relative to p (l is then a repeated root).
+bool tensor_null_vector(Tensor a, float l, float p, out vec3 v) {
+    vec3 r0 = vec3(a.diag.x - l, a.off.x, a.off.y);
+    vec3 r1 = vec3(a.off.x, a.diag.y - l, a.off.z);
+    vec3 r2 = vec3(a.off.y, a.off.z, a.diag.z - l);
+    vec3 c01 = cross(r0, r1), c02 = cross(r0, r2), c12 = cross(r1, r2);
+    float n01 = dot(c01, c01), n02 = dot(c02, c02), n12 = dot(c12, c12);
+    vec3 best = c01;
+    float bn = n01;
+    if (n02 > bn) {
+        best = c02;
+        bn = n02;
+    }
+    if (n12 > bn) {
+        best = c12;
+        bn = n12;
+    }
+    v = vec3(1.0, 0.0, 0.0);
+    if (!(bn > 64.0 * 1.1920929e-7 * p * p * p * p)) {
+        return false;
+    }
+    v = best * inversesqrt(bn);
+    return true;
+}
+
+// Only the major eigenvector, for colour, of a unit-scale tensor (see tensor_fa): +x for
+// isotropic and zero input; for a repeated major root (oblate), a unit vector orthogonal to
+// the separated minor eigenvector.
+vec3 tensor_major_vector(Tensor a) {
+    const float kTwoThirdsPi = 2.0943951023931957;
+    const float kEps = 1.1920929e-7;
+    float m = (a.diag.x + a.diag.y + a.diag.z) / 3.0;
+    vec3 b = a.diag - vec3(m);
+    float p = sqrt((dot(b, b) + 2.0 * dot(a.off, a.off)) / 6.0);
+    if (!(p > 8.0 * kEps * max(abs(m), p))) {
+        return vec3(1.0, 0.0, 0.0);  // isotropic to working precision, or zero
+    }
+    vec3 c = b / p;
+    vec3 co = a.off / p;
+    float det = c.x * (c.y * c.z - co.z * co.z) - co.x * (co.x * c.z - co.z * co.y) +
+                co.y * (co.x * co.z - c.y * co.y);
+    float phi = acos(clamp(det * 0.5, -1.0, 1.0)) / 3.0;
+    vec3 e;
+    if (tensor_null_vector(a, m + 2.0 * p * cos(phi), p, e)) {
+        return e;
+    }
+    if (tensor_null_vector(a, m + 2.0 * p * cos(phi + kTwoThirdsPi), p, e)) {
+        return tensor_any_orthogonal(e);
+    }
+    return vec3(1.0, 0.0, 0.0);
 }

@@ -1,5 +1,7 @@
 #include "core/cpu_raycast.hpp"
 
+#include "core/tensor_solvers.hpp"
+
 #include <algorithm>
 #include <cmath>
 
@@ -60,7 +62,7 @@ Image render_reference(const TensorVolume& volume, const protocol::Scene& scene,
                     if (a <= 0.0)
                         continue;
                     a = 1.0 - std::pow(1.0 - a, step / ref_step);
-                    const glm::dvec3 colour = direction_colour(eigen_closed_form(d).e1);
+                    const glm::dvec3 colour = direction_colour(major_eigenvector(d));
                     acc += (1.0 - alpha) * a * colour;
                     alpha += (1.0 - alpha) * a;
                     if (alpha >= kEarlyTermination)

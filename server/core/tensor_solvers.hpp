@@ -174,6 +174,82 @@ EigenResult<T> eigen_robust(const Tensor6<T>& d) {
     return r;
 }
 
+namespace detail {
+
+/// The largest cross product of two rows of (A - l I), normalised; false when all vanish
+/// relative to p (then l is a repeated root of A).
+template <class T>
+bool null_vector(const Tensor6<T>& a, T l, T p, glm::vec<3, T>& out) {
+    const glm::vec<3, T> r0{a.xx - l, a.xy, a.xz};
+    const glm::vec<3, T> r1{a.xy, a.yy - l, a.yz};
+    const glm::vec<3, T> r2{a.xz, a.yz, a.zz - l};
+    const glm::vec<3, T> c01 = glm::cross(r0, r1), c02 = glm::cross(r0, r2),
+                         c12 = glm::cross(r1, r2);
+    const T n01 = glm::dot(c01, c01), n02 = glm::dot(c02, c02), n12 = glm::dot(c12, c12);
+    glm::vec<3, T> best = c01;
+    T bn = n01;
+    if (n02 > bn) {
+        best = c02;
+        bn = n02;
+    }
+    if (n12 > bn) {
+        best = c12;
+        bn = n12;
+    }
+    if (!(bn > T(64) * std::numeric_limits<T>::epsilon() * p * p * p * p))
+        return false;
+    out = best / std::sqrt(bn);
+    return true;
+}
+
+}  // namespace detail
+
+/// Only the major eigenvector, as the ray caster needs for colour: cheaper than eigen_robust
+/// (no eigenvalue pair, no Newton step, no atan). When q >= 0 the major root is the separated
+/// one and its vector comes from row cross products; when q < 0 the same is tried, and if l1 is
+/// a repeated root (oblate) the separated minor vector is completed orthogonally. Isotropic,
+/// zero and non-finite input give +x. Mirrored by tensor_major_vector in shaders/tensor.glsl.
+template <class T>
+glm::vec<3, T> major_eigenvector(const Tensor6<T>& d) {
+    const glm::vec<3, T> x_axis(1, 0, 0);
+    auto spread = [](const Tensor6<T>& a, T& m) {
+        m = (a.xx + a.yy + a.zz) / T(3);
+        const T bxx = a.xx - m, byy = a.yy - m, bzz = a.zz - m;
+        return std::sqrt(
+            (bxx * bxx + byy * byy + bzz * bzz + T(2) * (a.xy * a.xy + a.xz * a.xz + a.yz * a.yz)) /
+            T(6));
+    };
+    Tensor6<T> a = d;
+    T m = 0;
+    T p = spread(a, m);
+    if (!(p > T(1e-8) && p < T(1e8))) {  // extreme scale, zero or non-finite: unit scale
+        if (!all_finite(d))
+            return x_axis;
+        const T scale = max_abs_component(d);
+        if (!(scale > T(0)))
+            return x_axis;
+        a = {d.xx / scale, d.xy / scale, d.xz / scale, d.yy / scale, d.yz / scale, d.zz / scale};
+        p = spread(a, m);
+    }
+    if (!(p > T(8) * std::numeric_limits<T>::epsilon() * std::max(std::abs(m), p))) {
+        return x_axis;  // isotropic to working precision
+    }
+    const T cxx = (a.xx - m) / p, cyy = (a.yy - m) / p, czz = (a.zz - m) / p;
+    const T cxy = a.xy / p, cxz = a.xz / p, cyz = a.yz / p;
+    const T det = cxx * (cyy * czz - cyz * cyz) - cxy * (cxy * czz - cyz * cxz) +
+                  cxz * (cxy * cyz - cyy * cxz);
+    const T q = std::clamp(det / T(2), T(-1), T(1));
+    const T phi = std::acos(q) / T(3);
+    glm::vec<3, T> e;
+    if (detail::null_vector(a, m + T(2) * p * std::cos(phi), p, e))
+        return e;
+    // l1 is (numerically) repeated: e1 is orthogonal to the separated minor eigenvector.
+    const T l3 = m + T(2) * p * std::cos(phi + T(2) * std::numbers::pi_v<T> / T(3));
+    if (detail::null_vector(a, l3, p, e))
+        return detail::any_orthogonal(e);
+    return x_axis;
+}
+
 struct JacobiResult {
     glm::dvec3 values{0.0};                                     // descending
     glm::dvec3 vectors[3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};  // vectors[i] for values[i]

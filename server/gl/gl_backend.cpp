@@ -33,9 +33,11 @@ class GlBackend final : public RenderBackend {
             }
             warmed_up_ = true;
         }
-        log_info("uploaded dataset \"{}\" ({}x{}x{} tensors)", dataset.id,
-                 dataset.phantom.dti.grid.dims.x, dataset.phantom.dti.grid.dims.y,
-                 dataset.phantom.dti.grid.dims.z);
+        log_info(
+            "uploaded dataset \"{}\" ({}x{}x{} tensors, stored / {:g}; {} non-finite "
+            "voxels zeroed)",
+            dataset.id, dataset.phantom.dti.grid.dims.x, dataset.phantom.dti.grid.dims.y,
+            dataset.phantom.dti.grid.dims.z, resident.scale, resident.non_finite_voxels);
         return {};
     }
 

@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstring>
 
 #include <glm/gtc/type_ptr.hpp>
@@ -42,14 +43,41 @@ std::expected<GpuTensorVolume, std::string> Renderer::upload(const TensorVolume&
     if (v.components.size() != n * 6) {
         return std::unexpected("upload: tensor component count does not match the grid");
     }
+    // Unit scale: FA and e1 are scale-free, so the textures hold components divided by the
+    // volume's largest finite |component|, which keeps every per-sample product in range
+    // whatever the units (mm^2/s, m^2/s) and lets the shader skip rescaling. Non-finite
+    // voxels become the zero tensor (empty space) and are counted.
+    float scale = 0.0f;
+    std::size_t non_finite = 0;
+    for (std::size_t i = 0; i < n; ++i) {
+        const float* c = &v.components[i * 6];
+        bool finite = true;
+        float m = 0.0f;
+        for (int k = 0; k < 6; ++k) {
+            finite = finite && std::isfinite(c[k]);
+            m = std::max(m, std::abs(c[k]));
+        }
+        if (finite) {
+            scale = std::max(scale, m);
+        } else {
+            ++non_finite;
+        }
+    }
+    const float inv = scale > 0.0f ? 1.0f / scale : 0.0f;
     std::vector<float> a(n * 4), b(n * 2);
     for (std::size_t i = 0; i < n; ++i) {
         const float* c = &v.components[i * 6];
-        std::memcpy(&a[i * 4], c, 4 * sizeof(float));
-        std::memcpy(&b[i * 2], c + 4, 2 * sizeof(float));
+        const bool finite = std::isfinite(c[0]) && std::isfinite(c[1]) && std::isfinite(c[2]) &&
+                            std::isfinite(c[3]) && std::isfinite(c[4]) && std::isfinite(c[5]);
+        for (int k = 0; k < 4; ++k)
+            a[i * 4 + k] = finite ? c[k] * inv : 0.0f;
+        for (int k = 0; k < 2; ++k)
+            b[i * 2 + k] = finite ? c[4 + k] * inv : 0.0f;
     }
     GpuTensorVolume g;
     g.grid = v.grid;
+    g.scale = scale;
+    g.non_finite_voxels = non_finite;
     auto make = [&](GLenum format, GLenum internal, const std::vector<float>& data) {
         Texture t = make_texture(GL_TEXTURE_3D);
         glTextureStorage3D(t.name(), 1, internal, d.x, d.y, d.z);

@@ -18,8 +18,10 @@ namespace tc::gl {
 
 struct GpuTensorVolume {
     Grid grid;
-    Texture a;  // xx xy xz yy
-    Texture b;  // yz zz
+    float scale = 1.0f;  // textures hold components / scale (largest finite |component|)
+    std::size_t non_finite_voxels = 0;  // zeroed at upload
+    Texture a;                          // xx xy xz yy
+    Texture b;                          // yz zz
 };
 
 struct FrameTimings {

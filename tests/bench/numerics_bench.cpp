@@ -60,15 +60,15 @@ void BM_HasanDouble(benchmark::State& s) {
 void BM_JacobiDouble(benchmark::State& s) {
     run<double>(s, [](const auto& t) { return tc::eigen_jacobi(t); });
 }
-void BM_SkeletonClosedFormFloat(benchmark::State& s) {
-    run<float>(s, [](const auto& t) { return tc::eigen_closed_form(t); });
+void BM_MajorEigenvectorFloat(benchmark::State& s) {
+    run<float>(s, [](const auto& t) { return tc::major_eigenvector(t); });
 }
 BENCHMARK(BM_RobustFloat);
+BENCHMARK(BM_MajorEigenvectorFloat);
 BENCHMARK(BM_RobustDouble);
 BENCHMARK(BM_HasanFloat);
 BENCHMARK(BM_HasanDouble);
 BENCHMARK(BM_JacobiDouble);
-BENCHMARK(BM_SkeletonClosedFormFloat);
 
 }  // namespace
 

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <array>
 #include <cstdlib>
+#include <limits>
 #include <vector>
 
 #include "core/cpu_raycast.hpp"
@@ -256,6 +257,44 @@ TEST(GlRender, MatchesTheCpuReferenceRenderer) {
             EXPECT_LT(d.over, 0.005);
         }
     }
+}
+
+TEST(GlRender, UnitsAndNonFiniteVoxelsDoNotChangeTheImage) {
+    REQUIRE_GL();
+    protocol::Scene s;
+    s.viewport = {64, 64};
+    const auto c = camera({150, 200, 120}, {0, 0, 1});
+    const Image reference = render_gpu(s, c);
+    auto upload_and_render = [&](const TensorVolume& v) {
+        auto gpu = world().renderer->upload(v);
+        EXPECT_TRUE(gpu) << (gpu ? "" : gpu.error());
+        auto img = world().renderer->render(*gpu, s, c);
+        EXPECT_TRUE(img);
+        return img ? *img : Image{};
+    };
+    // The same field in other units (m^2/s, and an absurd 1e-25 mm^2/s): FA and e1 are
+    // scale-free and the textures are stored at unit scale, so the image is the same.
+    for (float factor : {1e-6f, 1e-25f}) {
+        TensorVolume v = world().phantom.dti;
+        for (auto& x : v.components)
+            x *= factor;
+        const Image img = upload_and_render(v);
+        EXPECT_LE(compare(img, reference, 0).max, 1) << factor;
+    }
+    // NaN and Inf voxels are empty space: the image equals that of zero tensors there.
+    TensorVolume bad = world().phantom.dti, zeroed = world().phantom.dti;
+    int n = 0;
+    for (std::size_t vox = 0; vox < bad.grid.voxel_count(); vox += 997) {
+        const float poison = (n++ % 2) ? std::numeric_limits<float>::quiet_NaN()
+                                       : std::numeric_limits<float>::infinity();
+        bad.components[vox * 6 + static_cast<std::size_t>(n % 6)] = poison;
+        for (int k = 0; k < 6; ++k)
+            zeroed.components[vox * 6 + static_cast<std::size_t>(k)] = 0;
+    }
+    auto gpu = world().renderer->upload(bad);
+    ASSERT_TRUE(gpu);
+    EXPECT_EQ(gpu->non_finite_voxels, static_cast<std::size_t>(n));
+    EXPECT_EQ(upload_and_render(bad).rgba, upload_and_render(zeroed).rgba);
 }
 
 TEST(GlRender, MirroredCameraGivesTheMirroredImage) {

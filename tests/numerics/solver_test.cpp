@@ -148,6 +148,40 @@ TEST(Numerics, SolversAtTheExtremes) {
     }
 }
 
+TEST(Numerics, RenderersMajorEigenvectorAtTheExtremes) {
+    // major_eigenvector (the ray caster's e1) against Jacobi: within 16 eps / gap where the
+    // major root is separated, a unit vector orthogonal to the minor one where it is not, and
+    // never NaN.
+    for (const auto& c : make_cases()) {
+        for (int precision = 0; precision < 2; ++precision) {
+            const Tensor6<double> in = precision == 0 ? c.tensor : [&] {
+                const auto f = cast_tensor<float>(c.tensor);
+                return Tensor6<double>{f.xx, f.xy, f.xz, f.yy, f.yz, f.zz};
+            }();
+            const glm::dvec3 e = precision == 0
+                                     ? major_eigenvector(in)
+                                     : glm::dvec3(major_eigenvector(cast_tensor<float>(in)));
+            ASSERT_TRUE(std::isfinite(e.x) && std::isfinite(e.y) && std::isfinite(e.z)) << c.klass;
+            ASSERT_NEAR(glm::length(e), 1.0, 1e-6) << c.klass;
+            const JacobiResult ref = eigen_jacobi(in);
+            const double big =
+                std::max({std::abs(ref.values.x), std::abs(ref.values.y), std::abs(ref.values.z)});
+            if (!(big > 0))
+                continue;
+            const double eps = precision == 0 ? std::numeric_limits<double>::epsilon()
+                                              : std::numeric_limits<float>::epsilon();
+            const double gap = (ref.values.x - ref.values.y) / big;
+            if (gap > (precision == 0 ? 1e-6 : 1e-3)) {
+                const double ang = std::atan2(glm::length(glm::cross(e, ref.vectors[0])),
+                                              std::abs(glm::dot(e, ref.vectors[0])));
+                EXPECT_LT(ang * gap / eps, 16.0) << c.klass << " precision " << precision;
+            } else if ((ref.values.y - ref.values.z) / big > 0.1) {
+                EXPECT_LT(std::abs(glm::dot(e, ref.vectors[2])), 1e-3) << c.klass;
+            }
+        }
+    }
+}
+
 TEST(Numerics, RepeatedRootsGiveADefinedStableVector) {
     // Oblate: e1 is any unit vector orthogonal to the minor eigenvector.
     std::mt19937 rng(5);

@@ -6,6 +6,7 @@
 #include <map>
 
 #include "core/tensor_math.hpp"
+#include "core/tensor_solvers.hpp"
 
 namespace tc {
 namespace {
@@ -81,7 +82,7 @@ TEST(Phantom, GroundTruthDirectionsMatchTheTensors) {
         if (t.label != TissueLabel::bundle || t.primary_weight < 0.99f)
             continue;
         const auto d = p.dti.at(v);
-        const auto e = eigen_closed_form(Tensor6<double>{d.xx, d.xy, d.xz, d.yy, d.yz, d.zz});
+        const auto e = eigen_robust(Tensor6<double>{d.xx, d.xy, d.xz, d.yy, d.yz, d.zz});
         ASSERT_GT(std::abs(glm::dot(e.e1, glm::dvec3(t.primary_dir))), 0.9999)
             << "voxel " << v << " bundle " << static_cast<int>(t.primary);
         ASSERT_NEAR(fractional_anisotropy(d), 0.8, 0.01);  // (1.7, 0.3, 0.3)e-3 gives FA 0.8
@@ -100,7 +101,7 @@ TEST(Phantom, ColoursFollowTheClinicalConvention) {
     // Corpus callosum at the midline runs left-right (red); CST superior-inferior (blue);
     // cingulum anterior-posterior (green).
     const PhantomGeometry g;
-    auto e1_at = [&](glm::dvec3 p) { return eigen_closed_form(sample_phantom(g, p).tensor).e1; };
+    auto e1_at = [&](glm::dvec3 p) { return eigen_robust(sample_phantom(g, p).tensor).e1; };
     const auto cc = glm::abs(e1_at({0.0, 0.0, g.cc_centre_z - g.cc_radius}));
     EXPECT_GT(cc.x, 0.999);
     const auto cst = glm::abs(e1_at({g.cst_x, g.cst_y, -20.0}));
@@ -126,7 +127,7 @@ TEST(Phantom, CrossingRegionsHoldTwoBundles) {
         ++crossings[left ? 0 : 1];
         // The major eigenvector lies in the plane of the two fibre directions.
         const auto d = p.dti.at(v);
-        const auto e = eigen_closed_form(Tensor6<double>{d.xx, d.xy, d.xz, d.yy, d.yz, d.zz});
+        const auto e = eigen_robust(Tensor6<double>{d.xx, d.xy, d.xz, d.yy, d.yz, d.zz});
         const glm::dvec3 n =
             glm::normalize(glm::cross(glm::dvec3(t.primary_dir), glm::dvec3(t.secondary_dir)));
         EXPECT_LT(std::abs(glm::dot(e.e1, n)), 1e-3);

@@ -142,7 +142,7 @@ TEST(ShaderSource, EveryEmbeddedTopLevelShaderAssembles) {
     }
     auto r = assemble_shader(lib, "raycast.frag");
     ASSERT_TRUE(r);
-    EXPECT_NE(r->source.find("float tensor_fa(Tensor d)"), std::string::npos);
+    EXPECT_NE(r->source.find("float tensor_fa(Tensor t)"), std::string::npos);
     EXPECT_NE(r->source.find("Ray camera_ray("), std::string::npos);
 }
 
