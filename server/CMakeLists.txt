@@ -3,6 +3,7 @@ add_library(tensorcast_core STATIC
     core/camera.cpp
     core/cpu_raycast.cpp
     core/datasets.cpp
+    core/dti_fit.cpp
     core/encoder.cpp
     core/log.cpp
     core/phantom.cpp

@@ -22,6 +22,7 @@ tc_add_test(unit_tests unit
         unit/camera_test.cpp
         unit/cpu_raycast_test.cpp
         unit/datasets_test.cpp
+        unit/dti_fit_test.cpp
         unit/encoder_test.cpp
         unit/frame_test.cpp
         unit/gl_objects_test.cpp
