@@ -37,6 +37,14 @@ find_package(fmt 9 REQUIRED)
 # tools and the Python Imath bindings, which the project does not use.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(OpenImageIO REQUIRED IMPORTED_TARGET OpenImageIO)
+# nifticlib: found directly (Debian's CMake package file for it also demands the nifti-bin
+# command-line tools).
+find_path(NIFTI_INCLUDE_DIR nifti2_io.h PATH_SUFFIXES nifti REQUIRED)
+find_library(NIFTI2_LIBRARY nifti2 REQUIRED)
+add_library(tensorcast_nifti INTERFACE)
+target_include_directories(tensorcast_nifti SYSTEM INTERFACE "${NIFTI_INCLUDE_DIR}")
+target_link_libraries(tensorcast_nifti INTERFACE "${NIFTI2_LIBRARY}")
+
 # GLVND: libOpenGL (core GL entry points) + libEGL; no GLX, no window system.
 set(OpenGL_GL_PREFERENCE GLVND)
 find_package(OpenGL REQUIRED COMPONENTS OpenGL EGL)

@@ -9,11 +9,13 @@ build_packages=(
     libboost-dev libboost-program-options-dev   # Beast/Asio (header-only), program_options
     nlohmann-json3-dev libfmt-dev libglm-dev    # JSON, formatting (libstdc++ 12 lacks <format>), math
     libopenimageio-dev                          # PNG/JPEG encoding
+    libnifti2-dev                               # NIfTI-1/2 volumes (nifticlib)
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
     libegl-mesa0 libgl1-mesa-dri                # Mesa: llvmpipe when no GPU is present
+    libnifti2-2                                 # nifticlib runtime
 )
 test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format

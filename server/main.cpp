@@ -1,10 +1,15 @@
 // tensorcast-server: the headless render server, and offline tools.
 
 #include <fmt/format.h>
+#include <unistd.h>
+
+#include <chrono>
 #include <csignal>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <iostream>
+#include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -14,7 +19,10 @@
 #include <boost/program_options.hpp>
 
 #include "core/datasets.hpp"
+#include "core/dti_fit.hpp"
 #include "core/log.hpp"
+#include "core/nifti_io.hpp"
+#include "core/tensor_solvers.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/render_service.hpp"
 #include "net/server.hpp"
@@ -157,6 +165,174 @@ int serve(int argc, char** argv) {
     return kExitOk;
 }
 
+std::expected<std::string, std::string> slurp(const std::string& path) {
+    std::ifstream in(path);
+    if (!in)
+        return std::unexpected(fmt::format("{}: cannot open the file", path));
+    std::stringstream ss;
+    ss << in.rdbuf();
+    return ss.str();
+}
+
+int fit(int argc, char** argv) {
+    std::string dwi, bval, bvec, mask, method = "wls", out_tensor, out_fa, out_evals, out_v1;
+    int threads = 0;
+    double b0 = 50.0;
+    po::options_description opts("fit options");
+    opts.add_options()("help,h", "show this help")("dwi", po::value(&dwi)->required(),
+                                                   "4-D DWI NIfTI (.nii or .nii.gz)")(
+        "bval", po::value(&bval)->required(), "FSL bval file")("bvec", po::value(&bvec)->required(),
+                                                               "FSL bvec file")(
+        "mask", po::value(&mask), "brain mask NIfTI (non-zero = fit); default: every voxel")(
+        "method", po::value(&method)->default_value(method), "ols or wls (log-linear)")(
+        "b0-threshold", po::value(&b0)->default_value(b0), "b below this (s/mm^2) counts as b0")(
+        "threads", po::value(&threads)->default_value(threads), "0: all cores")(
+        "out-tensor", po::value(&out_tensor), "tensor, 6 volumes in FSL order xx xy xz yy yz zz")(
+        "out-fa", po::value(&out_fa), "fractional anisotropy")(
+        "out-evals", po::value(&out_evals), "eigenvalues, 3 volumes, descending")(
+        "out-v1", po::value(&out_v1), "major eigenvector, 3 volumes");
+    po::variables_map vm;
+    try {
+        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
+        if (vm.count("help")) {
+            std::cout
+                << "Usage: tensorcast-server fit --dwi F --bval F --bvec F [--mask F]\n"
+                   "         [--method ols|wls] --out-tensor F --out-fa F --out-evals F "
+                   "--out-v1 F\n\n"
+                   "Fits diffusion tensors to raw DWI. Outputs are float32 NIfTI with the DWI's\n"
+                   "geometry. Tensors and vectors are in the frame of the bvec file: for "
+                   "FSL-style\n"
+                   "bvecs (dcm2niix, FSL) that is the image's voxel axes, with x negated when the\n"
+                   "image's voxel-to-world matrix has a positive determinant -- exactly what "
+                   "FSL's\n"
+                   "dtifit writes. Units: mm^2/s for b in s/mm^2.\n\n"
+                << opts << "\nExit codes: 0 written, 2 bad command line, 5 bad input or output.\n";
+            return kExitOk;
+        }
+        po::notify(vm);
+    } catch (const po::error& e) {
+        std::cerr << "tensorcast-server fit: " << e.what()
+                  << "\n(see tensorcast-server fit --help)\n";
+        return kExitUsage;
+    }
+    if (method != "ols" && method != "wls") {
+        std::cerr << "tensorcast-server fit: --method must be ols or wls\n";
+        return kExitUsage;
+    }
+    if (out_tensor.empty() && out_fa.empty() && out_evals.empty() && out_v1.empty()) {
+        std::cerr << "tensorcast-server fit: give at least one of --out-tensor, --out-fa, "
+                     "--out-evals, --out-v1\n";
+        return kExitUsage;
+    }
+    auto fail = [](const std::string& msg) {
+        std::cerr << "tensorcast-server fit: " << msg << "\n";
+        return kExitData;
+    };
+    const auto t0 = std::chrono::steady_clock::now();
+    auto bval_text = slurp(bval);
+    if (!bval_text)
+        return fail(bval_text.error());
+    auto bvec_text = slurp(bvec);
+    if (!bvec_text)
+        return fail(bvec_text.error());
+    auto table = tc::parse_fsl_gradients(*bval_text, *bvec_text);
+    if (!table)
+        return fail(fmt::format("{} / {}: {}", bval, bvec, table.error()));
+    auto vol = tc::read_nifti(dwi);
+    if (!vol)
+        return fail(vol.error());
+    if (static_cast<std::size_t>(vol->dims[3]) != table->bvals.size()) {
+        return fail(fmt::format("{} has {} volumes but {} lists {} b-values", dwi, vol->dims[3],
+                                bval, table->bvals.size()));
+    }
+    const std::size_t voxels = vol->voxels_per_volume();
+    std::vector<unsigned char> mask_bytes;
+    if (!mask.empty()) {
+        auto m = tc::read_nifti(mask);
+        if (!m)
+            return fail(m.error());
+        if (m->voxels_per_volume() != voxels) {
+            return fail(fmt::format("{}: the mask's grid differs from the DWI's", mask));
+        }
+        mask_bytes.resize(voxels);
+        for (std::size_t i = 0; i < voxels; ++i)
+            mask_bytes[i] = m->data[i] != 0.0f;
+    }
+    tc::FitOptions options;
+    options.method = method == "ols" ? tc::FitMethod::ols : tc::FitMethod::wls;
+    options.b0_threshold = b0;
+    options.threads = threads;
+    const bool tty = ::isatty(STDERR_FILENO) != 0;
+    int last = -1;
+    options.progress = [&](double f) {
+        const int pct = static_cast<int>(f * 100.0);
+        if (pct == last || (!tty && pct % 25 != 0))
+            return;
+        last = pct;
+        std::cerr << (tty ? "\r" : "") << "fitting: " << pct << "%" << (tty ? "" : "\n")
+                  << std::flush;
+    };
+    auto fitter = tc::TensorFitter::create(*table, options);
+    if (!fitter)
+        return fail(fmt::format("{} / {}: {}", bval, bvec, fitter.error()));
+    const auto tensors = fitter->fit_volume(vol->data, voxels, mask_bytes);
+    if (tty)
+        std::cerr << "\n";
+    auto write = [&](const std::string& path, int nvol, auto&& fill) -> bool {
+        if (path.empty())
+            return true;
+        tc::NiftiVolume out;
+        out.dims = {vol->dims[0], vol->dims[1], vol->dims[2], nvol};
+        out.data.assign(voxels * static_cast<std::size_t>(nvol), 0.0f);
+        for (std::size_t i = 0; i < voxels; ++i)
+            fill(i, out.data);
+        if (auto ok = tc::write_nifti(path, out, dwi); !ok) {
+            std::cerr << "tensorcast-server fit: " << ok.error() << "\n";
+            return false;
+        }
+        return true;
+    };
+    std::vector<tc::EigenResult<double>> eig(voxels);
+    for (std::size_t i = 0; i < voxels; ++i) {
+        const auto& t = tensors[i];
+        eig[i] = tc::eigen_robust(tc::Tensor6<double>{t.xx, t.xy, t.xz, t.yy, t.yz, t.zz});
+    }
+    const bool ok = write(out_tensor, 6,
+                          [&](std::size_t i, std::vector<float>& d) {
+                              const auto& t = tensors[i];
+                              const float c[6] = {t.xx, t.xy, t.xz, t.yy, t.yz, t.zz};
+                              for (int k = 0; k < 6; ++k)
+                                  d[static_cast<std::size_t>(k) * voxels + i] = c[k];
+                          }) &&
+                    write(out_fa, 1,
+                          [&](std::size_t i, std::vector<float>& d) {
+                              d[i] = static_cast<float>(tc::anisotropy(eig[i].values).fa);
+                          }) &&
+                    write(out_evals, 3,
+                          [&](std::size_t i, std::vector<float>& d) {
+                              for (int k = 0; k < 3; ++k)
+                                  d[static_cast<std::size_t>(k) * voxels + i] =
+                                      static_cast<float>(eig[i].values[k]);
+                          }) &&
+                    write(out_v1, 3, [&](std::size_t i, std::vector<float>& d) {
+                        const bool zero = eig[i].values.x == 0.0 && eig[i].values.z == 0.0;
+                        for (int k = 0; k < 3; ++k) {
+                            d[static_cast<std::size_t>(k) * voxels + i] =
+                                zero ? 0.0f : static_cast<float>(eig[i].e1[k]);
+                        }
+                    });
+    if (!ok)
+        return kExitData;
+    const double secs =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    std::cerr << fmt::format("fitted {} voxels ({} volumes, {} b0) by {} in {:.2f} s\n",
+                             mask_bytes.empty() ? voxels
+                                                : static_cast<std::size_t>(std::count(
+                                                      mask_bytes.begin(), mask_bytes.end(), 1)),
+                             table->bvals.size(), fitter->b0_count(), method, secs);
+    return kExitOk;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -165,6 +341,9 @@ int main(int argc, char** argv) {
     if (cmd == "serve") {
         return serve(argc - 1, argv + 1);
     }
+    if (cmd == "fit") {
+        return fit(argc - 1, argv + 1);
+    }
     if (cmd == "--version") {
         std::cout << "tensorcast-server " TENSORCAST_VERSION "\n";
         return kExitOk;
@@ -172,7 +351,8 @@ int main(int argc, char** argv) {
     if (cmd == "--help" || cmd == "-h" || cmd == "help") {
         std::cout << "Usage: tensorcast-server COMMAND [options]\n\n"
                      "Commands:\n"
-                     "  serve    run the render server (tensorcast-server serve --help)\n\n"
+                     "  serve    run the render server (tensorcast-server serve --help)\n"
+                     "  fit      fit tensors to raw DWI (tensorcast-server fit --help)\n\n"
                      "  --help     this text\n"
                      "  --version  print the version\n";
         return kExitOk;

@@ -25,6 +25,7 @@ tc_add_test(unit_tests unit
         unit/dti_fit_test.cpp
         unit/encoder_test.cpp
         unit/frame_test.cpp
+        unit/nifti_io_test.cpp
         unit/gl_objects_test.cpp
         unit/phantom_test.cpp
         unit/protocol_test.cpp

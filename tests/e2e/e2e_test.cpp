@@ -15,7 +15,10 @@
 
 #include <fmt/format.h>
 
+#include "core/dti_fit.hpp"
 #include "core/encoder.hpp"
+#include "core/nifti_io.hpp"
+#include "core/tensor_solvers.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "ws_client.hpp"
 
@@ -251,6 +254,106 @@ TEST(EndToEnd, CatalogueDatasetsAreOffered) {
     EXPECT_TRUE(std::filesystem::exists(out));
     std::filesystem::remove(out);
     std::filesystem::remove(cat);
+}
+
+TEST(Fit, FitsSyntheticDwiWrittenAsNifti) {
+    // 6 x 5 x 4 voxels, 2 b0 + 30 directions at b = 1000; voxel v has a known prolate tensor.
+    const std::string dir = temp_path("fit");
+    std::filesystem::create_directories(dir);
+    tc::GradientTable t;
+    t.bvals = {0.0, 3.0};
+    t.bvecs = {glm::dvec3(0), glm::dvec3(0, 0, 1)};
+    for (int i = 0; i < 30; ++i) {
+        const double z = 1.0 - 2.0 * (i + 0.5) / 30.0, r = std::sqrt(1.0 - z * z);
+        t.bvals.push_back(1000.0);
+        t.bvecs.push_back({r * std::cos(i * 2.4), r * std::sin(i * 2.4), z});
+    }
+    std::ofstream bval(dir + "/dwi.bval"), bvec(dir + "/dwi.bvec");
+    for (double b : t.bvals)
+        bval << b << " ";
+    for (int a = 0; a < 3; ++a) {
+        for (const auto& g : t.bvecs)
+            bvec << g[a] << " ";
+        bvec << "\n";
+    }
+    bval.close();
+    bvec.close();
+    tc::NiftiVolume dwi;
+    dwi.dims = {6, 5, 4, static_cast<std::int64_t>(t.bvals.size())};
+    const std::size_t voxels = 120, n = t.bvals.size();
+    dwi.data.resize(voxels * n);
+    std::vector<tc::Tensor6<double>> truth;
+    for (std::size_t v = 0; v < voxels; ++v) {
+        const double a = 0.05 * static_cast<double>(v);
+        const glm::dvec3 dir1(std::cos(a), std::sin(a), 0.3);
+        truth.push_back(tc::prolate_tensor(glm::normalize(dir1), 1.6e-3, 0.35e-3));
+        for (std::size_t k = 0; k < n; ++k) {
+            const double b = t.bvals[k] < 50 ? 0.0 : t.bvals[k];
+            dwi.data[k * voxels + v] = static_cast<float>(
+                800.0 * std::exp(-b * glm::dot(t.bvecs[k], truth.back().apply(t.bvecs[k]))));
+        }
+    }
+    ASSERT_TRUE(tc::write_nifti(dir + "/dwi.nii.gz", dwi));
+    const CommandResult r = run(fmt::format(
+        "{} fit --dwi {d}/dwi.nii.gz --bval {d}/dwi.bval --bvec {d}/dwi.bvec --method wls "
+        "--out-tensor {d}/t.nii.gz --out-fa {d}/fa.nii --out-evals {d}/l.nii.gz --out-v1 "
+        "{d}/v1.nii.gz",
+        TENSORCAST_SERVER_BIN, fmt::arg("d", dir)));
+    ASSERT_EQ(r.status, 0) << r.output;
+    EXPECT_NE(r.output.find("fitted 120 voxels (32 volumes, 2 b0) by wls"), std::string::npos)
+        << r.output;
+    auto tensor = tc::read_nifti(dir + "/t.nii.gz");
+    auto fa = tc::read_nifti(dir + "/fa.nii");
+    auto v1 = tc::read_nifti(dir + "/v1.nii.gz");
+    ASSERT_TRUE(tensor && fa && v1);
+    ASSERT_EQ(tensor->dims[3], 6);
+    for (std::size_t v = 0; v < voxels; ++v) {
+        const auto& d = truth[v];
+        const double want[6] = {d.xx, d.xy, d.xz, d.yy, d.yz, d.zz};  // FSL order
+        for (int k = 0; k < 6; ++k) {
+            ASSERT_NEAR(tensor->data[static_cast<std::size_t>(k) * voxels + v], want[k], 2e-8) << v;
+        }
+        ASSERT_NEAR(fa->data[v], tc::fractional_anisotropy(d), 1e-5);
+        const glm::dvec3 e(v1->data[v], v1->data[voxels + v], v1->data[2 * voxels + v]);
+        ASSERT_GT(std::abs(glm::dot(e, tc::eigen_jacobi(d).vectors[0])), 1.0 - 1e-6);
+    }
+    // Mismatched inputs are refused with a message naming the files.
+    const CommandResult bad =
+        run(fmt::format("{} fit --dwi {d}/dwi.nii.gz --bval {d}/dwi.bvec "
+                        "--bvec {d}/dwi.bvec --out-fa {d}/x.nii",
+                        TENSORCAST_SERVER_BIN, fmt::arg("d", dir)));
+    EXPECT_EQ(bad.status, 5) << bad.output;
+    EXPECT_NE(bad.output.find("dwi.bvec"), std::string::npos) << bad.output;
+    std::filesystem::remove_all(dir);
+}
+
+TEST(Fit, FitsTheRealPhilipsScan) {
+    const std::string data = TENSORCAST_SHARED_DATA_DIR "/philips_dwi";
+    if (!std::filesystem::exists(data + "/dwi.nii.gz")) {
+        GTEST_SKIP() << data << " is absent (the shared test data is not part of a clone)";
+    }
+    const std::string dir = temp_path("fitreal");
+    std::filesystem::create_directories(dir);
+    const CommandResult r = run(
+        fmt::format("{} fit --dwi {}/dwi.nii.gz --bval {}/dwi.bval --bvec {}/dwi.bvec --method ols "
+                    "--out-fa {d}/fa.nii.gz --out-evals {d}/l.nii.gz",
+                    TENSORCAST_SERVER_BIN, data, data, data, fmt::arg("d", dir)));
+    ASSERT_EQ(r.status, 0) << r.output;
+    std::printf("%s", r.output.c_str());
+    auto fa = tc::read_nifti(dir + "/fa.nii.gz");
+    ASSERT_TRUE(fa) << fa.error();
+    EXPECT_EQ(fa->dims[0], 112);
+    EXPECT_EQ(fa->dims[2], 32);
+    std::size_t high = 0;
+    for (float x : fa->data) {
+        ASSERT_TRUE(std::isfinite(x));
+        ASSERT_GE(x, 0.0f);
+        ASSERT_LE(x, 1.0f);
+        high += x > 0.5f;
+    }
+    // White matter of a 64 mm slab through the corpus callosum: thousands of voxels above 0.5.
+    EXPECT_GT(high, 2000u) << high;
+    std::filesystem::remove_all(dir);
 }
 
 }  // namespace
