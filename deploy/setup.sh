@@ -19,6 +19,7 @@ runtime_packages=(
 )
 test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format
+    mrtrix3                                     # reference tensor fit for the real-scan test
 )
 
 wanted=("${runtime_packages[@]}")

@@ -8,12 +8,14 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <iterator>
 
 #include <fmt/format.h>
+#include <glm/matrix.hpp>
 
 #include "core/dti_fit.hpp"
 #include "core/encoder.hpp"
@@ -353,6 +355,76 @@ TEST(Fit, FitsTheRealPhilipsScan) {
     }
     // White matter of a 64 mm slab through the corpus callosum: thousands of voxels above 0.5.
     EXPECT_GT(high, 2000u) << high;
+    std::filesystem::remove_all(dir);
+}
+
+TEST(Fit, AgreesWithMrtrixOnTheRealScan) {
+    const std::string data = TENSORCAST_SHARED_DATA_DIR "/philips_dwi";
+    if (!std::filesystem::exists(data + "/dwi.nii.gz")) {
+        GTEST_SKIP() << data << " is absent (the shared test data is not part of a clone)";
+    }
+    if (run("command -v dwi2tensor && command -v tensor2metric").status != 0) {
+        GTEST_SKIP()
+            << "MRtrix3 (Debian package mrtrix3) is not installed: no reference to compare";
+    }
+    const std::string dir = temp_path("mrtrix");
+    std::filesystem::create_directories(dir);
+    // MRtrix: plain OLS (-iter 0: no reweighting), tensor in scanner (RAS) space.
+    const CommandResult mr = run(fmt::format(
+        "dwi2tensor -quiet -force -ols -iter 0 -fslgrad {d}/dwi.bvec {d}/dwi.bval {d}/dwi.nii.gz "
+        "{o}/mr_tensor.nii && tensor2metric -quiet -force -fa {o}/mr_fa.nii -vector {o}/mr_v1.nii "
+        "-num 1 -modulate none {o}/mr_tensor.nii",
+        fmt::arg("d", data), fmt::arg("o", dir)));
+    ASSERT_EQ(mr.status, 0) << mr.output;
+    const CommandResult ours = run(fmt::format(
+        "{} fit --dwi {d}/dwi.nii.gz --bval {d}/dwi.bval --bvec {d}/dwi.bvec --method ols "
+        "--out-fa {o}/fa.nii --out-v1 {o}/v1.nii",
+        TENSORCAST_SERVER_BIN, fmt::arg("d", data), fmt::arg("o", dir)));
+    ASSERT_EQ(ours.status, 0) << ours.output;
+    auto fa = tc::read_nifti(dir + "/fa.nii"), mfa = tc::read_nifti(dir + "/mr_fa.nii");
+    auto v1 = tc::read_nifti(dir + "/v1.nii"), mv1 = tc::read_nifti(dir + "/mr_v1.nii");
+    auto dwi = tc::read_nifti(data + "/dwi.nii.gz");
+    ASSERT_TRUE(fa && mfa && v1 && mv1 && dwi);
+    const std::size_t n = fa->voxels_per_volume();
+    ASSERT_EQ(mfa->voxels_per_volume(), n);
+    // Our vectors are in the bvec frame (FSL: voxel axes, x negated when det > 0); MRtrix's
+    // in scanner space: v_world = R F v with R the affine's rotation, F = diag(-1, 1, 1) when
+    // det(R) > 0.
+    glm::dmat3 r(dwi->voxel_to_world);
+    for (int c = 0; c < 3; ++c)
+        r[c] = glm::normalize(r[c]);
+    glm::dmat3 flip(1.0);
+    if (glm::determinant(r) > 0)
+        flip[0][0] = -1.0;
+    const glm::dmat3 to_world = r * flip;
+    // White matter: FA >= 0.3 in MRtrix's fit, with a b0 signal well above the background.
+    std::vector<double> dfa, angle;
+    double b0_max = 0;
+    for (std::size_t i = 0; i < n; ++i)
+        b0_max = std::max<double>(b0_max, dwi->data[i]);
+    for (std::size_t i = 0; i < n; ++i) {
+        if (!(mfa->data[i] >= 0.3f && mfa->data[i] <= 1.0f) || dwi->data[i] < 0.05 * b0_max)
+            continue;
+        dfa.push_back(std::abs(double(fa->data[i]) - double(mfa->data[i])));
+        const glm::dvec3 a = glm::normalize(
+            to_world * glm::dvec3(v1->data[i], v1->data[n + i], v1->data[2 * n + i]));
+        const glm::dvec3 b(mv1->data[i], mv1->data[n + i], mv1->data[2 * n + i]);
+        angle.push_back(std::atan2(glm::length(glm::cross(a, b)), std::abs(glm::dot(a, b))) *
+                        180.0 / 3.14159265358979);
+    }
+    ASSERT_GT(dfa.size(), 1000u);
+    std::sort(dfa.begin(), dfa.end());
+    std::sort(angle.begin(), angle.end());
+    const double median_dfa = dfa[dfa.size() / 2];
+    const double p99_angle = angle[angle.size() * 99 / 100];
+    std::printf(
+        "vs MRtrix3 dwi2tensor -ols -iter 0 over %zu white-matter voxels: median |dFA| "
+        "%.2e, max |dFA| %.2e, 99th percentile v1 angle %.4f deg\n",
+        dfa.size(), median_dfa, dfa.back(), p99_angle);
+    // Same model, same data: agreement to float rounding (and MRtrix's b of 0.001-0.004 for
+    // the b0 volumes, which we treat as exactly 0).
+    EXPECT_LT(median_dfa, 1e-4);
+    EXPECT_LT(p99_angle, 0.5);
     std::filesystem::remove_all(dir);
 }
 
