@@ -111,19 +111,6 @@ vec3 tensor_eigen_robust(Tensor d, out vec3 e1, out bool valid) {
     return vec3(max(hi, ls), max(lo, ls), ls) * scale;
 }
 
-// FA from eigenvalues, as anisotropy() in core/tensor_solvers.hpp: negative values clamped to
-// 0 and everything at unit scale, so it holds from 1e-30 to 1e30.
-float tensor_fa_from_values(vec3 l) {
-    vec3 c = max(l, vec3(0.0));
-    float s = max(c.x, max(c.y, c.z));
-    if (!(s > 0.0)) {
-        return 0.0;
-    }
-    vec3 n = c / s;
-    vec3 dev = n - vec3((n.x + n.y + n.z) / 3.0);
-    return clamp(sqrt(1.5) * length(dev) / length(n), 0.0, 1.0);
-}
-
 // ---- the renderer's major eigenvector; mirrors major_eigenvector in tensor_solvers.hpp ----
 
 // The largest cross product of two rows of (A - l I), normalised; false when all vanish
@@ -178,3 +165,70 @@ vec3 tensor_major_vector(Tensor a) {
     }
     return vec3(1.0, 0.0, 0.0);
 }
+
+// ---- Hasan et al. 2001, as the paper uses it; mirrors eigen_hasan (kept for comparison) ----
+
+vec3 tensor_eigen_hasan(Tensor d, out vec3 e1, out bool valid) {
+    float xx = d.diag.x, yy = d.diag.y, zz = d.diag.z;
+    float xy = d.off.x, xz = d.off.y, yz = d.off.z;
+    float i1 = xx + yy + zz;
+    float i2 = xx * yy + xx * zz + yy * zz - (xy * xy + xz * xz + yz * yz);
+    float i3 = xx * yy * zz + 2.0 * xy * xz * yz - (zz * xy * xy + yy * xz * xz + xx * yz * yz);
+    float v = (i1 / 3.0) * (i1 / 3.0) - i2 / 3.0;
+    float s = (i1 / 3.0) * (i1 / 3.0) * (i1 / 3.0) - i1 * i2 / 6.0 + i3 / 2.0;
+    float phi = acos((s / v) * sqrt(1.0 / v)) / 3.0;
+    float sv = 2.0 * sqrt(v);
+    const float kThirdPi = 1.0471975511965976;
+    vec3 l = vec3(i1 / 3.0 + sv * cos(phi), i1 / 3.0 - sv * cos(kThirdPi + phi),
+                  i1 / 3.0 - sv * cos(kThirdPi - phi));
+    float a = xx - l.x, b = yy - l.x, c = zz - l.x;
+    vec3 e = vec3((xy * yz - b * xz) * (xz * yz - c * xy), (xz * yz - c * xy) * (xz * xy - a * yz),
+                  (xy * yz - b * xz) * (xz * xy - a * yz));
+    e1 = e / length(e);
+    valid = !(any(isnan(l)) || any(isinf(l)) || any(isnan(e1)) || any(isinf(e1)));
+    return l;
+}
+
+// ---- measures, smooth steps, the directional filter; mirror core/tensor_solvers.hpp ----
+
+struct Anisotropy {
+    float fa, ra, cl, cp, cs, md;
+};
+
+// From eigenvalues (descending); negative values clamped to 0 except in MD; RA after Basser &
+// Pierpaoli; Westin's measures normalised by the trace.
+Anisotropy tensor_anisotropy(vec3 values) {
+    Anisotropy o = Anisotropy(0.0, 0.0, 0.0, 0.0, 0.0, (values.x + values.y + values.z) / 3.0);
+    vec3 l = max(values, vec3(0.0));
+    float s = max(l.x, max(l.y, l.z));
+    if (!(s > 0.0) || isinf(s)) {
+        return o;
+    }
+    vec3 n = l / s;
+    float mean = (n.x + n.y + n.z) / 3.0;
+    float devn = length(n - vec3(mean));
+    o.fa = clamp(sqrt(1.5) * devn / length(n), 0.0, 1.0);
+    o.ra = mean > 0.0 ? devn / (sqrt(3.0) * mean) : 0.0;
+    float tr = n.x + n.y + n.z;
+    o.cl = (n.x - n.y) / tr;
+    o.cp = 2.0 * (n.y - n.z) / tr;
+    o.cs = 3.0 * n.z / tr;
+    return o;
+}
+
+float smoothstep_9(float x) {
+    x = clamp(x, 0.0, 1.0);
+    float x5 = x * x * x * x * x;
+    return x5 * (126.0 + x * (-420.0 + x * (540.0 + x * (-315.0 + x * 70.0))));
+}
+
+// f(|<e1, v>|): 1 along v, 0 beyond cutoff_deg; `sharpness` is the fraction of the cone over
+// which it falls; degree9 selects the degree-9 step over the cubic.
+float direction_weight(vec3 e1, vec3 v, float cutoff_deg, float sharpness, bool degree9) {
+    float c = clamp(abs(dot(e1, v)), 0.0, 1.0);
+    float cut = cos(radians(cutoff_deg));
+    float x = (c - cut) / (max(sharpness, 1e-6) * (1.0 - cut));
+    return degree9 ? smoothstep_9(x) : smoothstep(0.0, 1.0, x);
+}
+
+vec3 mirror_sagittal(vec3 v) { return vec3(-v.x, v.y, v.z); }

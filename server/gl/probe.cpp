@@ -1,6 +1,7 @@
 #include "gl/probe.hpp"
 
 #include <chrono>
+#include <vector>
 
 #include <fmt/format.h>
 
@@ -9,8 +10,11 @@
 
 namespace tc::gl {
 
-std::expected<EigenProbe, std::string> EigenProbe::create() {
-    auto src = assemble_shader(ShaderLibrary::embedded(), "probe_eigen.comp");
+std::expected<EigenProbe, std::string> EigenProbe::create(ProbeSolver solver) {
+    std::vector<ShaderDefine> defines;
+    if (solver == ProbeSolver::hasan)
+        defines.push_back({"PROBE_HASAN", ""});
+    auto src = assemble_shader(ShaderLibrary::embedded(), "probe_eigen.comp", defines);
     if (!src)
         return std::unexpected(src.error());
     auto shader = compile_shader(GL_COMPUTE_SHADER, *src);
@@ -45,7 +49,7 @@ std::expected<std::vector<ProbeResult>, std::string> EigenProbe::run(
     Buffer input = make_buffer(), output = make_buffer();
     glNamedBufferStorage(input.name(), static_cast<GLsizeiptr>(in.size() * sizeof(float)),
                          in.data(), 0);
-    glNamedBufferStorage(output.name(), static_cast<GLsizeiptr>(n) * 8 * sizeof(float), nullptr,
+    glNamedBufferStorage(output.name(), static_cast<GLsizeiptr>(n) * 16 * sizeof(float), nullptr,
                          GL_MAP_READ_BIT);
     glUseProgram(program_.name());
     glProgramUniform1ui(program_.name(), count_location_, n);
@@ -59,7 +63,7 @@ std::expected<std::vector<ProbeResult>, std::string> EigenProbe::run(
         *gpu_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0)
                       .count();
     }
-    std::vector<float> out(static_cast<std::size_t>(n) * 8);
+    std::vector<float> out(static_cast<std::size_t>(n) * 16);
     glGetNamedBufferSubData(output.name(), 0, static_cast<GLsizeiptr>(out.size() * sizeof(float)),
                             out.data());
     glBindBufferBase(GL_SHADER_STORAGE_BUFFER, 0, 0);
@@ -68,8 +72,18 @@ std::expected<std::vector<ProbeResult>, std::string> EigenProbe::run(
         return std::unexpected(e.error());
     std::vector<ProbeResult> results(n);
     for (std::size_t i = 0; i < n; ++i) {
-        const float* o = &out[i * 8];
-        results[i] = {{o[0], o[1], o[2]}, o[3] > 0.5f, {o[4], o[5], o[6]}, o[7]};
+        const float* o = &out[i * 16];
+        results[i] = {{o[0], o[1], o[2]},
+                      o[3] > 0.5f,
+                      {o[4], o[5], o[6]},
+                      o[7],
+                      o[8],
+                      o[9],
+                      o[10],
+                      o[11],
+                      o[12],
+                      o[13],
+                      o[14]};
     }
     return results;
 }

@@ -16,14 +16,19 @@ struct ProbeResult {
     glm::vec3 values{0.0f};  // descending
     bool valid = false;
     glm::vec3 e1{0.0f};
-    float fa = 0.0f;
+    float fa = 0, ra = 0, cl = 0, cp = 0, cs = 0, md = 0;
+    /// direction_weight(e1, +z, 30 degrees, sharpness 0.5) with the cubic / degree-9 step.
+    float weight_cubic = 0, weight_degree9 = 0;
 };
+
+enum class ProbeSolver { robust, hasan };
 
 class EigenProbe {
   public:
     /// Needs a current context (4.3+: compute shaders).
-    static std::expected<EigenProbe, std::string> create();
-    /// Runs eigen_robust (GLSL) over `tensors`; `gpu_ms` receives the dispatch time.
+    static std::expected<EigenProbe, std::string> create(ProbeSolver solver = ProbeSolver::robust);
+    /// Runs the GLSL solver, measures and filter over `tensors`; `gpu_ms` receives the
+    /// dispatch time.
     std::expected<std::vector<ProbeResult>, std::string> run(
         const std::vector<Tensor6<float>>& tensors, double* gpu_ms = nullptr) const;
 

@@ -16,8 +16,9 @@ namespace {
 
 struct Gpu {
     std::optional<EglPlatform> platform;
-    std::optional<EigenProbe> probe;
-    std::string failure;
+    std::optional<EigenProbe> probe, hasan;
+    std::string failure;        // no context: skip (fail under TENSORCAST_REQUIRE_GL)
+    std::string probe_failure;  // the GLSL did not build: always a failure
 };
 
 Gpu& gpu() {
@@ -29,12 +30,20 @@ Gpu& gpu() {
             return x;
         }
         x->platform.emplace(std::move(*p));
+        // A context exists from here on: a probe that fails to build is a test failure, not a
+        // reason to skip.
         auto probe = EigenProbe::create();
         if (!probe) {
-            x->failure = probe.error();
+            x->probe_failure = probe.error();
             return x;
         }
         x->probe.emplace(std::move(*probe));
+        auto hasan = EigenProbe::create(ProbeSolver::hasan);
+        if (!hasan) {
+            x->probe_failure = hasan.error();
+            return x;
+        }
+        x->hasan.emplace(std::move(*hasan));
         return x;
     }();
     return *g;
@@ -130,6 +139,79 @@ TEST(GpuNumerics, NonFiniteAndDenormalInput) {
     // Denormals may be flushed to zero on a GPU: either way the result is valid and finite.
     EXPECT_TRUE((*out)[3].valid);
     EXPECT_TRUE((*out)[4].valid);
+}
+
+TEST(GpuNumerics, MeasuresAndDirectionalFilterMatchTheCpu) {
+    REQUIRE_GPU();
+    const auto cases = make_cases();
+    std::vector<Tensor6<float>> in;
+    for (const auto& c : cases)
+        in.push_back(cast_tensor<float>(c.tensor));
+    auto out = gpu().probe->run(in);
+    ASSERT_TRUE(out) << out.error();
+    double worst_measure = 0, worst_weight = 0;
+    for (std::size_t i = 0; i < in.size(); ++i) {
+        const ProbeResult& g = (*out)[i];
+        // The CPU measures of the GPU's own eigenvalues: this checks the GLSL measures alone.
+        const auto a = anisotropy(glm::dvec3(g.values));
+        const double big =
+            std::max({std::abs(double(g.values.x)), std::abs(double(g.values.z)), 1e-300});
+        for (double d : {a.fa - g.fa, a.ra - g.ra, a.cl - g.cl, a.cp - g.cp, a.cs - g.cs}) {
+            worst_measure = std::max(worst_measure, std::abs(d));
+        }
+        worst_measure = std::max(worst_measure, std::abs(a.md - g.md) / big);
+        const glm::dvec3 e(g.e1);
+        const glm::dvec3 z(0, 0, 1);
+        worst_weight = std::max(
+            {worst_weight,
+             std::abs(direction_weight(e, z, 30.0, 0.5, SmoothStep::cubic) - g.weight_cubic),
+             std::abs(direction_weight(e, z, 30.0, 0.5, SmoothStep::degree9) - g.weight_degree9)});
+    }
+    std::printf("GLSL measures vs C++ on the same eigenvalues: worst %.2e; filter weights: %.2e\n",
+                worst_measure, worst_weight);
+    // fp32 with not-correctly-rounded sqrt/division: a few ulps of values of order 1. The
+    // weights pass through a cosine and a division by (1 - cos 30 deg) = 0.134.
+    EXPECT_LT(worst_measure, 2e-6);
+    EXPECT_LT(worst_weight, 1e-4);
+}
+
+TEST(GpuNumerics, HasanOnTheGpuIsMeasuredToo) {
+    REQUIRE_GPU();
+    const auto cases = make_cases();
+    std::vector<Tensor6<float>> in;
+    for (const auto& c : cases)
+        in.push_back(cast_tensor<float>(c.tensor));
+    auto out = gpu().hasan->run(in);
+    ASSERT_TRUE(out) << out.error();
+    std::map<std::string, std::pair<int, int>> failed;  // class -> (failed, total)
+    std::map<std::string, double> worst;
+    for (std::size_t i = 0; i < in.size(); ++i) {
+        auto& f = failed[cases[i].klass];
+        ++f.second;
+        const ProbeResult& g = (*out)[i];
+        const bool finite = std::isfinite(g.values.x) && std::isfinite(g.e1.x);
+        if (!g.valid || !finite) {
+            ++f.first;
+            continue;
+        }
+        const auto& t = in[i];
+        const JacobiResult ref = eigen_jacobi({t.xx, t.xy, t.xz, t.yy, t.yz, t.zz});
+        const double big = std::max({std::abs(ref.values.x), std::abs(ref.values.z), 1e-300});
+        for (int k = 0; k < 3; ++k) {
+            worst[cases[i].klass] = std::max(worst[cases[i].klass],
+                                             std::abs(double(g.values[k]) - ref.values[k]) / big);
+        }
+    }
+    std::printf("Hasan on the GPU: class | worst eigenvalue error | failed/total\n");
+    int total_failed = 0;
+    for (const auto& [k, f] : failed) {
+        std::printf("  %-18s | %9.2e | %d/%d\n", k.c_str(), worst[k], f.first, f.second);
+        total_failed += f.first;
+    }
+    // Kept for comparison, not for rendering: it must at least fail where the CPU form does
+    // (isotropic input has v = 0).
+    EXPECT_EQ(failed["isotropic"].first, failed["isotropic"].second);
+    EXPECT_GT(total_failed, 0);
 }
 
 }  // namespace
