@@ -34,6 +34,32 @@ vec3 tensor_any_orthogonal(vec3 n) {
     return normalize(cross(n, axis));
 }
 
+// The largest cross product of two rows of (A - l I), normalised; false when all vanish
+// relative to p (l is then a repeated root).
+bool tensor_null_vector(Tensor a, float l, float p, out vec3 v) {
+    vec3 r0 = vec3(a.diag.x - l, a.off.x, a.off.y);
+    vec3 r1 = vec3(a.off.x, a.diag.y - l, a.off.z);
+    vec3 r2 = vec3(a.off.y, a.off.z, a.diag.z - l);
+    vec3 c01 = cross(r0, r1), c02 = cross(r0, r2), c12 = cross(r1, r2);
+    float n01 = dot(c01, c01), n02 = dot(c02, c02), n12 = dot(c12, c12);
+    vec3 best = c01;
+    float bn = n01;
+    if (n02 > bn) {
+        best = c02;
+        bn = n02;
+    }
+    if (n12 > bn) {
+        best = c12;
+        bn = n12;
+    }
+    v = vec3(1.0, 0.0, 0.0);
+    if (!(bn > 64.0 * 1.1920929e-7 * p * p * p * p)) {
+        return false;
+    }
+    v = best * inversesqrt(bn);
+    return true;
+}
+
 vec3 tensor_apply(Tensor d, vec3 v) {
     return vec3(d.diag.x * v.x + d.off.x * v.y + d.off.y * v.z,
                 d.off.x * v.x + d.diag.y * v.y + d.off.z * v.z,
@@ -76,22 +102,8 @@ vec3 tensor_eigen_robust(Tensor d, out vec3 e1, out bool valid) {
     float x = simple_is_major ? 2.0 * cos(phi) : 2.0 * cos(phi + kTwoThirdsPi);
     x -= (x * x * x - 3.0 * x - det) / (3.0 * x * x - 3.0);
     float ls = m + p * x;
-    vec3 r0 = vec3(a.diag.x - ls, a.off.x, a.off.y);
-    vec3 r1 = vec3(a.off.x, a.diag.y - ls, a.off.z);
-    vec3 r2 = vec3(a.off.y, a.off.z, a.diag.z - ls);
-    vec3 c01 = cross(r0, r1), c02 = cross(r0, r2), c12 = cross(r1, r2);
-    float n01 = dot(c01, c01), n02 = dot(c02, c02), n12 = dot(c12, c12);
-    vec3 vs = c01;
-    float bn = n01;
-    if (n02 > bn) {
-        vs = c02;
-        bn = n02;
-    }
-    if (n12 > bn) {
-        vs = c12;
-        bn = n12;
-    }
-    vs = bn > 0.0 ? vs * inversesqrt(bn) : vec3(1.0, 0.0, 0.0);
+    vec3 vs;  // +x if the row cross products vanish (cannot happen for the separated root)
+    tensor_null_vector(a, ls, p, vs);
     vec3 u = tensor_any_orthogonal(vs);
     vec3 w = cross(vs, u);
     float muu = dot(u, tensor_apply(a, u));
@@ -113,31 +125,6 @@ vec3 tensor_eigen_robust(Tensor d, out vec3 e1, out bool valid) {
 
 // ---- the renderer's major eigenvector; mirrors major_eigenvector in tensor_solvers.hpp ----
 
-// The largest cross product of two rows of (A - l I), normalised; false when all vanish
-// relative to p (l is then a repeated root).
-bool tensor_null_vector(Tensor a, float l, float p, out vec3 v) {
-    vec3 r0 = vec3(a.diag.x - l, a.off.x, a.off.y);
-    vec3 r1 = vec3(a.off.x, a.diag.y - l, a.off.z);
-    vec3 r2 = vec3(a.off.y, a.off.z, a.diag.z - l);
-    vec3 c01 = cross(r0, r1), c02 = cross(r0, r2), c12 = cross(r1, r2);
-    float n01 = dot(c01, c01), n02 = dot(c02, c02), n12 = dot(c12, c12);
-    vec3 best = c01;
-    float bn = n01;
-    if (n02 > bn) {
-        best = c02;
-        bn = n02;
-    }
-    if (n12 > bn) {
-        best = c12;
-        bn = n12;
-    }
-    v = vec3(1.0, 0.0, 0.0);
-    if (!(bn > 64.0 * 1.1920929e-7 * p * p * p * p)) {
-        return false;
-    }
-    v = best * inversesqrt(bn);
-    return true;
-}
 
 // Only the major eigenvector, for colour, of a unit-scale tensor (see tensor_fa): +x for
 // isotropic and zero input; for a repeated major root (oblate), a unit vector orthogonal to

@@ -53,6 +53,32 @@ glm::vec<3, T> any_orthogonal(const glm::vec<3, T>& n) {
     return glm::normalize(glm::cross(n, axis));
 }
 
+/// The largest cross product of two rows of (A - l I), normalised; false when all vanish
+/// relative to p (then l is a repeated root of A).
+template <class T>
+bool null_vector(const Tensor6<T>& a, T l, T p, glm::vec<3, T>& out) {
+    const glm::vec<3, T> r0{a.xx - l, a.xy, a.xz};
+    const glm::vec<3, T> r1{a.xy, a.yy - l, a.yz};
+    const glm::vec<3, T> r2{a.xz, a.yz, a.zz - l};
+    const glm::vec<3, T> c01 = glm::cross(r0, r1), c02 = glm::cross(r0, r2),
+                         c12 = glm::cross(r1, r2);
+    const T n01 = glm::dot(c01, c01), n02 = glm::dot(c02, c02), n12 = glm::dot(c12, c12);
+    glm::vec<3, T> best = c01;
+    T bn = n01;
+    if (n02 > bn) {
+        best = c02;
+        bn = n02;
+    }
+    if (n12 > bn) {
+        best = c12;
+        bn = n12;
+    }
+    if (!(bn > T(64) * std::numeric_limits<T>::epsilon() * p * p * p * p))
+        return false;
+    out = best / std::sqrt(bn);
+    return true;
+}
+
 }  // namespace detail
 
 /// Hasan, Basser, Parker, Alexander (2001), "Analytical computation of the eigenvalues and
@@ -133,24 +159,9 @@ EigenResult<T> eigen_robust(const Tensor6<T>& d) {
                           : T(2) * std::cos(phi + T(2) * std::numbers::pi_v<T> / T(3));
     x -= (x * x * x - T(3) * x - det) / (T(3) * x * x - T(3));
     const T ls = m + p * x;
-    // Its eigenvector: the largest cross product of two rows of (A - ls I), which has rank 2.
-    const glm::vec<3, T> r0{a.xx - ls, a.xy, a.xz};
-    const glm::vec<3, T> r1{a.xy, a.yy - ls, a.yz};
-    const glm::vec<3, T> r2{a.xz, a.yz, a.zz - ls};
-    const glm::vec<3, T> c01 = glm::cross(r0, r1), c02 = glm::cross(r0, r2),
-                         c12 = glm::cross(r1, r2);
-    const T n01 = glm::dot(c01, c01), n02 = glm::dot(c02, c02), n12 = glm::dot(c12, c12);
-    glm::vec<3, T> vs = c01;
-    T bn = n01;
-    if (n02 > bn) {
-        vs = c02;
-        bn = n02;
-    }
-    if (n12 > bn) {
-        vs = c12;
-        bn = n12;
-    }
-    vs = bn > T(0) ? vs / std::sqrt(bn) : glm::vec<3, T>(1, 0, 0);
+    // Its eigenvector: the best row cross product of (A - ls I), which has rank 2 here.
+    glm::vec<3, T> vs(1, 0, 0);
+    detail::null_vector(a, ls, p, vs);
     // The other two from the 2x2 problem on the orthogonal complement (u, w) of vs, with the
     // stable symmetric 2x2 formula: accurate to eps even when they coincide.
     const glm::vec<3, T> u = detail::any_orthogonal(vs);
@@ -173,36 +184,6 @@ EigenResult<T> eigen_robust(const Tensor6<T>& d) {
     }
     return r;
 }
-
-namespace detail {
-
-/// The largest cross product of two rows of (A - l I), normalised; false when all vanish
-/// relative to p (then l is a repeated root of A).
-template <class T>
-bool null_vector(const Tensor6<T>& a, T l, T p, glm::vec<3, T>& out) {
-    const glm::vec<3, T> r0{a.xx - l, a.xy, a.xz};
-    const glm::vec<3, T> r1{a.xy, a.yy - l, a.yz};
-    const glm::vec<3, T> r2{a.xz, a.yz, a.zz - l};
-    const glm::vec<3, T> c01 = glm::cross(r0, r1), c02 = glm::cross(r0, r2),
-                         c12 = glm::cross(r1, r2);
-    const T n01 = glm::dot(c01, c01), n02 = glm::dot(c02, c02), n12 = glm::dot(c12, c12);
-    glm::vec<3, T> best = c01;
-    T bn = n01;
-    if (n02 > bn) {
-        best = c02;
-        bn = n02;
-    }
-    if (n12 > bn) {
-        best = c12;
-        bn = n12;
-    }
-    if (!(bn > T(64) * std::numeric_limits<T>::epsilon() * p * p * p * p))
-        return false;
-    out = best / std::sqrt(bn);
-    return true;
-}
-
-}  // namespace detail
 
 /// Only the major eigenvector, as the ray caster needs for colour: cheaper than eigen_robust
 /// (no eigenvalue pair, no Newton step, no atan). When q >= 0 the major root is the separated
