@@ -9,6 +9,18 @@ namespace {
 
 using nlohmann::json;
 
+/// Runs a decoder of a server reply; a field of the wrong type (a json exception) becomes an
+/// error instead of taking the client down.
+template <class T>
+std::expected<T, std::string> guarded(std::expected<T, std::string> (*decode)(const json&),
+                                      const json& j) {
+    try {
+        return decode(j);
+    } catch (const json::exception& e) {
+        return std::unexpected(std::string("malformed reply: ") + e.what());
+    }
+}
+
 std::unexpected<ProtocolError> fail(ErrorCode code, std::string message,
                                     std::optional<std::uint64_t> seq = std::nullopt,
                                     std::string field = {}) {
@@ -305,11 +317,7 @@ std::expected<Welcome, std::string> welcome_from_json_unchecked(const json& j) {
 }  // namespace
 
 std::expected<Welcome, std::string> welcome_from_json(const json& j) {
-    try {  // a field of the wrong type must not take the client down
-        return welcome_from_json_unchecked(j);
-    } catch (const json::exception& e) {
-        return std::unexpected(std::string("malformed reply: ") + e.what());
-    }
+    return guarded(welcome_from_json_unchecked, j);
 }
 
 namespace {
@@ -348,11 +356,7 @@ std::expected<Loaded, std::string> loaded_from_json_unchecked(const json& j) {
 }  // namespace
 
 std::expected<Loaded, std::string> loaded_from_json(const json& j) {
-    try {  // a field of the wrong type must not take the client down
-        return loaded_from_json_unchecked(j);
-    } catch (const json::exception& e) {
-        return std::unexpected(std::string("malformed reply: ") + e.what());
-    }
+    return guarded(loaded_from_json_unchecked, j);
 }
 
 namespace {
@@ -375,11 +379,7 @@ std::expected<ProtocolError, std::string> error_from_json_unchecked(const json& 
 }  // namespace
 
 std::expected<ProtocolError, std::string> error_from_json(const json& j) {
-    try {  // a field of the wrong type must not take the client down
-        return error_from_json_unchecked(j);
-    } catch (const json::exception& e) {
-        return std::unexpected(std::string("malformed reply: ") + e.what());
-    }
+    return guarded(error_from_json_unchecked, j);
 }
 
 }  // namespace tc::protocol

@@ -61,9 +61,7 @@ Gpu& gpu() {
 TEST(GpuNumerics, RobustSolverAtTheExtremes) {
     REQUIRE_GPU();
     const auto cases = make_cases();
-    std::vector<Tensor6<float>> in;
-    for (const auto& c : cases)
-        in.push_back(cast_tensor<float>(c.tensor));
+    const std::vector<Tensor6<float>> in = float_inputs(cases);
     double ms = 0.0;
     auto out = gpu().probe->run(in, &ms);
     ASSERT_TRUE(out) << out.error();
@@ -144,9 +142,7 @@ TEST(GpuNumerics, NonFiniteAndDenormalInput) {
 TEST(GpuNumerics, MeasuresAndDirectionalFilterMatchTheCpu) {
     REQUIRE_GPU();
     const auto cases = make_cases();
-    std::vector<Tensor6<float>> in;
-    for (const auto& c : cases)
-        in.push_back(cast_tensor<float>(c.tensor));
+    const std::vector<Tensor6<float>> in = float_inputs(cases);
     auto out = gpu().probe->run(in);
     ASSERT_TRUE(out) << out.error();
     double worst_measure = 0, worst_weight = 0;
@@ -178,9 +174,7 @@ TEST(GpuNumerics, MeasuresAndDirectionalFilterMatchTheCpu) {
 TEST(GpuNumerics, HasanOnTheGpuIsMeasuredToo) {
     REQUIRE_GPU();
     const auto cases = make_cases();
-    std::vector<Tensor6<float>> in;
-    for (const auto& c : cases)
-        in.push_back(cast_tensor<float>(c.tensor));
+    const std::vector<Tensor6<float>> in = float_inputs(cases);
     auto out = gpu().hasan->run(in);
     ASSERT_TRUE(out) << out.error();
     std::map<std::string, std::pair<int, int>> failed;  // class -> (failed, total)

@@ -75,4 +75,11 @@ Tensor6<T> cast_tensor(const Tensor6<double>& d) {
             static_cast<T>(d.yy), static_cast<T>(d.yz), static_cast<T>(d.zz)};
 }
 
+/// The cases' tensors rounded to float: the input of the float and GPU solvers.
+inline std::vector<Tensor6<float>> float_inputs(const std::vector<Case>& cases) {
+    std::vector<Tensor6<float>> in;
+    for (const auto& c : cases)
+        in.push_back(cast_tensor<float>(c.tensor));
+    return in;
+}
 }  // namespace tc
