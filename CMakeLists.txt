@@ -13,6 +13,12 @@ option(TENSORCAST_SANITIZE
        OFF)
 option(TENSORCAST_BUILD_TESTS "Build the test suite" ON)
 option(TENSORCAST_BUILD_BENCHMARKS "Build the benchmarks" ON)
+option(TENSORCAST_FUZZ
+       "Build only the libFuzzer targets (tests/fuzz; needs Clang: CXX=clang++-19 CC=clang-19)" OFF)
+if(TENSORCAST_FUZZ AND NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
+    message(FATAL_ERROR "TENSORCAST_FUZZ needs Clang (libFuzzer): configure a fresh build folder "
+                        "with CXX=clang++-19 CC=clang-19")
+endif()
 
 if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
     set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type" FORCE)
@@ -41,9 +47,20 @@ pkg_check_modules(OpenImageIO REQUIRED IMPORTED_TARGET OpenImageIO)
 # command-line tools).
 find_path(NIFTI_INCLUDE_DIR nifti2_io.h PATH_SUFFIXES nifti REQUIRED)
 find_library(NIFTI2_LIBRARY nifti2 REQUIRED)
+find_library(ZNZ_LIBRARY znz REQUIRED)  # nifticlib's (gzip) file layer, read directly
 add_library(tensorcast_nifti INTERFACE)
 target_include_directories(tensorcast_nifti SYSTEM INTERFACE "${NIFTI_INCLUDE_DIR}")
-target_link_libraries(tensorcast_nifti INTERFACE "${NIFTI2_LIBRARY}")
+target_link_libraries(tensorcast_nifti INTERFACE "${NIFTI2_LIBRARY}" "${ZNZ_LIBRARY}")
+# Teem (NRRD volumes): found directly too (Debian's TeemConfig.cmake is not usable as is).
+# libteem.so records its own png/zlib/bzip2 dependencies; zlib and bzip2 are also used directly
+# (nrrd_io.cpp checks compressed data before Teem reads it), libm for Teem's math.
+find_path(TEEM_INCLUDE_DIR teem/nrrd.h REQUIRED)
+find_library(TEEM_LIBRARY teem REQUIRED)
+find_package(ZLIB REQUIRED)
+find_package(BZip2 REQUIRED)
+add_library(tensorcast_teem INTERFACE)
+target_include_directories(tensorcast_teem SYSTEM INTERFACE "${TEEM_INCLUDE_DIR}")
+target_link_libraries(tensorcast_teem INTERFACE "${TEEM_LIBRARY}" ZLIB::ZLIB BZip2::BZip2 m)
 
 # GLVND: libOpenGL (core GL entry points) + libEGL; no GLX, no window system.
 set(OpenGL_GL_PREFERENCE GLVND)
@@ -54,6 +71,12 @@ add_library(tensorcast_warnings INTERFACE)
 target_link_libraries(tensorcast_warnings INTERFACE fmt::fmt)
 target_compile_definitions(tensorcast_warnings INTERFACE GLM_FORCE_XYZW_ONLY GLM_ENABLE_EXPERIMENTAL
                                                          TENSORCAST_VERSION="${PROJECT_VERSION}")
+
+if(TENSORCAST_FUZZ)
+    # Only the fuzz targets (their own subset of tensorcast_core, instrumented for libFuzzer).
+    add_subdirectory(tests/fuzz)
+    return()
+endif()
 
 add_subdirectory(shaders)
 add_subdirectory(protocol)

@@ -10,16 +10,22 @@ build_packages=(
     nlohmann-json3-dev libfmt-dev libglm-dev    # JSON, formatting (libstdc++ 12 lacks <format>), math
     libopenimageio-dev                          # PNG/JPEG encoding
     libnifti2-dev                               # NIfTI-1/2 volumes (nifticlib)
+    libteem-dev                                 # NRRD volumes (Teem's nrrd library)
+    zlib1g-dev libbz2-dev                       # checking NRRD gzip/bzip2 data before Teem
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
     libegl-mesa0 libgl1-mesa-dri                # Mesa: llvmpipe when no GPU is present
     libnifti2-2                                 # nifticlib runtime
+    libteem2                                    # Teem runtime (NRRD)
 )
 test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format
     mrtrix3                                     # reference tensor fit for the real-scan test
+    mricron-data                                # the Colin27 T1 (ch2.nii.gz) the MRI tests load
+    # libFuzzer (tests/fuzz); clang 19 because clang 14 cannot compile libstdc++ 12's <expected>
+    clang-19 libclang-rt-19-dev
 )
 
 wanted=("${runtime_packages[@]}")

@@ -4,7 +4,8 @@
 #   - a warnings-as-errors build with every test: unit, protocol, GL (llvmpipe), end to end,
 #     and a benchmark smoke run,
 #   - an AddressSanitizer + UndefinedBehaviorSanitizer build of everything that needs no GL
-#     context (unit and protocol tests), run under the sanitizers.
+#     context (unit and protocol tests), run under the sanitizers,
+#   - a short libFuzzer run of the volume header and gradient-table parsers (tests/fuzz/run.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash deploy/setup.sh
@@ -24,5 +25,7 @@ TENSORCAST_BUILD_DIR=build-asan bash deploy/build.sh -DTENSORCAST_WERROR=ON -DTE
 export TENSORCAST_REQUIRE_GL=1
 echo "== tests under ASan + UBSan"
 ctest --test-dir build-asan --output-on-failure -j "$jobs" --timeout 300
+echo "== fuzz (libFuzzer, clang 19: NIfTI/NRRD headers, gradient tables; ~1 min)"
+bash tests/fuzz/run.sh
 echo "== all tests"
 ctest --test-dir build --output-on-failure -j "$jobs" --timeout 300

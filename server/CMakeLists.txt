@@ -7,13 +7,16 @@ add_library(tensorcast_core STATIC
     core/encoder.cpp
     core/log.cpp
     core/nifti_io.cpp
+    core/nrrd_io.cpp
     core/phantom.cpp
     core/shader_source.cpp
-    core/volume.cpp)
+    core/volume.cpp
+    core/volume_file.cpp
+    core/volume_loader.cpp)
 target_include_directories(tensorcast_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_core
     PUBLIC tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
-    PRIVATE PkgConfig::OpenImageIO tensorcast_nifti)
+    PRIVATE PkgConfig::OpenImageIO tensorcast_nifti tensorcast_teem)
 
 # tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL).
 add_library(tensorcast_net STATIC net/render_service.cpp net/server.cpp)

@@ -26,11 +26,13 @@ tc_add_test(unit_tests unit
         unit/encoder_test.cpp
         unit/frame_test.cpp
         unit/nifti_io_test.cpp
+        unit/nrrd_io_test.cpp
         unit/gl_objects_test.cpp
         unit/phantom_test.cpp
         unit/protocol_test.cpp
         unit/shader_source_test.cpp
         unit/tensor_math_test.cpp
+        unit/volume_loader_test.cpp
     LIBS tensorcast_core OpenGL::OpenGL)
 
 # Tensor numerics at the extremes (CPU float and double; the GPU probe joins later).
@@ -77,6 +79,8 @@ if(NOT TENSORCAST_SANITIZE)
         find_package(benchmark REQUIRED)
         add_executable(render_bench bench/render_bench.cpp)
         target_link_libraries(render_bench PRIVATE tensorcast_gl benchmark::benchmark)
+        target_compile_definitions(render_bench PRIVATE
+            TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
         # A smoke run keeps the benchmark working; real figures come from running it by hand.
         add_test(NAME bench_smoke COMMAND render_bench --benchmark_min_time=0.01
                  --benchmark_filter=BM_Render/512)

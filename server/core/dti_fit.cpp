@@ -129,10 +129,17 @@ std::expected<TensorFitter, std::string> TensorFitter::create(const GradientTabl
             continue;
         }
         const double len = glm::length(table.bvecs[i]);
-        if (!(len > 0.5)) {
+        if (!(len > 0.0)) {
             return std::unexpected(
-                fmt::format("volume {}: b = {} s/mm^2 but the gradient direction has length {:.3g}",
-                            i, b, len));
+                fmt::format("volume {}: b = {} s/mm^2 but the gradient direction is zero", i, b));
+        }
+        // Text files round to a few digits; anything further from unit length is an error in
+        // the table (or b-value scaling by |g|^2, which this reader does not guess at).
+        if (std::abs(len - 1.0) > kUnitTolerance) {
+            return std::unexpected(fmt::format(
+                "volume {}: b = {} s/mm^2 but the gradient direction ({:.4g}, {:.4g}, {:.4g}) "
+                "has length {:.4g}, not 1 (within {})",
+                i, b, table.bvecs[i].x, table.bvecs[i].y, table.bvecs[i].z, len, kUnitTolerance));
         }
         const glm::dvec3 g = table.bvecs[i] / len;
         f.rows_.push_back({1, -b * g.x * g.x, -b * g.y * g.y, -b * g.z * g.z, -2 * b * g.x * g.y,

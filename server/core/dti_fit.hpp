@@ -42,6 +42,9 @@ struct FitOptions {
 /// pseudo-inverse), then applied to any number of voxels.
 class TensorFitter {
   public:
+    /// Diffusion-weighted directions must have unit length within this.
+    static constexpr double kUnitTolerance = 0.02;
+
     static std::expected<TensorFitter, std::string> create(const GradientTable& table,
                                                            const FitOptions& options);
 

@@ -58,7 +58,9 @@ TEST(NiftiIo, RealScanGeometry) {
     ASSERT_TRUE(v) << v.error();
     EXPECT_EQ(v->dims, (std::array<std::int64_t, 4>{112, 112, 32, 17}));
     EXPECT_NEAR(v->voxel_mm.x, 2.0, 1e-3);
-    EXPECT_GT(v->sform_code + v->qform_code, 0);  // dcm2niix writes a scanner frame
+    auto h = read_nifti_header(path, {});
+    ASSERT_TRUE(h) << h.error();
+    EXPECT_EQ(h->transform_source, "sform (scanner)");  // dcm2niix writes a scanner frame
     // The affine's columns have the voxel sizes as lengths.
     EXPECT_NEAR(glm::length(glm::dvec3(v->voxel_to_world[0])), 2.0, 1e-3);
 }

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# Builds the libFuzzer targets (tests/fuzz) with clang 19 in their own build folder and runs each
+# for a fixed time from a scratch copy of its seed corpus. Exits non-zero when a target finds a
+# crash, a leak, undefined behaviour or a timeout; the reproducer's path is printed.
+#   TENSORCAST_FUZZ_BUILD_DIR   build folder (default build-fuzz)
+#   TENSORCAST_FUZZ_SECONDS     seconds per target (default 20)
+#   TENSORCAST_FUZZ_TARGETS     which targets (default: all three)
+# Reproduce a finding: build-fuzz/tests/fuzz/<target> <artifact file>
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+root=$PWD
+build=${TENSORCAST_FUZZ_BUILD_DIR:-build-fuzz}
+seconds=${TENSORCAST_FUZZ_SECONDS:-20}
+read -r -a targets <<<"${TENSORCAST_FUZZ_TARGETS:-fuzz_nifti_header fuzz_nrrd_header fuzz_gradients}"
+
+echo "fuzz: configuring $build (clang 19)"
+CC=clang-19 CXX=clang++-19 cmake -S . -B "$build" -G Ninja -DTENSORCAST_FUZZ=ON \
+    -DCMAKE_BUILD_TYPE=RelWithDebInfo >"$build.configure.log" 2>&1 ||
+    { cat "$build.configure.log"; exit 1; }
+rm -f "$build.configure.log"
+cmake --build "$build" --target "${targets[@]}"
+
+scratch=$(mktemp -d "${TMPDIR:-/tmp}/tensorcast-fuzz.XXXXXX")
+echo "fuzz: scratch folder $scratch (corpora, logs, artifacts; kept on failure)"
+export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1:strict_string_checks=1}
+export UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1}
+# An explicit symbolizer (the suppressions match function names); clang 19 ships none of its own
+# here, so the real path of llvm-symbolizer (e.g. /usr/lib/llvm-14/bin/llvm-symbolizer).
+sym=$(command -v llvm-symbolizer-19 || command -v llvm-symbolizer || true)
+[[ -n $sym ]] && export ASAN_SYMBOLIZER_PATH=${ASAN_SYMBOLIZER_PATH:-$(readlink -f "$sym")}
+if [[ -s tests/fuzz/lsan.supp ]]; then
+    export LSAN_OPTIONS=${LSAN_OPTIONS:-suppressions=$root/tests/fuzz/lsan.supp:print_suppressions=0}
+fi
+
+status=0
+summary=()
+for t in "${targets[@]}"; do
+    corpus="$scratch/$t/corpus"
+    artifacts="$scratch/$t/artifacts/"
+    log="$scratch/$t/log.txt"
+    mkdir -p "$corpus" "$artifacts"
+    cp tests/fuzz/corpus/"$t"/* "$corpus"/
+    # Past findings (tests/fuzz/crashes/) join the corpus, so every run replays them first.
+    case $t in
+        fuzz_nifti_header) ext=nii ;; fuzz_nrrd_header) ext=nrrd ;; *) ext=txt ;;
+    esac
+    cp tests/fuzz/crashes/*."$ext" "$corpus"/ 2>/dev/null || true
+    args=(-max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -max_len=4096
+          -print_final_stats=1 -artifact_prefix="$artifacts")
+    [[ -f tests/fuzz/$t.dict ]] && args+=(-dict="tests/fuzz/$t.dict")
+    echo "== fuzz: $t for ${seconds} s"
+    rc=0
+    start=$SECONDS
+    TMPDIR="$scratch/$t" "$build/tests/fuzz/$t" "${args[@]}" "$corpus" >"$log" 2>&1 || rc=$?
+    elapsed=$((SECONDS - start))
+    runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)
+    rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -1)
+    cov=$(grep -Eo 'cov: [0-9]+' "$log" | tail -1 | cut -d' ' -f2)
+    line="$t: ${runs:-?} runs in $elapsed s (${rate:-?}/s), cov ${cov:-?}"
+    if [[ $rc -ne 0 ]]; then
+        status=1
+        tail -n 60 "$log"
+        found=$(ls "$artifacts" 2>/dev/null | sed "s|^|$artifacts|" | tr '\n' ' ')
+        # Replay each reproducer once with full (slow-unwound) allocation stacks: Teem and
+        # nifticlib have no frame pointers, so the stacks above stop at the library.
+        for a in $found; do
+            echo "-- replay of $a"
+            TMPDIR="$scratch/$t" ASAN_OPTIONS=$ASAN_OPTIONS:fast_unwind_on_malloc=0 \
+                timeout 120 "$build/tests/fuzz/$t" "$a" 2>&1 | grep -A40 -m1 -E 'ERROR:|runtime error' || true
+        done
+        line+=" -- FAILED (exit $rc); artifact: ${found:-none}; log: $log"
+    fi
+    echo "$line"
+    summary+=("$line")
+done
+
+echo "== fuzz summary"
+printf '%s\n' "${summary[@]}"
+if [[ $status -eq 0 ]]; then
+    rm -rf "$scratch"
+else
+    echo "fuzz: FAILED; the scratch folder $scratch is kept"
+fi
+exit $status
