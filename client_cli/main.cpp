@@ -1,6 +1,7 @@
 // tensorcast: the thin client.
 
 #include <fmt/format.h>
+#include <unistd.h>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -168,8 +169,29 @@ int render_command(int argc, char** argv) {
                                        "'bash deploy/run.sh' or 'tensorcast-server serve'."});
     }
     // Reads the reply to a request; an error reply or anything unexpected ends the run.
+    const bool tty = ::isatty(STDERR_FILENO) != 0;
+    std::string last_stage;
     auto expect = [&](const char* type) -> std::expected<json, Failure> {
         auto j = ws.read_json(timeout);
+        // Progress of a load: shown on stderr (every percent on a terminal, each stage in a
+        // log), then the wait for the reply goes on.
+        while (j && j->value("type", "") == "progress") {
+            if (auto p = tc::protocol::progress_from_json(*j)) {
+                const int pct = static_cast<int>(p->fraction * 100.0 + 0.5);
+                if (tty) {
+                    std::cerr << fmt::format("\rloading {}: {} {:3d}%", p->dataset, p->stage, pct)
+                              << std::flush;
+                } else if (p->stage != last_stage) {
+                    std::cerr << fmt::format("loading {}: {}\n", p->dataset, p->stage);
+                }
+                last_stage = p->stage;
+            }
+            j = ws.read_json(timeout);
+        }
+        if (tty && !last_stage.empty()) {
+            std::cerr << "\n";
+            last_stage.clear();
+        }
         if (!j)
             return std::unexpected(Failure{kExitProtocol, j.error()});
         const std::string t = j->value("type", "");
@@ -194,16 +216,19 @@ int render_command(int argc, char** argv) {
     auto welcome = tc::protocol::welcome_from_json(*welcome_json);
     if (!welcome)
         return fail({kExitProtocol, "bad welcome: " + welcome.error()});
-    if (auto ok = ws.send_json(tc::protocol::to_json(tc::protocol::Load{dataset, 1}), timeout);
+    if (auto ok =
+            ws.send_json(tc::protocol::to_json(tc::protocol::Load{dataset, 1, true}), timeout);
         !ok) {
         return fail({kExitConnect, ok.error()});
     }
     auto loaded_json = expect("loaded");
     if (!loaded_json)
         return fail(loaded_json.error());
-    if (auto loaded = tc::protocol::loaded_from_json(*loaded_json); !loaded) {
+    auto loaded = tc::protocol::loaded_from_json(*loaded_json);
+    if (!loaded)
         return fail({kExitProtocol, "bad loaded reply: " + loaded.error()});
-    }
+    for (const auto& w : loaded->warnings)
+        std::cerr << "tensorcast render: warning: " << w << "\n";
     tc::protocol::Update update{2, scene};
     tc::protocol::Render render;
     render.seq = 3;

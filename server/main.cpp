@@ -8,6 +8,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <future>
 #include <iostream>
 #include <sstream>
 #include <string>
@@ -23,6 +24,8 @@
 #include "core/log.hpp"
 #include "core/nifti_io.hpp"
 #include "core/tensor_solvers.hpp"
+#include "core/volume_file.hpp"
+#include "core/volume_loader.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/render_service.hpp"
 #include "net/server.hpp"
@@ -68,12 +71,25 @@ int serve(int argc, char** argv) {
     std::string catalog;
     std::string log_level = "info";
     unsigned threads = 2;
+    double cpu_budget_mb = 16384, keep_unused_s = 0, gpu_budget_mb = 4096;
+    std::string tensor_precision = "fp32", mri_format = "unorm16";
     po::options_description opts("serve options");
     opts.add_options()("help,h", "show this help")(
         "listen", po::value(&listen)->default_value(listen),
         "HOST:PORT to listen on; port 0 picks a free port (printed on the first line)")(
         "catalog", po::value(&catalog), "JSON catalogue of datasets beyond the built-in phantom")(
         "threads", po::value(&threads)->default_value(threads), "network threads (1-64)")(
+        "cpu-budget-mb", po::value(&cpu_budget_mb)->default_value(cpu_budget_mb),
+        "CPU memory for loaded volumes; a load beyond it evicts unused datasets, else fails")(
+        "keep-unused-s", po::value(&keep_unused_s)->default_value(keep_unused_s),
+        "keep a dataset this long after its last session lets go (0: release at once)")(
+        "gpu-budget-mb", po::value(&gpu_budget_mb)->default_value(gpu_budget_mb),
+        "texture memory for datasets; beyond it unused datasets' textures are evicted, else the "
+        "load fails")("tensor-precision",
+                      po::value(&tensor_precision)->default_value(tensor_precision),
+                      "tensor textures: fp32 (24 bytes/voxel) or fp16 (12 bytes/voxel)")(
+        "mri-format", po::value(&mri_format)->default_value(mri_format),
+        "MRI textures: unorm8 (1 byte/voxel), unorm16 (2) or float32 (4)")(
         "log-level", po::value(&log_level)->default_value(log_level), "debug, info, warn or error");
     po::variables_map vm;
     try {
@@ -116,7 +132,29 @@ int serve(int argc, char** argv) {
         }
         extra = std::move(*entries);
     }
-    tc::DatasetStore store(std::move(extra));
+    if (!(cpu_budget_mb >= 1) || !(keep_unused_s >= 0)) {
+        std::cerr << "tensorcast-server serve: --cpu-budget-mb must be >= 1 and --keep-unused-s "
+                     ">= 0\n";
+        return kExitUsage;
+    }
+    tc::gl::GpuOptions gpu;
+    gpu.budget_bytes = static_cast<std::uint64_t>(std::max(1.0, gpu_budget_mb) * 1048576.0);
+    if (auto p = tc::gl::parse_tensor_precision(tensor_precision)) {
+        gpu.tensor_precision = *p;
+    } else {
+        std::cerr << "tensorcast-server serve: --tensor-precision must be fp32 or fp16\n";
+        return kExitUsage;
+    }
+    if (auto f = tc::gl::parse_mri_format(mri_format)) {
+        gpu.mri_format = *f;
+    } else {
+        std::cerr << "tensorcast-server serve: --mri-format must be unorm8, unorm16 or float32\n";
+        return kExitUsage;
+    }
+    tc::StoreOptions store_options;
+    store_options.cpu_budget_bytes = static_cast<std::uint64_t>(cpu_budget_mb * 1048576.0);
+    store_options.keep_unused_s = keep_unused_s;
+    tc::DatasetStore store(std::move(extra), store_options);
 
     boost::asio::io_context io;
     tc::WsServer server(io);
@@ -132,14 +170,19 @@ int serve(int argc, char** argv) {
     std::cout << "tensorcast-server listening on " << url << "/v1" << std::endl;
 
     auto options = tc::gl::EglPlatform::options_from_environment();
-    auto renderer =
-        tc::RenderService::start([options]() { return tc::gl::make_gl_backend(options); }, store);
+    auto renderer = tc::RenderService::start(
+        [options, gpu]() { return tc::gl::make_gl_backend(options, gpu); }, store);
     if (!renderer) {
         std::cerr << "tensorcast-server: cannot render: " << renderer.error() << "\n";
         return kExitNoGl;
     }
-    if (auto ph = store.get("phantom"); !ph) {
-        std::cerr << "tensorcast-server: " << ph.error().message << "\n";
+    // The default dataset stays resident (CPU and GPU) for the server's lifetime, so the first
+    // frame anyone asks for is fast.
+    std::promise<std::expected<tc::RenderService::LoadResult, tc::protocol::ProtocolError>> warm;
+    (*renderer)->load("phantom", {}, [&warm](auto r) { warm.set_value(std::move(r)); });
+    const auto phantom = warm.get_future().get();
+    if (!phantom) {
+        std::cerr << "tensorcast-server: " << phantom.error().message << "\n";
         return kExitData;
     }
     server.start(**renderer);
@@ -163,6 +206,98 @@ int serve(int argc, char** argv) {
     pool.clear();
     (*renderer)->stop();
     return kExitOk;
+}
+
+std::string orientation_code(const glm::dmat4& a) {
+    std::string code;
+    for (int c = 0; c < 3; ++c) {
+        const glm::dvec3 v(a[c]);
+        int axis = 0;
+        for (int k = 1; k < 3; ++k) {
+            if (std::abs(v[k]) > std::abs(v[axis]))
+                axis = k;
+        }
+        static constexpr const char* kPos = "RAS";
+        static constexpr const char* kNeg = "LPI";
+        code += v[axis] >= 0 ? kPos[axis] : kNeg[axis];
+    }
+    return code;
+}
+
+int info(int argc, char** argv) {
+    if (argc < 2 || std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h") {
+        std::cout << "Usage: tensorcast-server info FILE...\n\n"
+                     "Prints what each volume file is: format, data type, dimensions, voxel size,\n"
+                     "the voxel-to-world transform and where it came from, the world box, the\n"
+                     "tensor layout that would be detected, the value range and the number of\n"
+                     "NaN/Inf values. Reads NIfTI-1/2 (.nii, .nii.gz, .hdr/.img) and NRRD\n"
+                     "(.nrrd, .nhdr). Exit status 5 when any file cannot be read.\n";
+        return argc < 2 ? kExitUsage : kExitOk;
+    }
+    int status = kExitOk;
+    for (int f = 1; f < argc; ++f) {
+        const std::string path = argv[f];
+        auto v = tc::read_volume(path);
+        if (!v) {
+            std::cout << path << "\n  error        " << v.error() << "\n";
+            status = kExitData;
+            continue;
+        }
+        const auto& h = v->header;
+        const auto stats = tc::value_stats(v->data);
+        std::cout << path << "\n";
+        std::cout << fmt::format(
+            "  format       {} ({}{})\n", h.format, h.datatype,
+            h.scl_slope != 1.0 || h.scl_inter != 0.0
+                ? fmt::format(", scaled by {:g} + {:g}", h.scl_slope, h.scl_inter)
+                : std::string());
+        std::cout << fmt::format(
+            "  dimensions   {} x {} x {}{}\n", h.dims[0], h.dims[1], h.dims[2],
+            h.components > 1 ? fmt::format(", {} components", h.components) : std::string());
+        std::cout << fmt::format("  voxel size   {:.4g} x {:.4g} x {:.4g} mm\n", h.voxel_mm.x,
+                                 h.voxel_mm.y, h.voxel_mm.z);
+        std::cout << fmt::format("  transform    {} (orientation {})\n", h.transform_source,
+                                 orientation_code(h.voxel_to_world));
+        for (int r = 0; r < 3; ++r) {
+            std::cout << fmt::format("               [{:9.4f} {:9.4f} {:9.4f} {:10.4f}]\n",
+                                     h.voxel_to_world[0][r], h.voxel_to_world[1][r],
+                                     h.voxel_to_world[2][r], h.voxel_to_world[3][r]);
+        }
+        tc::Grid g;
+        g.dims = {static_cast<int>(h.dims[0]), static_cast<int>(h.dims[1]),
+                  static_cast<int>(h.dims[2])};
+        g.voxel_to_world = h.voxel_to_world;
+        glm::dvec3 lo, hi;
+        g.world_bounds(lo, hi);
+        std::cout << fmt::format(
+            "  world box    x {:.1f}..{:.1f}, y {:.1f}..{:.1f}, z {:.1f}..{:.1f} mm (RAS)\n", lo.x,
+            hi.x, lo.y, hi.y, lo.z, hi.z);
+        if (h.intent_code != 0 || !h.intent_name.empty()) {
+            std::cout << fmt::format("  intent       {}{}\n", h.intent_code,
+                                     h.intent_name.empty() ? "" : " (" + h.intent_name + ")");
+        }
+        if (!h.description.empty())
+            std::cout << "  description  " << h.description << "\n";
+        if (h.measurement_frame)
+            std::cout << "  measurement frame present (rotated into world on load)\n";
+        std::string kind;
+        if (h.components == 1) {
+            kind = "scalar volume (MRI or mask)";
+        } else if (auto t = tc::interpret_tensor_header(h, tc::TensorLayout::automatic,
+                                                        tc::TensorFrame::automatic)) {
+            kind = fmt::format("tensor volume: layout {}, frame {} ({})", tc::to_string(t->layout),
+                               tc::to_string(t->frame), t->reason);
+        } else if (h.components == 6) {
+            kind = "tensor volume of unknown order: set \"layout\" to fsl or mrtrix";
+        } else {
+            kind = fmt::format("a series of {} volumes (raw DWI: give it bval and bvec)",
+                               h.components);
+        }
+        std::cout << "  content      " << kind << "\n";
+        std::cout << fmt::format("  values       {:.6g} .. {:.6g}; {} NaN/Inf of {}\n", stats.min,
+                                 stats.max, stats.non_finite, v->data.size());
+    }
+    return status;
 }
 
 std::expected<std::string, std::string> slurp(const std::string& path) {
@@ -344,6 +479,9 @@ int main(int argc, char** argv) {
     if (cmd == "fit") {
         return fit(argc - 1, argv + 1);
     }
+    if (cmd == "info") {
+        return info(argc - 1, argv + 1);
+    }
     if (cmd == "--version") {
         std::cout << "tensorcast-server " TENSORCAST_VERSION "\n";
         return kExitOk;
@@ -352,7 +490,8 @@ int main(int argc, char** argv) {
         std::cout << "Usage: tensorcast-server COMMAND [options]\n\n"
                      "Commands:\n"
                      "  serve    run the render server (tensorcast-server serve --help)\n"
-                     "  fit      fit tensors to raw DWI (tensorcast-server fit --help)\n\n"
+                     "  fit      fit tensors to raw DWI (tensorcast-server fit --help)\n"
+                     "  info     describe volume files (tensorcast-server info --help)\n\n"
                      "  --help     this text\n"
                      "  --version  print the version\n";
         return kExitOk;

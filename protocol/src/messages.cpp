@@ -94,6 +94,11 @@ std::expected<ClientMessage, ProtocolError> decode_load(const json& j) {
                     "dataset");
     }
     l.dataset = d->get<std::string>();
+    if (auto p = j.find("progress"); p != j.end()) {
+        if (!p->is_boolean())
+            return fail(ErrorCode::bad_field, "load.progress must be a boolean", l.seq, "progress");
+        l.progress = p->get<bool>();
+    }
     return l;
 }
 
@@ -248,6 +253,8 @@ json to_json(const ClientMessage& message) {
                 json j{{"type", "load"}, {"dataset", m.dataset}};
                 if (m.seq)
                     j["seq"] = *m.seq;
+                if (m.progress)
+                    j["progress"] = true;
                 return j;
             } else if constexpr (std::is_same_v<T, Update>) {
                 return json{{"type", "update"}, {"seq", m.seq}, {"scene", m.scene}};
@@ -281,9 +288,23 @@ json to_json(const Loaded& l) {
            {"bounds", {{"min", vec(l.bounds_min)}, {"max", vec(l.bounds_max)}}},
            {"dims", l.dims},
            {"spacing_mm", vec(l.spacing_mm)},
-           {"default_camera", camera_to_json(l.default_camera)}};
+           {"default_camera", camera_to_json(l.default_camera)},
+           {"warnings", l.warnings},
+           {"non_finite_voxels", l.non_finite_voxels},
+           {"midsagittal_x_mm", l.midsagittal_x_mm},
+           {"memory", {{"cpu_bytes", l.cpu_bytes}, {"gpu_bytes", l.gpu_bytes}}}};
+    if (l.mri_dims)
+        j["mri"] = {{"dims", *l.mri_dims}};
     if (l.seq)
         j["seq"] = *l.seq;
+    return j;
+}
+
+json to_json(const Progress& p) {
+    json j{
+        {"type", "progress"}, {"dataset", p.dataset}, {"stage", p.stage}, {"fraction", p.fraction}};
+    if (p.seq)
+        j["seq"] = *p.seq;
     return j;
 }
 
@@ -351,12 +372,50 @@ std::expected<Loaded, std::string> loaded_from_json_unchecked(const json& j) {
         l.default_camera = *s->camera;
     }
     l.seq = optional_seq(j);
+    if (auto w = j.find("warnings"); w != j.end() && w->is_array()) {
+        for (const auto& x : *w) {
+            if (x.is_string())
+                l.warnings.push_back(x.get<std::string>());
+        }
+    }
+    l.non_finite_voxels = j.value("non_finite_voxels", std::uint64_t{0});
+    l.midsagittal_x_mm = j.value("midsagittal_x_mm", 0.0);
+    if (auto m = j.find("memory"); m != j.end() && m->is_object()) {
+        l.cpu_bytes = m->value("cpu_bytes", std::uint64_t{0});
+        l.gpu_bytes = m->value("gpu_bytes", std::uint64_t{0});
+    }
+    if (auto m = j.find("mri"); m != j.end() && m->is_object()) {
+        if (auto d = m->find("dims"); d != m->end() && d->is_array() && d->size() == 3) {
+            std::array<int, 3> dims{};
+            for (size_t i = 0; i < 3; ++i)
+                dims[i] = (*d)[i].get<int>();
+            l.mri_dims = dims;
+        }
+    }
     return l;
 }
 }  // namespace
 
 std::expected<Loaded, std::string> loaded_from_json(const json& j) {
     return guarded(loaded_from_json_unchecked, j);
+}
+
+namespace {
+std::expected<Progress, std::string> progress_from_json_unchecked(const json& j) {
+    if (!j.is_object() || j.value("type", "") != "progress") {
+        return std::unexpected("not a progress message");
+    }
+    Progress p;
+    p.dataset = j.value("dataset", "");
+    p.stage = j.value("stage", "");
+    p.fraction = j.value("fraction", 0.0);
+    p.seq = optional_seq(j);
+    return p;
+}
+}  // namespace
+
+std::expected<Progress, std::string> progress_from_json(const json& j) {
+    return guarded(progress_from_json_unchecked, j);
 }
 
 namespace {

@@ -1,6 +1,8 @@
 #include "gl/gl_backend.hpp"
 
+#include <fmt/format.h>
 #include <map>
+#include <optional>
 
 #include "core/log.hpp"
 #include "gl/renderer.hpp"
@@ -10,61 +12,136 @@ namespace {
 
 class GlBackend final : public RenderBackend {
   public:
-    GlBackend(EglPlatform platform, Renderer renderer)
-        : platform_(std::move(platform)), renderer_(std::move(renderer)) {}
+    GlBackend(EglPlatform platform, Renderer renderer, GpuOptions options)
+        : platform_(std::move(platform)), renderer_(std::move(renderer)), options_(options) {}
     BackendInfo info() const override {
         return {platform_.renderer(), platform_.gl_version(), platform_.description()};
     }
 
-    std::expected<void, std::string> prepare(const Dataset& dataset) override {
-        if (volumes_.contains(dataset.id))
-            return {};
-        auto gpu = renderer_.upload(dataset.phantom.dti);
-        if (!gpu)
-            return std::unexpected(gpu.error());
-        const auto& resident = volumes_.emplace(dataset.id, std::move(*gpu)).first->second;
+    std::expected<std::uint64_t, std::string> prepare(const DatasetLease& dataset) override {
+        if (auto it = resident_.find(dataset->id); it != resident_.end()) {
+            if (it->second.source == dataset.get()) {
+                it->second.lease = dataset;
+                return it->second.bytes();
+            }
+            resident_.erase(it);  // a new load of the same id
+        }
+        const Dataset& d = *dataset;
+        const std::uint64_t need =
+            d.dti->grid.voxel_count() * tensor_bytes_per_voxel(options_.tensor_precision) +
+            (d.mri ? d.mri->grid.voxel_count() * mri_bytes_per_voxel(options_.mri_format) : 0);
+        if (auto room = make_room(need, d.id); !room)
+            return std::unexpected(room.error());
+        auto tensors = renderer_.upload(*d.dti, options_.tensor_precision);
+        if (!tensors)
+            return std::unexpected(tensors.error());
+        Entry e;
+        e.source = dataset.get();
+        e.lease = dataset;
+        e.tensors = std::move(*tensors);
+        if (d.mri) {
+            auto mri = renderer_.upload(*d.mri, options_.mri_format);
+            if (!mri)
+                return std::unexpected(mri.error());
+            e.mri = std::move(*mri);
+        }
+        const Entry& resident = resident_.emplace(d.id, std::move(e)).first->second;
         if (!warmed_up_) {
             // Drivers (llvmpipe among them) compile a program at its first draw: pay that here,
             // not in the first frame a user asked for.
             protocol::Scene tiny;
             tiny.viewport = {1, 1};
-            if (auto w = renderer_.render(resident, tiny, dataset.default_camera); !w) {
+            if (auto w = renderer_.render(resident.tensors, tiny, d.default_camera); !w) {
                 return std::unexpected(w.error());
             }
             warmed_up_ = true;
         }
         log_info(
-            "uploaded dataset \"{}\" ({}x{}x{} tensors, stored / {:g}; {} non-finite "
-            "voxels zeroed)",
-            dataset.id, dataset.phantom.dti.grid.dims.x, dataset.phantom.dti.grid.dims.y,
-            dataset.phantom.dti.grid.dims.z, resident.scale, resident.non_finite_voxels);
-        return {};
+            "uploaded dataset \"{}\": {}x{}x{} tensors ({}, stored / {:g}; {} non-finite voxels "
+            "zeroed){}; {:.1f} MiB of textures, {:.1f} MiB resident in all",
+            d.id, d.dti->grid.dims.x, d.dti->grid.dims.y, d.dti->grid.dims.z,
+            to_string(options_.tensor_precision), resident.tensors.scale,
+            resident.tensors.non_finite_voxels,
+            resident.mri
+                ? fmt::format(", {}x{}x{} MRI ({})", d.mri->grid.dims.x, d.mri->grid.dims.y,
+                              d.mri->grid.dims.z, to_string(options_.mri_format))
+                : std::string(),
+            resident.bytes() / 1048576.0, resident_bytes() / 1048576.0);
+        return resident.bytes();
     }
 
-    std::expected<Image, std::string> render(const Dataset& dataset, const protocol::Scene& scene,
+    void release(const std::string& id) override {
+        if (resident_.erase(id) > 0)
+            log_info("released the GPU copy of dataset \"{}\"", id);
+    }
+
+    std::expected<Image, std::string> render(const DatasetLease& dataset,
+                                             const protocol::Scene& scene,
                                              const protocol::Camera& camera,
                                              BackendTimings& timings) override {
         if (auto ok = prepare(dataset); !ok)
             return std::unexpected(ok.error());
+        Entry& e = resident_.at(dataset->id);
+        // MRI gradients are made only when a scene shades the MRI; no scene field does so yet
+        // (the renderer issue adds MRI context), so none is computed here.
         FrameTimings t;
-        auto img = renderer_.render(volumes_.at(dataset.id), scene, camera, &t);
+        auto img = renderer_.render(e.tensors, scene, camera, &t);
         timings.render_ms = t.render_ms;
         timings.readback_ms = t.readback_ms;
         return img;
     }
 
+    std::uint64_t resident_bytes() const override {
+        std::uint64_t total = 0;
+        for (const auto& [id, e] : resident_)
+            total += e.bytes();
+        return total;
+    }
+
   private:
+    struct Entry {
+        const Dataset* source = nullptr;  // identity of the load it came from
+        std::weak_ptr<const Dataset> lease;
+        GpuTensorVolume tensors;
+        std::optional<GpuScalarVolume> mri;
+        std::uint64_t bytes() const { return tensors.bytes() + (mri ? mri->bytes() : 0); }
+    };
+
+    std::expected<void, std::string> make_room(std::uint64_t need, const std::string& loading) {
+        for (;;) {
+            const std::uint64_t used = resident_bytes();
+            if (used + need <= options_.budget_bytes)
+                return {};
+            auto victim = resident_.end();
+            for (auto it = resident_.begin(); it != resident_.end(); ++it) {
+                if (it->first != loading && it->second.lease.expired()) {
+                    victim = it;
+                    break;
+                }
+            }
+            if (victim == resident_.end()) {
+                return std::unexpected(fmt::format(
+                    "its textures need {:.1f} MiB but the GPU memory budget is {:.1f} MiB and "
+                    "{:.1f} MiB is held by datasets in use",
+                    need / 1048576.0, options_.budget_bytes / 1048576.0, used / 1048576.0));
+            }
+            log_info("evicting the GPU copy of unused dataset \"{}\"", victim->first);
+            resident_.erase(victim);
+        }
+    }
+
     // Declaration order matters: textures and programs are destroyed before the context.
     EglPlatform platform_;
     Renderer renderer_;
-    std::map<std::string, GpuTensorVolume, std::less<>> volumes_;
+    GpuOptions options_;
+    std::map<std::string, Entry, std::less<>> resident_;
     bool warmed_up_ = false;
 };
 
 }  // namespace
 
 std::expected<std::unique_ptr<RenderBackend>, std::string> make_gl_backend(
-    const EglPlatform::Options& options) {
+    const EglPlatform::Options& options, const GpuOptions& gpu) {
     auto platform = EglPlatform::create(options);
     if (!platform)
         return std::unexpected(platform.error());
@@ -73,7 +150,7 @@ std::expected<std::unique_ptr<RenderBackend>, std::string> make_gl_backend(
     auto renderer = Renderer::create(ShaderLibrary::embedded());
     if (!renderer)
         return std::unexpected(renderer.error());
-    return std::make_unique<GlBackend>(std::move(*platform), std::move(*renderer));
+    return std::make_unique<GlBackend>(std::move(*platform), std::move(*renderer), gpu);
 }
 
 }  // namespace tc::gl

@@ -37,7 +37,52 @@ std::expected<Renderer, std::string> Renderer::create(const ShaderLibrary& libra
     return r;
 }
 
-std::expected<GpuTensorVolume, std::string> Renderer::upload(const TensorVolume& v) const {
+std::optional<TensorPrecision> parse_tensor_precision(std::string_view name) {
+    if (name == "fp32")
+        return TensorPrecision::fp32;
+    if (name == "fp16")
+        return TensorPrecision::fp16;
+    return std::nullopt;
+}
+
+std::string_view to_string(TensorPrecision p) {
+    return p == TensorPrecision::fp32 ? "fp32" : "fp16";
+}
+
+std::optional<MriFormat> parse_mri_format(std::string_view name) {
+    if (name == "unorm8")
+        return MriFormat::unorm8;
+    if (name == "unorm16")
+        return MriFormat::unorm16;
+    if (name == "float32")
+        return MriFormat::float32;
+    return std::nullopt;
+}
+
+std::string_view to_string(MriFormat f) {
+    return f == MriFormat::unorm8 ? "unorm8" : f == MriFormat::unorm16 ? "unorm16" : "float32";
+}
+
+namespace {
+
+Texture make_volume_texture(const glm::ivec3& d, GLenum internal, GLenum format, GLenum type,
+                            const void* data) {
+    Texture t = make_texture(GL_TEXTURE_3D);
+    glTextureStorage3D(t.name(), 1, internal, d.x, d.y, d.z);
+    glPixelStorei(GL_UNPACK_ALIGNMENT, 1);
+    glTextureSubImage3D(t.name(), 0, 0, 0, 0, d.x, d.y, d.z, format, type, data);
+    glTextureParameteri(t.name(), GL_TEXTURE_MIN_FILTER, GL_LINEAR);
+    glTextureParameteri(t.name(), GL_TEXTURE_MAG_FILTER, GL_LINEAR);
+    for (GLenum wrap : {GL_TEXTURE_WRAP_S, GL_TEXTURE_WRAP_T, GL_TEXTURE_WRAP_R}) {
+        glTextureParameteri(t.name(), wrap, GL_CLAMP_TO_EDGE);
+    }
+    return t;
+}
+
+}  // namespace
+
+std::expected<GpuTensorVolume, std::string> Renderer::upload(const TensorVolume& v,
+                                                             TensorPrecision precision) const {
     const glm::ivec3 d = v.grid.dims;
     const std::size_t n = v.grid.voxel_count();
     if (v.components.size() != n * 6) {
@@ -78,23 +123,108 @@ std::expected<GpuTensorVolume, std::string> Renderer::upload(const TensorVolume&
     g.grid = v.grid;
     g.scale = scale;
     g.non_finite_voxels = non_finite;
-    auto make = [&](GLenum format, GLenum internal, const std::vector<float>& data) {
-        Texture t = make_texture(GL_TEXTURE_3D);
-        glTextureStorage3D(t.name(), 1, internal, d.x, d.y, d.z);
-        glPixelStorei(GL_UNPACK_ALIGNMENT, 4);
-        glTextureSubImage3D(t.name(), 0, 0, 0, 0, d.x, d.y, d.z, format, GL_FLOAT, data.data());
-        glTextureParameteri(t.name(), GL_TEXTURE_MIN_FILTER, GL_LINEAR);
-        glTextureParameteri(t.name(), GL_TEXTURE_MAG_FILTER, GL_LINEAR);
-        for (GLenum wrap : {GL_TEXTURE_WRAP_S, GL_TEXTURE_WRAP_T, GL_TEXTURE_WRAP_R}) {
-            glTextureParameteri(t.name(), wrap, GL_CLAMP_TO_EDGE);
-        }
-        return t;
-    };
-    g.a = make(GL_RGBA, GL_RGBA32F, a);
-    g.b = make(GL_RG, GL_RG32F, b);
+    const bool half = precision == TensorPrecision::fp16;
+    g.precision = precision;
+    g.a = make_volume_texture(d, half ? GL_RGBA16F : GL_RGBA32F, GL_RGBA, GL_FLOAT, a.data());
+    g.b = make_volume_texture(d, half ? GL_RG16F : GL_RG32F, GL_RG, GL_FLOAT, b.data());
     if (auto e = check("uploading the tensor textures"); !e)
         return std::unexpected(e.error());
     return g;
+}
+
+std::expected<GpuScalarVolume, std::string> Renderer::upload(const ScalarVolume& v,
+                                                             MriFormat format) const {
+    const std::size_t n = v.grid.voxel_count();
+    if (v.values.size() != n)
+        return std::unexpected("upload: MRI value count does not match the grid");
+    float lo = 0.0f, hi = 0.0f;
+    bool any = false;
+    for (float x : v.values) {
+        if (!std::isfinite(x))
+            continue;
+        lo = any ? std::min(lo, x) : x;
+        hi = any ? std::max(hi, x) : x;
+        any = true;
+    }
+    GpuScalarVolume g;
+    g.format = format;
+    g.grid = v.grid;
+    const glm::ivec3 d = v.grid.dims;
+    auto normalised = [&]<class T>(T max_code) {
+        const float range = hi > lo ? hi - lo : 1.0f;
+        std::vector<T> codes(n);
+        for (std::size_t i = 0; i < n; ++i) {
+            const float x = std::isfinite(v.values[i]) ? v.values[i] : lo;
+            codes[i] = static_cast<T>(std::lround(std::clamp((x - lo) / range, 0.0f, 1.0f) *
+                                                  static_cast<float>(max_code)));
+        }
+        g.offset = lo;
+        g.scale = range;
+        return codes;
+    };
+    switch (format) {
+        case MriFormat::unorm8: {
+            const auto c = normalised(std::uint8_t{255});
+            g.values = make_volume_texture(d, GL_R8, GL_RED, GL_UNSIGNED_BYTE, c.data());
+            break;
+        }
+        case MriFormat::unorm16: {
+            const auto c = normalised(std::uint16_t{65535});
+            g.values = make_volume_texture(d, GL_R16, GL_RED, GL_UNSIGNED_SHORT, c.data());
+            break;
+        }
+        case MriFormat::float32: {
+            std::vector<float> f(v.values);
+            for (float& x : f)
+                x = std::isfinite(x) ? x : 0.0f;
+            g.values = make_volume_texture(d, GL_R32F, GL_RED, GL_FLOAT, f.data());
+            break;
+        }
+    }
+    if (auto e = check("uploading the MRI texture"); !e)
+        return std::unexpected(e.error());
+    return g;
+}
+
+std::expected<void, std::string> Renderer::ensure_gradients(GpuScalarVolume& g,
+                                                            const ScalarVolume& v) const {
+    if (g.gradient)
+        return {};
+    const glm::ivec3 d = v.grid.dims;
+    const std::size_t n = v.grid.voxel_count();
+    if (v.values.size() != n)
+        return std::unexpected("gradients: MRI value count does not match the grid");
+    // Central differences along i, j, k (one-sided at the faces), then into world units:
+    // grad_world = A^-T grad_ijk, A the voxel-to-world matrix.
+    const glm::dmat3 to_world = glm::transpose(glm::inverse(glm::dmat3(v.grid.voxel_to_world)));
+    const float inv_scale = g.format == MriFormat::float32 ? 1.0f : 1.0f / g.scale;
+    std::vector<float> out(n * 4, 0.0f);
+    auto at = [&](int i, int j, int k) {
+        const float x = v.values[v.grid.index(i, j, k)];
+        return std::isfinite(x) ? x : 0.0f;
+    };
+    for (int k = 0; k < d.z; ++k) {
+        for (int j = 0; j < d.y; ++j) {
+            for (int i = 0; i < d.x; ++i) {
+                auto diff = [&](int axis) -> double {
+                    glm::ivec3 lo(i, j, k), hi(i, j, k);
+                    lo[axis] = std::max(0, lo[axis] - 1);
+                    hi[axis] = std::min(d[axis] - 1, hi[axis] + 1);
+                    if (hi[axis] == lo[axis])
+                        return 0.0;
+                    return (at(hi.x, hi.y, hi.z) - at(lo.x, lo.y, lo.z)) /
+                           static_cast<double>(hi[axis] - lo[axis]);
+                };
+                const glm::dvec3 gw = to_world * glm::dvec3(diff(0), diff(1), diff(2));
+                float* o = &out[v.grid.index(i, j, k) * 4];
+                for (int c = 0; c < 3; ++c)
+                    o[c] = static_cast<float>(gw[c]) * inv_scale;
+                o[3] = static_cast<float>(glm::length(gw)) * inv_scale;
+            }
+        }
+    }
+    g.gradient = make_volume_texture(d, GL_RGBA16F, GL_RGBA, GL_FLOAT, out.data());
+    return check("uploading the MRI gradient texture");
 }
 
 std::expected<void, std::string> Renderer::ensure_target(int w, int h) {

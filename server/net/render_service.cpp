@@ -15,12 +15,13 @@ class CpuReferenceBackend final : public RenderBackend {
     BackendInfo info() const override {
         return {"tensorcast CPU reference ray caster (double precision)", "", "cpu"};
     }
-    std::expected<void, std::string> prepare(const Dataset&) override { return {}; }
-    std::expected<Image, std::string> render(const Dataset& dataset, const protocol::Scene& scene,
+    std::expected<std::uint64_t, std::string> prepare(const DatasetLease&) override { return 0; }
+    std::expected<Image, std::string> render(const DatasetLease& dataset,
+                                             const protocol::Scene& scene,
                                              const protocol::Camera& camera,
                                              BackendTimings& timings) override {
         const auto t0 = std::chrono::steady_clock::now();
-        Image img = render_reference(dataset.phantom.dti, scene, camera);
+        Image img = render_reference(*dataset->dti, scene, camera);
         timings.render_ms =
             std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0)
                 .count();
@@ -74,6 +75,15 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
         return;
     }
     ready.set_value({});  // `ready` must not be touched after this
+    {
+        std::lock_guard lock(link_->mutex);
+        link_->service = this;
+    }
+    store_.on_release([link = link_](const std::string& id) {
+        std::lock_guard lock(link->mutex);
+        if (link->service)
+            link->service->post([id](RenderBackend& b) { b.release(id); });
+    });
     for (;;) {
         std::function<void(RenderBackend&)> job;
         {
@@ -105,27 +115,43 @@ void RenderService::post(std::function<void(RenderBackend&)> job) {
     cv_.notify_one();
 }
 
-void RenderService::load(std::string dataset_id, LoadDone done) {
-    post([this, id = std::move(dataset_id), done = std::move(done)](RenderBackend& backend) {
-        auto result =
-            [&]() -> std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError> {
-            try {
-                auto ds = store_.get(id);
-                if (!ds)
-                    return std::unexpected(ds.error());
-                if (auto ok = backend.prepare(**ds); !ok) {
-                    return std::unexpected(
-                        error(protocol::ErrorCode::load_failed,
-                              fmt::format("dataset \"{}\": {}", id, ok.error())));
-                }
-                return *ds;
-            } catch (const std::exception& e) {
-                return std::unexpected(error(protocol::ErrorCode::load_failed,
-                                             fmt::format("dataset \"{}\": {}", id, e.what())));
+void RenderService::load(std::string dataset_id, LoadProgress progress, LoadDone done) {
+    store_.acquire(
+        dataset_id, progress,
+        [link = link_, id = dataset_id, progress,
+         done = std::move(done)](std::expected<DatasetLease, protocol::ProtocolError> ds) mutable {
+            if (!ds) {
+                done(std::unexpected(ds.error()));
+                return;
             }
-        }();
-        done(std::move(result));
-    });
+            std::lock_guard lock(link->mutex);
+            if (!link->service)
+                return;  // the service has stopped (its store outlives it)
+            if (progress)
+                progress("upload", 0.0);
+            link->service->post([id = std::move(id), lease = std::move(*ds),
+                                 progress = std::move(progress),
+                                 done = std::move(done)](RenderBackend& backend) {
+                auto result = [&]() -> std::expected<LoadResult, protocol::ProtocolError> {
+                    try {
+                        auto bytes = backend.prepare(lease);
+                        if (!bytes) {
+                            return std::unexpected(
+                                error(protocol::ErrorCode::load_failed,
+                                      fmt::format("dataset \"{}\": {}", id, bytes.error())));
+                        }
+                        if (progress)
+                            progress("upload", 1.0);
+                        return LoadResult{lease, *bytes};
+                    } catch (const std::exception& e) {
+                        return std::unexpected(
+                            error(protocol::ErrorCode::load_failed,
+                                  fmt::format("dataset \"{}\": {}", id, e.what())));
+                    }
+                }();
+                done(std::move(result));
+            });
+        });
 }
 
 namespace {
@@ -138,7 +164,7 @@ std::expected<std::vector<std::uint8_t>, protocol::ProtocolError> render_frame(
         sc.camera ? *sc.camera
                   : frame_box(req.dataset->content_lo, req.dataset->content_hi, aspect);
     BackendTimings t;
-    auto img = backend.render(*req.dataset, sc, camera, t);
+    auto img = backend.render(req.dataset, sc, camera, t);
     if (!img)
         return std::unexpected(error(protocol::ErrorCode::render_failed, img.error()));
     const auto t0 = std::chrono::steady_clock::now();
@@ -178,6 +204,10 @@ void RenderService::render(FrameRequest req, FrameDone done) {
 }
 
 void RenderService::stop() {
+    {
+        std::lock_guard lock(link_->mutex);
+        link_->service = nullptr;
+    }
     std::deque<std::function<void(RenderBackend&)>> dropped;
     {
         std::lock_guard lock(mutex_);

@@ -39,9 +39,14 @@ class RenderBackend {
   public:
     virtual ~RenderBackend() = default;
     virtual BackendInfo info() const = 0;
-    /// Makes the dataset resident (called on load; render may also call it lazily).
-    virtual std::expected<void, std::string> prepare(const Dataset& dataset) = 0;
-    virtual std::expected<Image, std::string> render(const Dataset& dataset,
+    /// Makes the dataset resident (called on load; render may also call it lazily). Returns
+    /// the bytes it holds on the device for it.
+    virtual std::expected<std::uint64_t, std::string> prepare(const DatasetLease& dataset) = 0;
+    /// Frees what it holds for a dataset that has been released.
+    virtual void release(const std::string& /*dataset_id*/) {}
+    /// Device bytes held for all datasets.
+    virtual std::uint64_t resident_bytes() const { return 0; }
+    virtual std::expected<Image, std::string> render(const DatasetLease& dataset,
                                                      const protocol::Scene& scene,
                                                      const protocol::Camera& camera,
                                                      BackendTimings& timings) = 0;
@@ -65,9 +70,15 @@ class RenderService {
     const BackendInfo& info() const { return info_; }
     DatasetStore& store() { return store_; }
 
-    using LoadDone =
-        std::function<void(std::expected<std::shared_ptr<const Dataset>, protocol::ProtocolError>)>;
-    void load(std::string dataset_id, LoadDone done);
+    struct LoadResult {
+        DatasetLease dataset;
+        std::uint64_t gpu_bytes = 0;
+    };
+    using LoadDone = std::function<void(std::expected<LoadResult, protocol::ProtocolError>)>;
+    using LoadProgress = std::function<void(std::string_view stage, double fraction)>;
+    /// The store loads the dataset on its loader thread (reporting to `progress`, which may be
+    /// empty), then the render thread makes it resident ("upload") and calls `done`.
+    void load(std::string dataset_id, LoadProgress progress, LoadDone done);
 
     struct FrameRequest {
         std::shared_ptr<const Dataset> dataset;
@@ -91,6 +102,13 @@ class RenderService {
   private:
     explicit RenderService(DatasetStore& store) : store_(store) {}
     void run(BackendFactory factory, std::promise<std::string>& ready);
+    /// Store callbacks (loader thread, lease ends) reach the service through this; stop()
+    /// clears it, so a callback never touches a service that is gone.
+    struct Link {
+        std::mutex mutex;
+        RenderService* service = nullptr;
+    };
+    std::shared_ptr<Link> link_ = std::make_shared<Link>();
     void post(std::function<void(RenderBackend&)> job);
 
     DatasetStore& store_;

@@ -196,22 +196,37 @@ class Session : public std::enable_shared_from_this<Session> {
                         fmt::format("no dataset \"{}\"", l.dataset), l.seq, "dataset"});
             return;
         }
-        renderer_.load(l.dataset, [weak = weak_from_this(), seq = l.seq](auto result) {
-            auto self = weak.lock();
-            if (!self)
-                return;  // the connection is gone
-            asio::post(self->ws_.get_executor(), [self, seq, result = std::move(result)]() mutable {
-                if (!result) {
-                    result.error().seq = seq;
-                    self->send_error(result.error());
+        RenderService::LoadProgress progress;
+        if (l.progress) {
+            progress = [weak = weak_from_this(), seq = l.seq, id = l.dataset](
+                           std::string_view stage, double fraction) {
+                auto self = weak.lock();
+                if (!self)
                     return;
-                }
-                self->dataset_ = *result;
-                protocol::Loaded info = self->dataset_->describe();
-                info.seq = seq;
-                self->send_json(protocol::to_json(info));
-            });
-        });
+                protocol::Progress p{id, std::string(stage), fraction, seq};
+                asio::post(self->ws_.get_executor(),
+                           [self, p = std::move(p)] { self->send_json(protocol::to_json(p)); });
+            };
+        }
+        renderer_.load(l.dataset, std::move(progress),
+                       [weak = weak_from_this(), seq = l.seq](auto result) {
+                           auto self = weak.lock();
+                           if (!self)
+                               return;  // the connection is gone
+                           asio::post(self->ws_.get_executor(),
+                                      [self, seq, result = std::move(result)]() mutable {
+                                          if (!result) {
+                                              result.error().seq = seq;
+                                              self->send_error(result.error());
+                                              return;
+                                          }
+                                          self->dataset_ = result->dataset;
+                                          protocol::Loaded info = self->dataset_->describe();
+                                          info.gpu_bytes = result->gpu_bytes;
+                                          info.seq = seq;
+                                          self->send_json(protocol::to_json(info));
+                                      });
+                       });
     }
 
     void on_message(protocol::Update& u) {

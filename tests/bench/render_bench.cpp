@@ -1,11 +1,14 @@
 // Frame cost of the GPU ray caster on the default phantom: a 36-frame orbit at 512x512 and
 // 1024x768 (the sizes of the design notes' reference table), the server's default view, and
-// the encoders on a rendered frame. Run: build/tests/render_bench  (add --benchmark_repetitions=3
-// for spread).
+// the encoders on a rendered frame, the tensor precision knob, and loading (time, CPU and GPU
+// bytes) of the real scan and a 256^3 phantom. Run: build/tests/render_bench  (add
+// --benchmark_repetitions=3 for spread).
 #include <benchmark/benchmark.h>
 
+#include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <filesystem>
 #include <numbers>
 #include <optional>
 
@@ -21,6 +24,7 @@ struct World {
     std::optional<tc::gl::EglPlatform> platform;
     std::optional<tc::gl::Renderer> renderer;
     std::optional<tc::gl::GpuTensorVolume> volume;
+    std::optional<tc::gl::GpuTensorVolume> volume_fp16;
     tc::protocol::Camera default_camera;  // what a client gets without a camera
 };
 
@@ -40,10 +44,15 @@ World* world() {
             return x;
         x->renderer.emplace(std::move(*r));
         const auto dataset = tc::build_dataset(tc::builtin_phantom_entry());
-        x->default_camera = dataset->default_camera;
-        auto v = x->renderer->upload(dataset->phantom.dti);
+        if (!dataset)
+            return x;
+        x->default_camera = (*dataset)->default_camera;
+        auto v = x->renderer->upload(*(*dataset)->dti);
         if (v)
             x->volume.emplace(std::move(*v));
+        auto h = x->renderer->upload(*(*dataset)->dti, tc::gl::TensorPrecision::fp16);
+        if (h)
+            x->volume_fp16.emplace(std::move(*h));
         return x;
     }();
     return w;
@@ -109,6 +118,103 @@ void BM_RenderDefaultView(benchmark::State& state) {
     }
 }
 BENCHMARK(BM_RenderDefaultView)->Arg(512)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The tensor precision knob: the same default view from fp32 (24 B/voxel) and fp16 (12 B/voxel)
+// textures (the image error is measured in gl_tests: GlResidency.Fp16...).
+void BM_RenderDefaultViewPrecision(benchmark::State& state) {
+    World* w = world();
+    const auto& v = state.range(1) == 16 ? w->volume_fp16 : w->volume;
+    if (!v) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    tc::protocol::Scene s;
+    s.viewport = {static_cast<int>(state.range(0)), static_cast<int>(state.range(0))};
+    for (auto _ : state) {
+        auto img = w->renderer->render(*v, s, w->default_camera);
+        if (!img) {
+            state.SkipWithError(img.error().c_str());
+            return;
+        }
+        benchmark::DoNotOptimize(img->rgba.data());
+    }
+    state.counters["texture_MiB"] = static_cast<double>(v->bytes()) / 1048576.0;
+    state.SetLabel(state.range(1) == 16 ? "fp16" : "fp32");
+}
+BENCHMARK(BM_RenderDefaultViewPrecision)
+    ->Args({512, 32})
+    ->Args({512, 16})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+
+// Loading: the time to build a dataset (read, fit or generate) and to make it resident, and its
+// CPU and GPU bytes. 0: the real Philips scan (fitted on load; skipped when absent), 1: a 256^3
+// phantom (0.75 mm, MRI on the same grid).
+void BM_LoadDataset(benchmark::State& state) {
+    World* w = world();
+    if (!w->renderer) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    tc::DatasetEntry e;
+    if (state.range(0) == 0) {
+        const std::string d = TENSORCAST_SHARED_DATA_DIR "/philips_dwi";
+        if (!std::filesystem::exists(d + "/dwi.nii.gz")) {
+            state.SkipWithError("the shared test data is absent");
+            return;
+        }
+        e.id = "philips";
+        e.kind = tc::DatasetEntry::Kind::files;
+        e.tensors.dwi = d + "/dwi.nii.gz";
+        e.tensors.bval = d + "/dwi.bval";
+        e.tensors.bvec = d + "/dwi.bvec";
+        state.SetLabel("Philips DWI 112x112x32x17, WLS fit on load");
+    } else {
+        e.id = "phantom256";
+        e.phantom.dims = {256, 256, 256};
+        e.phantom.spacing_mm = 0.75;
+        e.phantom.mri_factor = 1;
+        state.SetLabel("phantom 256^3 + MRI 256^3");
+    }
+    double load_s = 0, upload_s = 0;
+    std::uint64_t cpu = 0, gpu32 = 0, gpu16 = 0;
+    for (auto _ : state) {
+        const auto t0 = std::chrono::steady_clock::now();
+        auto d = tc::build_dataset(e);
+        const auto t1 = std::chrono::steady_clock::now();
+        if (!d) {
+            state.SkipWithError(d.error().c_str());
+            return;
+        }
+        auto t = w->renderer->upload(*(*d)->dti);
+        if (!t) {
+            state.SkipWithError(t.error().c_str());
+            return;
+        }
+        std::uint64_t mri = 0;
+        if ((*d)->mri) {
+            auto m = w->renderer->upload(*(*d)->mri, tc::gl::MriFormat::unorm16);
+            if (!m) {
+                state.SkipWithError(m.error().c_str());
+                return;
+            }
+            mri = m->bytes();
+        }
+        const auto t2 = std::chrono::steady_clock::now();
+        load_s += std::chrono::duration<double>(t1 - t0).count();
+        upload_s += std::chrono::duration<double>(t2 - t1).count();
+        cpu = (*d)->cpu_bytes;
+        gpu32 = t->bytes() + mri;
+        gpu16 = (*d)->dti->grid.voxel_count() * 12 + mri;
+    }
+    const double n = static_cast<double>(state.iterations());
+    state.counters["load_s"] = load_s / n;
+    state.counters["upload_s"] = upload_s / n;
+    state.counters["cpu_MiB"] = static_cast<double>(cpu) / 1048576.0;
+    state.counters["gpu_fp32_MiB"] = static_cast<double>(gpu32) / 1048576.0;
+    state.counters["gpu_fp16_MiB"] = static_cast<double>(gpu16) / 1048576.0;
+}
+BENCHMARK(BM_LoadDataset)->Arg(0)->Arg(1)->Iterations(1)->Unit(benchmark::kSecond)->UseRealTime();
 
 void BM_Encode(benchmark::State& state) {
     World* w = world();

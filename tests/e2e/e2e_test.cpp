@@ -13,6 +13,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iterator>
+#include <limits>
 
 #include <fmt/format.h>
 #include <glm/matrix.hpp>
@@ -426,6 +427,103 @@ TEST(Fit, AgreesWithMrtrixOnTheRealScan) {
     EXPECT_LT(median_dfa, 1e-4);
     EXPECT_LT(p99_angle, 0.5);
     std::filesystem::remove_all(dir);
+}
+
+TEST(Info, DescribesVolumesAndNamesBrokenOnes) {
+    const std::string dir = temp_path("info");
+    std::filesystem::create_directories(dir);
+    tc::RawVolume v;
+    v.header.dims = {4, 3, 2};
+    v.header.voxel_to_world = glm::dmat4(glm::dvec4(-2, 0, 0, 0), glm::dvec4(0, 2, 0, 0),
+                                         glm::dvec4(0, 0, 5, 0), glm::dvec4(10, -20, 30, 1));
+    v.data.assign(24, 7.5f);
+    v.data[3] = std::numeric_limits<float>::quiet_NaN();
+    tc::NiftiWriteOptions o;
+    o.datatype = 16;
+    ASSERT_TRUE(tc::write_nifti_volume(dir + "/t1.nii", v, o));
+    std::ofstream(dir + "/broken.nii.gz") << "garbage";
+    const CommandResult r = run(fmt::format("{} info {d}/t1.nii {d}/broken.nii.gz",
+                                            TENSORCAST_SERVER_BIN, fmt::arg("d", dir)));
+    std::printf("%s", r.output.c_str());
+    EXPECT_EQ(r.status, 5);  // one file could not be read
+    for (const char* want :
+         {"NIfTI-1 (float32)", "4 x 3 x 2", "2 x 2 x 5 mm", "sform (scanner)", "orientation LAS",
+          "scalar volume", "7.5 .. 7.5; 1 NaN/Inf of 24", "broken.nii.gz", "error"}) {
+        EXPECT_NE(r.output.find(want), std::string::npos) << want;
+    }
+    EXPECT_EQ(run(fmt::format("{} info", TENSORCAST_SERVER_BIN)).status, 2);
+    std::filesystem::remove_all(dir);
+}
+
+TEST(Info, DescribesTheRealScanAndTheColinTemplate) {
+    const std::string dwi = TENSORCAST_SHARED_DATA_DIR "/philips_dwi/dwi.nii.gz";
+    const std::string colin = "/usr/share/mricron/templates/ch2.nii.gz";
+    if (!std::filesystem::exists(dwi) || !std::filesystem::exists(colin)) {
+        GTEST_SKIP() << dwi << " or " << colin
+                     << " is absent (shared test data; Debian package mricron-data)";
+    }
+    const CommandResult r = run(fmt::format("{} info {} {}", TENSORCAST_SERVER_BIN, dwi, colin));
+    std::printf("%s", r.output.c_str());
+    EXPECT_EQ(r.status, 0);
+    for (const char* want : {"112 x 112 x 32, 17 components", "raw DWI", "NIfTI-1 (uint8)",
+                             "181 x 217 x 181", "sform (MNI-152)", "0 NaN/Inf"}) {
+        EXPECT_NE(r.output.find(want), std::string::npos) << want;
+    }
+}
+
+TEST(EndToEnd, RealScanIsFittedOnLoadAndRendersWithTheColinT1) {
+    const std::string data = TENSORCAST_SHARED_DATA_DIR "/philips_dwi";
+    const std::string colin = "/usr/share/mricron/templates/ch2.nii.gz";
+    if (!std::filesystem::exists(data + "/dwi.nii.gz") || !std::filesystem::exists(colin)) {
+        GTEST_SKIP() << data << " or " << colin
+                     << " is absent (shared test data; Debian package mricron-data)";
+    }
+    // One data root holding copies (a symlink out of the root would be refused).
+    const std::string root = temp_path("realroot");
+    std::filesystem::create_directories(root);
+    for (const char* f : {"dwi.nii.gz", "dwi.bval", "dwi.bvec"})
+        std::filesystem::copy_file(data + "/" + f, root + "/" + f);
+    std::filesystem::copy_file(colin, root + "/ch2.nii.gz");
+    const std::string cat = root + "/catalog.json";
+    std::ofstream(cat) << R"({"datasets":[{"id":"philips","kind":"files","title":"Philips DWI",
+        "dwi":{"file":"dwi.nii.gz","bval":"dwi.bval","bvec":"dwi.bvec"},"mri":"ch2.nii.gz"}]})";
+    Server server({"--catalog", cat});
+    ASSERT_TRUE(server.ready());
+    const std::string out = root + "/philips.png";
+    const CommandResult r =
+        run(fmt::format("{} render --server {} --dataset philips --size 128x128 --out {}",
+                        TENSORCAST_CLIENT_BIN, server.url(), out));
+    std::printf("%s", r.output.c_str());
+    ASSERT_EQ(r.status, 0) << r.output;
+    // The client shows the load's stages (stderr is not a terminal here: one line each).
+    EXPECT_NE(r.output.find("loading philips: read tensors"), std::string::npos);
+    EXPECT_NE(r.output.find("loading philips: fit"), std::string::npos);
+    EXPECT_NE(r.output.find("loading philips: read mri"), std::string::npos);
+    EXPECT_NE(r.output.find("loading philips: upload"), std::string::npos);
+    std::ifstream in(out, std::ios::binary);
+    const std::vector<std::uint8_t> png((std::istreambuf_iterator<char>(in)), {});
+    auto img = tc::decode_image(png);
+    ASSERT_TRUE(img) << img.error();
+    // The default view frames the white matter: a good part of the frame is lit.
+    std::size_t lit = 0;
+    for (std::size_t i = 0; i < img->rgba.size(); i += 4)
+        lit += img->rgba[i] + img->rgba[i + 1] + img->rgba[i + 2] > 30;
+    EXPECT_GT(lit, img->rgba.size() / 4 / 20) << lit;
+    EXPECT_EQ(server.stop(), 0);
+    std::filesystem::remove_all(root);
+}
+
+TEST(EndToEnd, CatalogueThatEscapesItsRootIsRefusedAtStart) {
+    const std::string root = temp_path("escaperoot");
+    std::filesystem::create_directories(root);
+    const std::string cat = root + "/catalog.json";
+    std::ofstream(cat) << R"({"datasets":[{"id":"x","kind":"files","tensor":"../../etc/passwd"}]})";
+    const CommandResult r =
+        run(fmt::format("{} serve --listen 127.0.0.1:0 --catalog {}", TENSORCAST_SERVER_BIN, cat));
+    EXPECT_EQ(r.status, 5) << r.output;
+    EXPECT_NE(r.output.find(cat), std::string::npos) << r.output;
+    EXPECT_NE(r.output.find("\"..\""), std::string::npos) << r.output;
+    std::filesystem::remove_all(root);
 }
 
 }  // namespace

@@ -8,8 +8,15 @@
 #include <limits>
 #include <vector>
 
+#include <unistd.h>
+
+#include <cmath>
+#include <filesystem>
+
 #include "core/cpu_raycast.hpp"
+#include "core/nifti_io.hpp"
 #include "core/phantom.hpp"
+#include "core/volume_loader.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/program.hpp"
 #include "gl/renderer.hpp"
@@ -327,6 +334,246 @@ TEST(GlRender, MirroredCameraGivesTheMirroredImage) {
     // And the test has teeth: the image is not itself symmetric (an oblique view).
     const Diff self = compare(a, b, 4);
     EXPECT_GT(self.over, 0.01);
+}
+
+// ---- residency: precision knobs, MRI textures, lazy gradients --------------------------------
+
+std::vector<float> read_texture(const Texture& t, GLenum format, int channels, std::size_t n) {
+    std::vector<float> out(n * static_cast<std::size_t>(channels));
+    glPixelStorei(GL_PACK_ALIGNMENT, 1);
+    glGetTextureImage(t.name(), 0, format, GL_FLOAT,
+                      static_cast<GLsizei>(out.size() * sizeof(float)), out.data());
+    return out;
+}
+
+TEST(GlResidency, Fp16TensorsHoldHalfTheBytesAndBarelyChangeTheImage) {
+    REQUIRE_GL();
+    const auto& dti = world().phantom.dti;
+    auto half = world().renderer->upload(dti, TensorPrecision::fp16);
+    ASSERT_TRUE(half) << half.error();
+    EXPECT_EQ(world().volume->bytes(), dti.grid.voxel_count() * 24);
+    EXPECT_EQ(half->bytes(), dti.grid.voxel_count() * 12);
+    // The stored components: fp16 keeps 11 significant bits of the unit-scaled values.
+    const auto a16 = read_texture(half->a, GL_RGBA, 4, dti.grid.voxel_count());
+    double worst = 0.0;
+    for (std::size_t i = 0; i < dti.grid.voxel_count(); ++i) {
+        for (int k = 0; k < 4; ++k) {
+            const double exact = dti.components[i * 6 + static_cast<std::size_t>(k)] / half->scale;
+            worst = std::max(worst, std::abs(a16[i * 4 + static_cast<std::size_t>(k)] - exact));
+        }
+    }
+    // Values are at most 1 in magnitude, where one half-precision step is at most 2^-11; GL
+    // lets the float-to-half conversion truncate rather than round (llvmpipe does: measured
+    // 4.7e-4), so the bound is one step, not half of one.
+    EXPECT_LE(worst, std::ldexp(1.0, -11) + 1e-9) << worst;
+    protocol::Scene s;
+    s.viewport = {128, 128};
+    const auto c = camera({150, 200, 120}, {0, 0, 1});
+    const Image ref = render_gpu(s, c);
+    auto img = world().renderer->render(*half, s, c);
+    ASSERT_TRUE(img) << img.error();
+    const Diff d = compare(*img, ref, 4);
+    std::printf(
+        "fp16 vs fp32 tensors: mean %.4f, max %d, >4 levels %.4f%% (12 vs 24 bytes/voxel)\n",
+        d.mean, d.max, 100.0 * d.over);
+    // FA moves by about 1e-3 under that rounding, and the opacity ramp (slope 1/0.5) and colour
+    // turn it into well under a level per sample: a mean under 0.05 levels, and only where a
+    // value sits on an 8-bit step or a bundle edge does a pixel differ by a few levels.
+    EXPECT_LT(d.mean, 0.05);
+    EXPECT_LT(d.over, 0.001);
+}
+
+TEST(GlResidency, MriTexturesHoldTheValuesToTheirFormatsPrecision) {
+    REQUIRE_GL();
+    const ScalarVolume& t1 = world().phantom.t1;
+    const std::size_t n = t1.grid.voxel_count();
+    for (MriFormat f : {MriFormat::unorm8, MriFormat::unorm16, MriFormat::float32}) {
+        auto g = world().renderer->upload(t1, f);
+        ASSERT_TRUE(g) << g.error();
+        EXPECT_EQ(g->bytes(), n * mri_bytes_per_voxel(f)) << to_string(f);
+        EXPECT_FALSE(g->gradient) << "gradients are made only on request";
+        const auto texels = read_texture(g->values, GL_RED, 1, n);
+        double worst = 0.0;
+        for (std::size_t i = 0; i < n; ++i) {
+            const double back = g->offset + g->scale * texels[i];
+            worst = std::max(worst, std::abs(back - t1.values[i]));
+        }
+        // Half a quantisation step of the value range (0.75 - 0.0 here), or exact for float.
+        const double range = g->scale;
+        const double bound = f == MriFormat::unorm8    ? range * 0.5 / 255 + 1e-6
+                             : f == MriFormat::unorm16 ? range * 0.5 / 65535 + 1e-6
+                                                       : 0.0;
+        EXPECT_LE(worst, bound) << to_string(f);
+    }
+}
+
+TEST(GlResidency, MriGradientsAreMadeOnRequestAndMatchALinearField) {
+    REQUIRE_GL();
+    // f = 3x + 2y - z (world mm) on an oblique grid with 1 x 1.5 x 5 mm voxels: the gradient
+    // is (3, 2, -1) everywhere, whatever the grid's orientation.
+    ScalarVolume v;
+    v.grid.dims = {12, 10, 6};
+    const double c = std::cos(0.5), sn = std::sin(0.5);
+    v.grid.voxel_to_world =
+        glm::dmat4(glm::dvec4(c, sn, 0, 0) * 1.0, glm::dvec4(-sn, c, 0, 0) * 1.5,
+                   glm::dvec4(0, 0, 1, 0) * 5.0, glm::dvec4(-7, 4, 2, 1));
+    v.values.resize(v.grid.voxel_count());
+    for (int k = 0; k < 6; ++k) {
+        for (int j = 0; j < 10; ++j) {
+            for (int i = 0; i < 12; ++i) {
+                const glm::dvec3 w = v.grid.world({i, j, k});
+                v.values[v.grid.index(i, j, k)] = static_cast<float>(3 * w.x + 2 * w.y - w.z);
+            }
+        }
+    }
+    for (MriFormat f : {MriFormat::float32, MriFormat::unorm16}) {
+        auto g = world().renderer->upload(v, f);
+        ASSERT_TRUE(g) << g.error();
+        const std::uint64_t before = g->bytes();
+        ASSERT_TRUE(world().renderer->ensure_gradients(*g, v));
+        ASSERT_TRUE(g->gradient);
+        EXPECT_EQ(g->bytes(), before + v.grid.voxel_count() * 8);
+        const auto grad = read_texture(g->gradient, GL_RGBA, 4, v.grid.voxel_count());
+        // Gradients are of the texel values: divided by the value range for unorm formats.
+        const double unit = f == MriFormat::float32 ? 1.0 : 1.0 / g->scale;
+        for (std::size_t i = 0; i < v.grid.voxel_count(); ++i) {
+            const glm::dvec3 got(grad[i * 4], grad[i * 4 + 1], grad[i * 4 + 2]);
+            // Central or one-sided differences of a linear field are exact; what remains is
+            // fp16 storage (2^-11 relative), and unorm16 quantisation for that format.
+            const double tol = (f == MriFormat::float32 ? 2e-3 : 2e-2) * 3.75 * unit;
+            EXPECT_NEAR(got.x, 3.0 * unit, tol) << i;
+            EXPECT_NEAR(got.y, 2.0 * unit, tol) << i;
+            EXPECT_NEAR(got.z, -1.0 * unit, tol) << i;
+            EXPECT_NEAR(grad[i * 4 + 3], std::sqrt(14.0) * unit, tol) << i;
+        }
+    }
+}
+
+// ---- one tensor field, three files: the same image -------------------------------------------
+
+/// Writes `v` (world frame, on an axis-aligned RAS grid) re-indexed so that file index
+/// (i', j', k') holds voxel perm(i', j', k'), with the affine that keeps every voxel's world
+/// position, and its tensors in `frame` of that affine.
+RawVolume reindexed(const TensorVolume& v, bool flip_x, bool swap_xy, TensorLayout layout,
+                    TensorFrame frame) {
+    const glm::ivec3 d = v.grid.dims;
+    const glm::ivec3 fd = swap_xy ? glm::ivec3(d.y, d.x, d.z) : d;
+    // Source voxel of file voxel (i', j', k').
+    auto source = [&](int i, int j, int k) {
+        glm::ivec3 s = swap_xy ? glm::ivec3(j, i, k) : glm::ivec3(i, j, k);
+        if (flip_x)
+            s.x = d.x - 1 - s.x;
+        return s;
+    };
+    // Affine: world(file ijk) = world(source(ijk)), linear in ijk.
+    const glm::dvec3 o = v.grid.world(glm::dvec3(source(0, 0, 0)));
+    glm::dmat4 a(1.0);
+    for (int axis = 0; axis < 3; ++axis) {
+        glm::ivec3 e(0);
+        e[axis] = 1;
+        a[axis] = glm::dvec4(v.grid.world(glm::dvec3(source(e.x, e.y, e.z))) - o, 0.0);
+    }
+    a[3] = glm::dvec4(o, 1.0);
+    const glm::dmat3 m = frame_to_world(a, frame);  // file frame -> world
+    RawVolume out;
+    out.header.dims = {fd.x, fd.y, fd.z};
+    out.header.components = 6;
+    out.header.voxel_to_world = a;
+    const std::size_t n = v.grid.voxel_count();
+    out.data.assign(n * 6, 0.0f);
+    Grid fg;
+    fg.dims = fd;
+    for (int k = 0; k < fd.z; ++k) {
+        for (int j = 0; j < fd.y; ++j) {
+            for (int i = 0; i < fd.x; ++i) {
+                const glm::ivec3 s = source(i, j, k);
+                const Tensor6<float> t = v.at(v.grid.index(s.x, s.y, s.z));
+                const glm::dmat3 w(t.xx, t.xy, t.xz, t.xy, t.yy, t.yz, t.xz, t.yz, t.zz);
+                const glm::dmat3 f = glm::transpose(m) * w * m;  // into the file's frame
+                const std::size_t q = fg.index(i, j, k);
+                const double xx = f[0][0], xy = f[1][0], xz = f[2][0], yy = f[1][1], yz = f[2][1],
+                             zz = f[2][2];
+                const std::array<double, 6> c =
+                    layout == TensorLayout::mrtrix      ? std::array{xx, yy, zz, xy, xz, yz}
+                    : layout == TensorLayout::symmatrix ? std::array{xx, xy, yy, xz, yz, zz}
+                                                        : std::array{xx, xy, xz, yy, yz, zz};
+                for (std::size_t comp = 0; comp < 6; ++comp)
+                    out.data[comp * n + q] = static_cast<float>(c[comp]);
+            }
+        }
+    }
+    return out;
+}
+
+TEST(GlRender, OneFieldWrittenInThreeLayoutsAndFramesRendersTheSameImage) {
+    REQUIRE_GL();
+    PhantomParams small;
+    small.dims = {40, 48, 36};
+    small.spacing_mm = 4.0;
+    small.mri_factor = 1;
+    const Phantom ph = make_phantom(small);
+    const auto dir = std::filesystem::temp_directory_path() /
+                     ("tensorcast_gl_layouts_" + std::to_string(::getpid()));
+    std::filesystem::create_directories(dir);
+    struct File {
+        std::string name;
+        TensorSource source;
+    };
+    std::vector<File> files;
+    {  // MRtrix: RAS voxel order, tensors in world.
+        RawVolume r = reindexed(ph.dti, false, false, TensorLayout::mrtrix, TensorFrame::world);
+        NiftiWriteOptions o;
+        o.description = "MRtrix version: 3.0.4";
+        ASSERT_TRUE(write_nifti_volume((dir / "mrtrix.nii").string(), r, o));
+        files.push_back({"mrtrix", {}});
+        files.back().source.tensor = (dir / "mrtrix.nii").string();
+    }
+    {  // FSL dtifit: LAS voxel order (x flipped), tensors in FSL's bvec frame.
+        RawVolume r = reindexed(ph.dti, true, false, TensorLayout::fsl, TensorFrame::fsl);
+        ASSERT_TRUE(write_nifti_volume((dir / "fsl.nii.gz").string(), r));
+        files.push_back({"fsl", {}});
+        files.back().source.tensor = (dir / "fsl.nii.gz").string();
+        files.back().source.layout = TensorLayout::fsl;
+    }
+    {  // SYMMATRIX: x and y axes swapped, tensors in the voxel frame (set in the catalogue).
+        RawVolume r = reindexed(ph.dti, false, true, TensorLayout::symmatrix, TensorFrame::voxel);
+        NiftiWriteOptions o;
+        o.intent_code = 1005;
+        o.components_on_5th_axis = true;
+        ASSERT_TRUE(write_nifti_volume((dir / "sym.nii").string(), r, o));
+        files.push_back({"symmatrix", {}});
+        files.back().source.tensor = (dir / "sym.nii").string();
+        files.back().source.frame = TensorFrame::voxel;
+    }
+    protocol::Scene s;
+    s.viewport = {96, 96};
+    const auto cam = camera({150, 200, 120}, {0, 0, 1});
+    auto truth_gpu = world().renderer->upload(ph.dti);
+    ASSERT_TRUE(truth_gpu);
+    auto truth = world().renderer->render(*truth_gpu, s, cam);
+    ASSERT_TRUE(truth);
+    const Image truth_cpu = render_reference(ph.dti, s, cam);
+    for (const auto& f : files) {
+        LoadReport report;
+        auto v = load_tensor_volume(f.source, {}, {}, report);
+        ASSERT_TRUE(v) << v.error();
+        auto gpu = world().renderer->upload(*v);
+        ASSERT_TRUE(gpu);
+        auto img = world().renderer->render(*gpu, s, cam);
+        ASSERT_TRUE(img);
+        const Diff d = compare(*img, *truth, 0);
+        const Diff dc = compare(render_reference(*v, s, cam), truth_cpu, 0);
+        std::printf("%s file vs the field itself: GPU max %d mean %.4f, CPU max %d mean %.4f\n",
+                    f.name.c_str(), d.max, d.mean, dc.max, dc.mean);
+        // The same world samples of the same tensors: only float rounding of the texture
+        // coordinates and of the rotation back into world differs, which moves a value across
+        // an 8-bit step at most once.
+        EXPECT_LE(d.max, 1) << f.name;
+        EXPECT_LT(d.mean, 0.01) << f.name;
+        EXPECT_LE(dc.max, 1) << f.name;
+        EXPECT_LT(dc.mean, 0.01) << f.name;
+    }
+    std::filesystem::remove_all(dir);
 }
 
 }  // namespace

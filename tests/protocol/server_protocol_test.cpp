@@ -3,6 +3,12 @@
 // connection, and frames identical to the reference image.
 #include <gtest/gtest.h>
 
+#include <unistd.h>
+
+#include <filesystem>
+#include <fstream>
+#include <set>
+
 #include <thread>
 
 #include <fmt/format.h>
@@ -24,7 +30,9 @@ using nlohmann::json;
 using namespace std::chrono_literals;
 
 DatasetEntry small_phantom() {
-    DatasetEntry e{"small", "Small phantom", {}};
+    DatasetEntry e;
+    e.id = "small";
+    e.title = "Small phantom";
     e.phantom.dims = {20, 24, 18};
     e.phantom.spacing_mm = 8.0;
     e.phantom.mri_factor = 1;
@@ -34,7 +42,17 @@ DatasetEntry small_phantom() {
 class ServerProtocol : public ::testing::Test {
   protected:
     static void SetUpTestSuite() {
-        store_ = new DatasetStore({small_phantom()});
+        broken_file_ = (std::filesystem::temp_directory_path() /
+                        ("tensorcast_proto_broken_" + std::to_string(::getpid()) + ".nii.gz"))
+                           .string();
+        std::ofstream(broken_file_) << "this is not gzip";
+        DatasetEntry fresh = small_phantom();
+        fresh.id = "fresh";
+        DatasetEntry broken;
+        broken.id = "broken";
+        broken.kind = DatasetEntry::Kind::files;
+        broken.tensors.tensor = broken_file_;
+        store_ = new DatasetStore({small_phantom(), fresh, broken});
         auto svc = RenderService::start(
             [] {
                 return std::expected<std::unique_ptr<RenderBackend>, std::string>(
@@ -61,6 +79,7 @@ class ServerProtocol : public ::testing::Test {
         delete service_;
         delete io_;
         delete store_;
+        std::filesystem::remove(broken_file_);
     }
 
     client::WsClient& connect() {
@@ -85,6 +104,7 @@ class ServerProtocol : public ::testing::Test {
         ASSERT_EQ(roundtrip(c, R"({"type":"load","dataset":"small","seq":1})")["type"], "loaded");
     }
 
+    static inline std::string broken_file_;
     static inline DatasetStore* store_ = nullptr;
     static inline RenderService* service_ = nullptr;
     static inline boost::asio::io_context* io_ = nullptr;
@@ -100,7 +120,7 @@ TEST_F(ServerProtocol, WelcomeNamesTheRendererAndDatasets) {
     EXPECT_EQ(w["type"], "welcome");
     EXPECT_EQ(w["protocol"], 1);
     EXPECT_NE(w["renderer"].get<std::string>().find("CPU reference"), std::string::npos);
-    ASSERT_EQ(w["datasets"].size(), 2u);
+    ASSERT_EQ(w["datasets"].size(), 4u);
     EXPECT_EQ(w["datasets"][0]["id"], "phantom");
     EXPECT_EQ(w["datasets"][1]["id"], "small");
 }
@@ -188,7 +208,7 @@ TEST_F(ServerProtocol, FrameIsTheReferenceImageWithAnHonestHeader) {
     cam.target = {0, 0, 0};
     cam.up = {0, 0, 1};
     cam.fov_deg = 30;
-    const Image ref = render_reference((*ds)->phantom.dti, scene, cam);
+    const Image ref = render_reference(*(*ds)->dti, scene, cam);
     EXPECT_EQ(img->rgba, ref.rgba);
     // The phantom is visible: some pixels differ from the black background.
     int lit = 0;
@@ -286,6 +306,59 @@ TEST_F(ServerProtocol, ManyClientsAtOnce) {
     }
     workers.clear();
     EXPECT_EQ(frames.load(), 6);
+}
+
+TEST_F(ServerProtocol, LoadReportsProgressOnlyWhenAskedAndThenLoaded) {
+    auto& c = connect();
+    ASSERT_EQ(roundtrip(c, R"({"type":"hello","protocol":1,"client":"test"})")["type"], "welcome");
+    ASSERT_TRUE(c.send_text(R"({"type":"load","dataset":"fresh","seq":3,"progress":true})", 5s));
+    std::vector<json> progress;
+    json loaded;
+    for (int i = 0; i < 1000; ++i) {
+        auto m = c.read_json(20s);
+        ASSERT_TRUE(m) << m.error();
+        if ((*m)["type"] == "progress") {
+            progress.push_back(*m);
+            continue;
+        }
+        loaded = *m;
+        break;
+    }
+    ASSERT_EQ(loaded["type"], "loaded") << loaded.dump();
+    EXPECT_EQ(loaded["seq"], 3);
+    EXPECT_GT(loaded["memory"]["cpu_bytes"].get<std::uint64_t>(), 0u);
+    EXPECT_EQ(loaded["non_finite_voxels"], 0);
+    EXPECT_TRUE(loaded["warnings"].empty());
+    ASSERT_GE(progress.size(), 3u);  // generate 0 and 1, upload 0 and 1
+    std::set<std::string> stages;
+    for (const auto& p : progress) {
+        EXPECT_EQ(p["dataset"], "fresh");
+        EXPECT_EQ(p["seq"], 3);
+        const double f = p["fraction"].get<double>();
+        EXPECT_GE(f, 0.0);
+        EXPECT_LE(f, 1.0);
+        stages.insert(p["stage"].get<std::string>());
+    }
+    EXPECT_TRUE(stages.contains("generate"));
+    EXPECT_TRUE(stages.contains("upload"));
+    EXPECT_EQ(progress.back()["stage"], "upload");
+    EXPECT_EQ(progress.back()["fraction"], 1.0);
+    // Without "progress", the reply to a load is the loaded message itself.
+    EXPECT_EQ(roundtrip(c, R"({"type":"load","dataset":"fresh","seq":4})")["type"], "loaded");
+}
+
+TEST_F(ServerProtocol, ABrokenDatasetFileFailsItsLoadAndNothingElse) {
+    auto& c = connect();
+    ASSERT_EQ(roundtrip(c, R"({"type":"hello","protocol":1,"client":"test"})")["type"], "welcome");
+    const json e = roundtrip(c, R"({"type":"load","dataset":"broken","seq":2})");
+    EXPECT_EQ(e["type"], "error");
+    EXPECT_EQ(e["code"], "load_failed");
+    EXPECT_EQ(e["seq"], 2);
+    EXPECT_NE(e["message"].get<std::string>().find(broken_file_), std::string::npos) << e.dump();
+    // The same connection and another one carry on.
+    EXPECT_EQ(roundtrip(c, R"({"type":"load","dataset":"small","seq":3})")["type"], "loaded");
+    auto& other = connect();
+    hello_and_load(other);
 }
 
 }  // namespace

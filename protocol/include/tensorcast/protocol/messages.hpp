@@ -60,6 +60,8 @@ struct Hello {
 struct Load {
     std::string dataset;
     std::optional<std::uint64_t> seq;
+    /// Ask for "progress" messages while the dataset is being loaded.
+    bool progress = false;
 };
 struct Update {
     std::uint64_t seq = 0;
@@ -127,15 +129,31 @@ struct Loaded {
     glm::vec3 spacing_mm{0.0f};
     Camera default_camera;
     std::optional<std::uint64_t> seq;
+    std::optional<std::array<int, 3>> mri_dims;  // when the dataset has a structural MRI
+    std::vector<std::string> warnings;           // suspicious but loadable input
+    std::uint64_t non_finite_voxels = 0;         // loaded as empty space
+    std::uint64_t cpu_bytes = 0;                 // resident memory of its volumes
+    std::uint64_t gpu_bytes = 0;                 // its textures on the GPU
+    double midsagittal_x_mm = 0.0;               // world x of the mirroring plane
+};
+
+/// Sent while a load runs, to the connections whose load asked for it.
+struct Progress {
+    std::string dataset;
+    std::string stage;  // "generate", "read tensors", "fit", "read mri", "upload"
+    double fraction = 0.0;
+    std::optional<std::uint64_t> seq;
 };
 
 nlohmann::json to_json(const Welcome& w);
 nlohmann::json to_json(const Loaded& l);
+nlohmann::json to_json(const Progress& p);
 nlohmann::json to_json(const ProtocolError& e);
 
 /// Decoders for the client side; errors are plain text.
 std::expected<Welcome, std::string> welcome_from_json(const nlohmann::json& j);
 std::expected<Loaded, std::string> loaded_from_json(const nlohmann::json& j);
+std::expected<Progress, std::string> progress_from_json(const nlohmann::json& j);
 std::expected<ProtocolError, std::string> error_from_json(const nlohmann::json& j);
 
 }  // namespace tc::protocol
