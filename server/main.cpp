@@ -205,6 +205,7 @@ int serve(int argc, char** argv) {
     io.stop();
     pool.clear();
     (*renderer)->stop();
+    store.stop();  // while the io_context its callbacks post to still exists
     return kExitOk;
 }
 

@@ -2,6 +2,7 @@
 
 #include <fmt/format.h>
 #include <algorithm>
+#include <atomic>
 #include <filesystem>
 #include <fstream>
 #include <future>
@@ -88,35 +89,52 @@ bool boxes_overlap(const glm::dvec3& alo, const glm::dvec3& ahi, const glm::dvec
 }
 
 /// Volume files shared between datasets: one copy per (file, interpretation) while any dataset
-/// holds it.
+/// holds it, kept with what its load reported (so a dataset that reuses it reports the same).
 class VolumeCache {
   public:
+    template <class T>
+    struct Hit {
+        std::shared_ptr<const T> volume;
+        LoadReport report;
+    };
+    /// `make(report)` loads the volume, filling `report`.
     template <class T, class Make>
-    std::expected<std::shared_ptr<const T>, std::string> get(const std::string& key, Make make) {
+    std::expected<Hit<T>, std::string> get(const std::string& key, Make make) {
         {
             std::lock_guard lock(mutex_);
             auto it = entries_.find(key);
             if (it != entries_.end()) {
-                if (auto p = std::static_pointer_cast<const T>(it->second.lock()))
-                    return p;
+                if (auto p = std::static_pointer_cast<const T>(it->second.volume.lock()))
+                    return Hit<T>{p, it->second.report};
             }
         }
-        std::expected<T, std::string> made = make();
+        LoadReport report;
+        std::expected<T, std::string> made = make(report);
         if (!made)
             return std::unexpected(made.error());
         auto p = std::make_shared<const T>(std::move(*made));
         std::lock_guard lock(mutex_);
         auto& slot = entries_[key];
-        if (auto existing = std::static_pointer_cast<const T>(slot.lock()))
-            return existing;  // another load made it meanwhile
-        slot = p;
-        return p;
+        if (auto existing = std::static_pointer_cast<const T>(slot.volume.lock()))
+            return Hit<T>{existing, slot.report};  // another load made it meanwhile
+        slot = {p, report};
+        return Hit<T>{p, std::move(report)};
     }
 
   private:
+    struct Entry {
+        std::weak_ptr<const void> volume;
+        LoadReport report;
+    };
     std::mutex mutex_;
-    std::map<std::string, std::weak_ptr<const void>> entries_;
+    std::map<std::string, Entry> entries_;
 };
+
+void merge(LoadReport& into, const LoadReport& from) {
+    into.notes.insert(into.notes.end(), from.notes.begin(), from.notes.end());
+    into.warnings.insert(into.warnings.end(), from.warnings.begin(), from.warnings.end());
+    into.non_finite_voxels += from.non_finite_voxels;
+}
 
 VolumeCache& volume_cache() {
     static VolumeCache cache;
@@ -134,7 +152,9 @@ std::string tensor_key(const TensorSource& s) {
 std::expected<std::shared_ptr<Dataset>, std::string> build_dataset(const DatasetEntry& entry,
                                                                    const ReadLimits& base_limits,
                                                                    const StageProgress& progress) {
+    static std::atomic<std::uint64_t> serials{0};
     auto d = std::make_shared<Dataset>();
+    d->serial = ++serials;
     d->id = entry.id;
     d->title = entry.title;
     d->midsagittal_x_mm = entry.midsagittal_x_mm;
@@ -152,36 +172,36 @@ std::expected<std::shared_ptr<Dataset>, std::string> build_dataset(const Dataset
         ReadLimits limits = base_limits;
         if (!entry.data_root.empty())
             limits.root = entry.data_root;
-        LoadReport report;
-        auto dti = volume_cache().get<TensorVolume>(tensor_key(entry.tensors), [&] {
+        auto dti = volume_cache().get<TensorVolume>(tensor_key(entry.tensors), [&](LoadReport& r) {
             return load_tensor_volume(
                 entry.tensors, limits,
                 [&](std::string_view stage, double f) {
                     if (progress)
                         progress(stage == "read" ? "read tensors" : stage, f);
                 },
-                report);
+                r);
         });
         if (!dti)
             return std::unexpected(dti.error());
-        d->dti = *dti;
+        d->dti = dti->volume;
+        merge(d->report, dti->report);
         d->cpu_bytes = bytes_of(*d->dti);
         if (!entry.mri.empty()) {
-            auto mri = volume_cache().get<ScalarVolume>("mri|" + entry.mri, [&] {
+            auto mri = volume_cache().get<ScalarVolume>("mri|" + entry.mri, [&](LoadReport& r) {
                 return load_scalar_volume(
                     entry.mri, limits,
                     [&](std::string_view, double f) {
                         if (progress)
                             progress("read mri", f);
                     },
-                    report);
+                    r);
             });
             if (!mri)
                 return std::unexpected(mri.error());
-            d->mri = *mri;
+            d->mri = mri->volume;
+            merge(d->report, mri->report);
             d->cpu_bytes += bytes_of(*d->mri);
         }
-        d->report = std::move(report);
     }
     d->dti->grid.world_bounds(d->bounds_lo, d->bounds_hi);
     if (!anisotropic_bounds(*d->dti, kContentFa, d->content_lo, d->content_hi)) {
@@ -361,7 +381,8 @@ std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::st
                     return err("\"dims\" must be [x, y, z]");
                 for (int a = 0; a < 3; ++a) {
                     const auto& v = (*it)[static_cast<std::size_t>(a)];
-                    if (!v.is_number_integer() || v.get<int>() < 2 || v.get<int>() > 512) {
+                    if (!v.is_number_integer() || v.get<std::int64_t>() < 2 ||
+                        v.get<std::int64_t>() > 512) {
                         return err("\"dims\" entries must be integers in [2, 512]");
                     }
                     d.phantom.dims[a] = v.get<int>();
@@ -374,7 +395,8 @@ std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::st
                 d.phantom.spacing_mm = it->get<double>();
             }
             if (auto it = e.find("mri_factor"); it != e.end()) {
-                if (!it->is_number_integer() || it->get<int>() < 1 || it->get<int>() > 4) {
+                if (!it->is_number_integer() || it->get<std::int64_t>() < 1 ||
+                    it->get<std::int64_t>() > 4) {
                     return err("\"mri_factor\" must be an integer in [1, 4]");
                 }
                 d.phantom.mri_factor = it->get<int>();
@@ -624,7 +646,39 @@ struct DatasetStore::Core : std::enable_shared_from_this<DatasetStore::Core> {
             dropped(id, std::move(d));
     }
 
+    /// Nothing thrown here may leave the loader thread: it fails the load instead.
     void run_load(Slot& slot) {
+        try {
+            run_load_unchecked(slot);
+        } catch (const std::exception& e) {
+            fail_load(slot, e.what());
+        } catch (...) {
+            fail_load(slot, "an unknown error");
+        }
+    }
+
+    void fail_load(Slot& slot, const std::string& what) {
+        std::vector<Waiter> waiters;
+        {
+            std::lock_guard lock(mutex);
+            slot.loading = false;
+            waiters.swap(slot.waiters);
+        }
+        log_warn("dataset \"{}\": {}", slot.entry.id, what);
+        for (auto& w : waiters) {
+            try {
+                w.done(std::unexpected(protocol::ProtocolError{
+                    protocol::ErrorCode::load_failed,
+                    fmt::format("dataset \"{}\" could not be loaded: {}", slot.entry.id, what),
+                    {},
+                    "dataset"}));
+            } catch (...) {
+                log_error("dataset \"{}\": a load callback failed", slot.entry.id);
+            }
+        }
+    }
+
+    void run_load_unchecked(Slot& slot) {
         auto fail_all = [&](protocol::ProtocolError e) {
             std::vector<Waiter> waiters;
             {
@@ -685,6 +739,8 @@ struct DatasetStore::Core : std::enable_shared_from_this<DatasetStore::Core> {
                                      d.mri->grid.dims.z)
                        : std::string(),
                  d.cpu_bytes / 1048576.0);
+        for (const auto& n : d.report.notes)
+            log_info("dataset \"{}\": {}", d.id, n);
         for (const auto& w : d.report.warnings)
             log_warn("dataset \"{}\": {}", d.id, w);
         std::vector<Waiter> waiters;
@@ -733,10 +789,14 @@ DatasetStore::DatasetStore(std::vector<DatasetEntry> extra, StoreOptions options
                     core->queue.pop_front();
                 }
             }
-            if (slot) {
-                core->run_load(*slot);
-            } else if (core->options.keep_unused_s > 0.0) {
-                core->collect();
+            try {
+                if (slot) {
+                    core->run_load(*slot);
+                } else if (core->options.keep_unused_s > 0.0) {
+                    core->collect();
+                }
+            } catch (...) {
+                log_error("dataset loader: an unexpected error (the loader carries on)");
             }
         }
     });
@@ -750,8 +810,8 @@ void DatasetStore::stop() {
     std::vector<Core::Waiter> failed;
     {
         std::lock_guard lock(core_->mutex);
-        if (core_->stopping && !loader_.joinable())
-            return;
+        if (core_->stopping)
+            return;  // stopped (or stopping on another thread) already
         core_->stopping = true;
         for (auto* s : core_->queue) {
             for (auto& w : s->waiters)
@@ -762,7 +822,7 @@ void DatasetStore::stop() {
         core_->queue.clear();
     }
     core_->cv.notify_all();
-    if (loader_.joinable())
+    if (loader_.joinable() && loader_.get_id() != std::this_thread::get_id())
         loader_.join();
     for (auto& w : failed) {
         w.done(std::unexpected(protocol::ProtocolError{

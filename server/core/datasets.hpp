@@ -44,6 +44,7 @@ struct DatasetEntry {
 };
 
 struct Dataset {
+    std::uint64_t serial = 0;  // unique per load, so a reload of the same id is a new dataset
     std::string id;
     std::string title;
     std::shared_ptr<const TensorVolume> dti;  // tensors in the RAS world frame
@@ -113,8 +114,9 @@ class DatasetStore {
 
     using Progress = std::function<void(std::string_view stage, double fraction)>;
     using Done = std::function<void(std::expected<DatasetLease, protocol::ProtocolError>)>;
-    /// Loads on the loader thread (or joins the load in flight) and calls `done` there, once.
-    /// `progress` (may be empty) is called there too while the dataset is being built.
+    /// Loads on the loader thread (or joins the load in flight) and calls `done` there, once
+    /// (at once on the calling thread when the dataset is resident). `progress` (may be empty)
+    /// is called while the dataset is being built, from the loader thread or a fitting worker.
     void acquire(std::string id, Progress progress, Done done);
 
     /// Blocking form of acquire (tests, tools, the server's start-up check).

@@ -222,6 +222,17 @@ std::expected<Header, std::string> open_header(const std::string& path, const Re
         h.scl_slope = nim->scl_slope;
         h.scl_inter = std::isfinite(nim->scl_inter) ? nim->scl_inter : 0.0;
     }
+    // A .hdr/.img pair: the data file nifticlib found must lie inside the root too.
+    if (!limits.root.empty() && nim->iname) {
+        std::error_code rec;
+        const auto root = std::filesystem::canonical(limits.root, rec);
+        const auto data = std::filesystem::canonical(nim->iname, rec);
+        const auto rel = data.lexically_relative(root);
+        if (rec || rel.empty() || *rel.begin() == "..") {
+            return std::unexpected(fmt::format("{}: its data file {} is outside the data root {}",
+                                               path, nim->iname, limits.root));
+        }
+    }
     // Uncompressed data: the file must hold exactly what the header promises.
     if (nim->iname && !nifti_is_gzfile(nim->iname)) {
         const std::int64_t size = nifti_get_filesize(nim->iname);
@@ -261,20 +272,26 @@ std::expected<RawVolume, std::string> read_nifti_volume(const std::string& path,
     // The raw bytes through nifticlib's znz layer rather than nifti_image_load, which silently
     // replaces NaN and Inf floats by 0: non-finite voxels must be counted and made empty space
     // by the loader, and a tensor with one bad component must not load as a different tensor.
+    // Compressed data is read in chunks, so memory grows only as data actually arrives: a tiny
+    // .nii.gz whose header claims gigabytes fails at its end, not with a huge allocation first.
     const auto bytes = static_cast<std::size_t>(h->header.data_bytes);
-    std::unique_ptr<unsigned char[]> buffer(new (std::nothrow) unsigned char[bytes ? bytes : 1]);
-    void* const raw = buffer.get();
-    if (!buffer) {
-        return std::unexpected(
-            fmt::format("{}: cannot allocate {} bytes for the data", path, bytes));
-    }
+    std::vector<unsigned char> buffer;
     {
         znzFile fp = znzopen(nim->iname, "rb", nifti_is_gzfile(nim->iname));
         if (znz_isnull(fp))
             return std::unexpected(
                 fmt::format("{}: cannot open the data file {}", path, nim->iname));
         const bool seek_ok = znzseek(fp, static_cast<long>(nim->iname_offset), SEEK_SET) >= 0;
-        const std::size_t got = seek_ok ? znzread(buffer.get(), 1, bytes, fp) : 0;
+        std::size_t got = 0;
+        constexpr std::size_t kChunk = std::size_t{16} << 20;
+        while (seek_ok && got < bytes) {
+            const std::size_t want = std::min(kChunk, bytes - got);
+            buffer.resize(got + want);
+            const std::size_t n = znzread(buffer.data() + got, 1, want, fp);
+            got += n;
+            if (n < want)
+                break;
+        }
         znzclose(fp);
         if (got != bytes) {
             return std::unexpected(fmt::format(
@@ -283,10 +300,11 @@ std::expected<RawVolume, std::string> read_nifti_volume(const std::string& path,
                 path, got, bytes));
         }
     }
+    void* const raw = buffer.data();
     if (nim->swapsize > 1 && nim->byteorder != nifti_short_order()) {
         nifti_swap_Nbytes(
             static_cast<std::int64_t>(bytes / static_cast<std::size_t>(nim->swapsize)),
-            nim->swapsize, buffer.get());
+            nim->swapsize, buffer.data());
     }
 
     RawVolume v;

@@ -333,9 +333,29 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
     if (!in)
         return std::string("cannot open the file");
     std::string line;
+    // Lines are read with a bound: a "header" without a blank line, followed by gigabytes of
+    // data without a newline, must not become one huge string.
+    constexpr std::size_t kMaxLine = std::size_t{1} << 20;
+    bool too_long = false;
+    auto getline = [&in, &too_long](std::istream&, std::string& out) -> std::istream& {
+        out.clear();
+        for (int ch; (ch = in.get()) != std::char_traits<char>::eof();) {
+            if (ch == '\n')
+                return in;
+            if (out.size() >= kMaxLine) {
+                too_long = true;
+                in.setstate(std::ios::failbit);
+                return in;
+            }
+            out.push_back(static_cast<char>(ch));
+        }
+        if (!out.empty())
+            in.clear(std::ios::eofbit);  // a last line without a newline still counts
+        return in;
+    };
     // The whole magic line, NRRD0001-NRRD0005 (what Teem 1.12 reads): on anything else Teem
     // would try its other formats (plain text, PNM, ...), and its text reader leaks on errors.
-    if (!std::getline(in, line) || line.rfind("NRRD000", 0) != 0)
+    if (!getline(in, line) || line.rfind("NRRD000", 0) != 0)
         return std::string("not a NRRD file (it does not start with \"NRRD000\")");
     if (!line.empty() && line.back() == '\r')
         line.pop_back();
@@ -344,7 +364,7 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
     const fs::path dir = fs::path(path).has_parent_path() ? fs::path(path).parent_path() : ".";
     std::size_t read = line.size();
     bool list = false;  // after "data file: LIST" every further line is a data file name
-    while (std::getline(in, line)) {
+    while (getline(in, line)) {
         read += line.size() + 1;
         if (read > (std::size_t{16} << 20))
             return std::string("the header is longer than 16 MiB");
@@ -408,6 +428,8 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
             }
         }
     }
+    if (too_long)
+        return std::string("a header line is longer than 1 MiB (no blank line ends the header?)");
     return std::nullopt;
 }
 
@@ -581,8 +603,15 @@ std::expected<Layout, std::string> interpret(const std::string& path, const Nrrd
                     mf[c][r] = v * s2r.flip[r];
                 }
             }
-            if (known)
+            if (known) {
                 h.measurement_frame = mf;
+            } else if (h.components > 1) {
+                // No measurement frame: the NRRD spec puts the components in the coordinates
+                // of the space itself, so LPS tensors need the same flip to RAS.
+                h.measurement_frame =
+                    glm::dmat3(glm::dvec3(s2r.flip[0], 0, 0), glm::dvec3(0, s2r.flip[1], 0),
+                               glm::dvec3(0, 0, s2r.flip[2]));
+            }
         }
     } else {
         bool any = false;
@@ -611,6 +640,16 @@ std::expected<Layout, std::string> interpret(const std::string& path, const Nrrd
                                  : "none (no space or spacings; unit voxels)";
     }
     h.voxel_to_world = m;
+    bool finite = true;
+    for (int c = 0; c < 4; ++c) {
+        for (int r = 0; r < 4; ++r)
+            finite = finite && std::isfinite(m[c][r]);
+    }
+    if (!finite || !(std::abs(glm::determinant(glm::dmat3(m))) > 1e-12)) {
+        return std::unexpected(fmt::format(
+            "{}: the {} is not finite or is singular (a zero or repeated space direction)", path,
+            h.transform_source));
+    }
     return out;
 }
 

@@ -47,8 +47,9 @@ struct VolumeHeader {
     int intent_code = 0;           // NIfTI intent (1005: SYMMATRIX), 0 for NRRD
     std::string intent_name;       // NIfTI intent string, or the NRRD kind of the component axis
     std::string description;       // NIfTI descrip (e.g. "MRtrix version: 3.0.4"), NRRD content
-    /// NRRD: maps vectors of the component frame (the "measurement frame") to RAS world. Absent
-    /// when the file does not say.
+    /// NRRD: maps vectors of the component frame (the "measurement frame") to RAS world. For a
+    /// multi-component NRRD with a space but no measurement frame, the space's own axes (the
+    /// NRRD spec's default). Absent otherwise.
     std::optional<glm::dmat3> measurement_frame;
     double scl_slope = 1.0, scl_inter = 0.0;  // applied to the data (NIfTI; 1 and 0 for NRRD)
     /// The bytes of raw data the header promises (voxels x components x bytes per value).

@@ -74,10 +74,14 @@ std::expected<std::string, std::string> read_small_text(const std::string& path)
 class Throttle {
   public:
     Throttle(const StageProgress& p, std::string_view stage) : p_(p), stage_(stage) {}
-    void operator()(double f) {
+    /// May run on a fitting worker thread: nothing thrown by the listener may leave it.
+    void operator()(double f) noexcept {
         if (p_ && (f >= last_ + 0.01 || f >= 1.0)) {
             last_ = f;
-            p_(stage_, f);
+            try {
+                p_(stage_, f);
+            } catch (...) {  // a progress report is not worth a load
+            }
         }
     }
 
@@ -303,6 +307,10 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
             return std::unexpected(raw.error());
         read_progress(1.0);
         const auto& h = raw->header;
+        // Decided again from the header the data came with (the file may have changed since).
+        how = interpret_tensor_header(h, s.layout, s.frame);
+        if (!how)
+            return std::unexpected(how.error());
         out.grid = grid_of(h);
         const glm::dmat3 m = frame_to_world(h.voxel_to_world, how->frame,
                                             h.measurement_frame.value_or(glm::dmat3(1.0)));
@@ -374,6 +382,11 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
             return std::unexpected(raw.error());
         read_progress(1.0);
         const auto& h = raw->header;
+        if (static_cast<std::size_t>(h.components) != table->bvals.size()) {
+            return std::unexpected(fmt::format("{}: {} volumes, but {} and {} list {} gradients",
+                                               s.dwi, h.components, s.bval, s.bvec,
+                                               table->bvals.size()));
+        }
         out.grid = grid_of(h);
         const std::size_t n = out.grid.voxel_count();
         for (std::size_t i = 0; i < n; ++i) {

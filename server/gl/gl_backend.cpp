@@ -20,7 +20,7 @@ class GlBackend final : public RenderBackend {
 
     std::expected<std::uint64_t, std::string> prepare(const DatasetLease& dataset) override {
         if (auto it = resident_.find(dataset->id); it != resident_.end()) {
-            if (it->second.source == dataset.get()) {
+            if (it->second.serial == dataset->serial) {
                 it->second.lease = dataset;
                 return it->second.bytes();
             }
@@ -36,7 +36,7 @@ class GlBackend final : public RenderBackend {
         if (!tensors)
             return std::unexpected(tensors.error());
         Entry e;
-        e.source = dataset.get();
+        e.serial = dataset->serial;
         e.lease = dataset;
         e.tensors = std::move(*tensors);
         if (d.mri) {
@@ -71,8 +71,13 @@ class GlBackend final : public RenderBackend {
     }
 
     void release(const std::string& id) override {
-        if (resident_.erase(id) > 0)
+        // Only if no session uses it: a reload of the same id may have been uploaded since the
+        // release was posted.
+        auto it = resident_.find(id);
+        if (it != resident_.end() && it->second.lease.expired()) {
+            resident_.erase(it);
             log_info("released the GPU copy of dataset \"{}\"", id);
+        }
     }
 
     std::expected<Image, std::string> render(const DatasetLease& dataset,
@@ -100,7 +105,7 @@ class GlBackend final : public RenderBackend {
 
   private:
     struct Entry {
-        const Dataset* source = nullptr;  // identity of the load it came from
+        std::uint64_t serial = 0;  // the load it came from
         std::weak_ptr<const Dataset> lease;
         GpuTensorVolume tensors;
         std::optional<GpuScalarVolume> mri;
@@ -120,10 +125,16 @@ class GlBackend final : public RenderBackend {
                 }
             }
             if (victim == resident_.end()) {
+                std::string holders;
+                for (const auto& [id, e] : resident_) {
+                    holders += fmt::format("{}\"{}\" ({:.1f} MiB)", holders.empty() ? "" : ", ", id,
+                                           e.bytes() / 1048576.0);
+                }
                 return std::unexpected(fmt::format(
                     "its textures need {:.1f} MiB but the GPU memory budget is {:.1f} MiB and "
-                    "{:.1f} MiB is held by datasets in use",
-                    need / 1048576.0, options_.budget_bytes / 1048576.0, used / 1048576.0));
+                    "{:.1f} MiB is held by datasets in use: {}",
+                    need / 1048576.0, options_.budget_bytes / 1048576.0, used / 1048576.0,
+                    holders.empty() ? "none" : holders));
             }
             log_info("evicting the GPU copy of unused dataset \"{}\"", victim->first);
             resident_.erase(victim);

@@ -149,6 +149,7 @@ std::expected<GpuScalarVolume, std::string> Renderer::upload(const ScalarVolume&
     GpuScalarVolume g;
     g.format = format;
     g.grid = v.grid;
+    g.range = hi > lo ? hi - lo : 1.0f;
     const glm::ivec3 d = v.grid.dims;
     auto normalised = [&]<class T>(T max_code) {
         const float range = hi > lo ? hi - lo : 1.0f;
@@ -197,7 +198,7 @@ std::expected<void, std::string> Renderer::ensure_gradients(GpuScalarVolume& g,
     // Central differences along i, j, k (one-sided at the faces), then into world units:
     // grad_world = A^-T grad_ijk, A the voxel-to-world matrix.
     const glm::dmat3 to_world = glm::transpose(glm::inverse(glm::dmat3(v.grid.voxel_to_world)));
-    const float inv_scale = g.format == MriFormat::float32 ? 1.0f : 1.0f / g.scale;
+    const float inv_scale = 1.0f / g.range;
     std::vector<float> out(n * 4, 0.0f);
     auto at = [&](int i, int j, int k) {
         const float x = v.values[v.grid.index(i, j, k)];

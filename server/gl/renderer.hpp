@@ -52,9 +52,11 @@ struct GpuScalarVolume {
     Grid grid;
     /// value = offset + scale * texel (texel in 0..1 for the normalised formats).
     float offset = 0.0f, scale = 1.0f;
+    float range = 1.0f;  // max - min of the finite values (1 when constant)
     Texture values;
-    /// World-space gradient of the texel values (per mm), RGBA16F: made only when a scene
-    /// shades the MRI (ensure_gradients), 8 bytes per voxel.
+    /// World-space gradient (per mm) of the values divided by their finite range (so it fits
+    /// half floats whatever the intensities), and its length; RGBA16F, 8 bytes per voxel, made
+    /// only when a scene shades the MRI (ensure_gradients).
     Texture gradient;
     std::uint64_t bytes() const {
         return grid.voxel_count() * (mri_bytes_per_voxel(format) + (gradient ? 8 : 0));

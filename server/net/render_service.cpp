@@ -74,11 +74,13 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
         ready.set_value(fmt::format("the render backend failed to start: {}", e.what()));
         return;
     }
-    ready.set_value({});  // `ready` must not be touched after this
     {
+        // Before `ready`: a load of a resident dataset right after start completes at once
+        // and must find the service.
         std::lock_guard lock(link_->mutex);
         link_->service = this;
     }
+    ready.set_value({});  // `ready` must not be touched after this
     store_.on_release([link = link_](const std::string& id) {
         std::lock_guard lock(link->mutex);
         if (link->service)
@@ -124,11 +126,15 @@ void RenderService::load(std::string dataset_id, LoadProgress progress, LoadDone
                 done(std::unexpected(ds.error()));
                 return;
             }
-            std::lock_guard lock(link->mutex);
-            if (!link->service)
-                return;  // the service has stopped (its store outlives it)
             if (progress)
                 progress("upload", 0.0);
+            std::lock_guard lock(link->mutex);
+            if (!link->service) {
+                // The service has stopped (its store outlives it): the load fails.
+                done(std::unexpected(
+                    error(protocol::ErrorCode::load_failed, "the server is stopping")));
+                return;
+            }
             link->service->post([id = std::move(id), lease = std::move(*ds),
                                  progress = std::move(progress),
                                  done = std::move(done)](RenderBackend& backend) {

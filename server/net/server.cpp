@@ -150,6 +150,38 @@ class Session : public std::enable_shared_from_this<Session> {
     }
 
     void handle(const std::string& text) {
+        // While a load is in flight, later messages wait for it, so replies keep the order of
+        // the requests (a render after a load renders the new dataset, a second load wins).
+        if (load_pending_) {
+            if (held_.size() >= kMaxHeldMessages) {
+                send_error({protocol::ErrorCode::busy,
+                            fmt::format("a load is in progress and {} messages already wait for it",
+                                        held_.size()),
+                            std::nullopt,
+                            {}});
+                return;
+            }
+            held_.push_back(text);
+            return;
+        }
+        dispatch(text);
+    }
+
+    void load_finished() {
+        load_pending_ = false;
+        while (!load_pending_ && !held_.empty() && !closing_) {
+            const std::string text = std::move(held_.front());
+            held_.pop_front();
+            try {
+                dispatch(text);
+            } catch (const std::exception& e) {
+                log_error("{}: while handling a message: {}", peer_, e.what());
+                send_error({protocol::ErrorCode::internal, e.what(), std::nullopt, {}});
+            }
+        }
+    }
+
+    void dispatch(const std::string& text) {
         auto parsed = protocol::parse_client_message(text);
         if (!parsed) {
             send_error(parsed.error());
@@ -208,6 +240,7 @@ class Session : public std::enable_shared_from_this<Session> {
                            [self, p = std::move(p)] { self->send_json(protocol::to_json(p)); });
             };
         }
+        load_pending_ = true;
         renderer_.load(l.dataset, std::move(progress),
                        [weak = weak_from_this(), seq = l.seq](auto result) {
                            auto self = weak.lock();
@@ -215,18 +248,24 @@ class Session : public std::enable_shared_from_this<Session> {
                                return;  // the connection is gone
                            asio::post(self->ws_.get_executor(),
                                       [self, seq, result = std::move(result)]() mutable {
-                                          if (!result) {
-                                              result.error().seq = seq;
-                                              self->send_error(result.error());
-                                              return;
-                                          }
-                                          self->dataset_ = result->dataset;
-                                          protocol::Loaded info = self->dataset_->describe();
-                                          info.gpu_bytes = result->gpu_bytes;
-                                          info.seq = seq;
-                                          self->send_json(protocol::to_json(info));
+                                          self->on_loaded(std::move(result), seq);
                                       });
                        });
+    }
+
+    void on_loaded(std::expected<RenderService::LoadResult, protocol::ProtocolError> result,
+                   std::optional<std::uint64_t> seq) {
+        if (!result) {
+            result.error().seq = seq;
+            send_error(result.error());
+        } else {
+            dataset_ = result->dataset;
+            protocol::Loaded info = dataset_->describe();
+            info.gpu_bytes = result->gpu_bytes;
+            info.seq = seq;
+            send_json(protocol::to_json(info));
+        }
+        load_finished();
     }
 
     void on_message(protocol::Update& u) {
@@ -363,6 +402,9 @@ class Session : public std::enable_shared_from_this<Session> {
     std::deque<Outgoing> queue_;
     bool closing_ = false;
 
+    static constexpr std::size_t kMaxHeldMessages = 256;
+    bool load_pending_ = false;
+    std::deque<std::string> held_;  // messages that arrived during the pending load
     bool hello_ = false;
     std::shared_ptr<const Dataset> dataset_;
     json doc_;

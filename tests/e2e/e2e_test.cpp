@@ -14,6 +14,7 @@
 #include <fstream>
 #include <iterator>
 #include <limits>
+#include <thread>
 
 #include <fmt/format.h>
 #include <glm/matrix.hpp>
@@ -524,6 +525,55 @@ TEST(EndToEnd, CatalogueThatEscapesItsRootIsRefusedAtStart) {
     EXPECT_NE(r.output.find(cat), std::string::npos) << r.output;
     EXPECT_NE(r.output.find("\"..\""), std::string::npos) << r.output;
     std::filesystem::remove_all(root);
+}
+
+/// Loads `dataset` on a new connection and returns the reply (loaded or error).
+nlohmann::json load_on(tc::client::WsClient& c, int port, const std::string& dataset) {
+    if (!c.connect({"127.0.0.1", std::to_string(port), "/v1"}, 5s))
+        return {};
+    if (!c.send_text(R"({"type":"hello","protocol":1,"client":"e2e"})", 5s) || !c.read_json(10s))
+        return {};
+    if (!c.send_json({{"type", "load"}, {"dataset", dataset}, {"seq", 1}}, 5s))
+        return {};
+    auto r = c.read_json(60s);
+    return r ? *r : nlohmann::json{};
+}
+
+TEST(EndToEnd, GpuBudgetEvictsUnusedTexturesAndRefusesBeyondTheInUseOnes) {
+    // The phantom (always resident) holds about 21.5 MiB of textures (80x96x72 tensors at
+    // 24 B, a 160x192x144 unorm16 MRI); "a" and "b" about 6.8 MiB each (64^3 at 24 B plus a
+    // 64^3 unorm16 MRI). A 31 MiB budget holds the phantom and one of them, not both.
+    const std::string cat = temp_path("gpu_budget.json");
+    std::ofstream(cat) << R"({"datasets":[
+        {"id":"a","kind":"phantom","dims":[64,64,64],"spacing_mm":3,"mri_factor":1},
+        {"id":"b","kind":"phantom","dims":[64,64,64],"spacing_mm":3,"mri_factor":1}]})";
+    Server server({"--catalog", cat, "--gpu-budget-mb", "31", "--keep-unused-s", "600"});
+    ASSERT_TRUE(server.ready());
+    {
+        tc::client::WsClient first;
+        const auto a = load_on(first, server.port(), "a");
+        ASSERT_EQ(a.value("type", ""), "loaded") << a.dump();
+        EXPECT_GT(a["memory"]["gpu_bytes"].get<std::uint64_t>(), 6u << 20);
+        // "a" is in use: "b" cannot evict it, and the error says so.
+        tc::client::WsClient second;
+        const auto b = load_on(second, server.port(), "b");
+        EXPECT_EQ(b.value("type", ""), "error") << b.dump();
+        EXPECT_EQ(b.value("code", ""), "load_failed");
+        EXPECT_NE(b.value("message", "").find("GPU memory budget"), std::string::npos) << b.dump();
+        first.close();
+    }
+    // Nobody uses "a" now (kept on the CPU for 600 s): its textures go to make room for "b".
+    bool loaded = false;
+    for (int attempt = 0; attempt < 50 && !loaded; ++attempt) {
+        tc::client::WsClient third;
+        const auto b = load_on(third, server.port(), "b");
+        loaded = b.value("type", "") == "loaded";
+        if (!loaded)
+            std::this_thread::sleep_for(100ms);  // the first connection's close is async
+    }
+    EXPECT_TRUE(loaded);
+    EXPECT_EQ(server.stop(), 0);
+    std::filesystem::remove(cat);
 }
 
 }  // namespace

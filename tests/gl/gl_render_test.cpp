@@ -434,13 +434,16 @@ TEST(GlResidency, MriGradientsAreMadeOnRequestAndMatchALinearField) {
         ASSERT_TRUE(g->gradient);
         EXPECT_EQ(g->bytes(), before + v.grid.voxel_count() * 8);
         const auto grad = read_texture(g->gradient, GL_RGBA, 4, v.grid.voxel_count());
-        // Gradients are of the texel values: divided by the value range for unorm formats.
-        const double unit = f == MriFormat::float32 ? 1.0 : 1.0 / g->scale;
+        // Gradients are of the values divided by their range (max - min), for every format.
+        const auto [lo, hi] = std::minmax_element(v.values.begin(), v.values.end());
+        EXPECT_FLOAT_EQ(g->range, *hi - *lo);
+        const double unit = 1.0 / (*hi - *lo);
         for (std::size_t i = 0; i < v.grid.voxel_count(); ++i) {
             const glm::dvec3 got(grad[i * 4], grad[i * 4 + 1], grad[i * 4 + 2]);
             // Central or one-sided differences of a linear field are exact; what remains is
-            // fp16 storage (2^-11 relative), and unorm16 quantisation for that format.
-            const double tol = (f == MriFormat::float32 ? 2e-3 : 2e-2) * 3.75 * unit;
+            // fp16 storage (2^-11 relative to the largest component, 3.75 here), whatever the
+            // format.
+            const double tol = 2e-3 * 3.75 * unit;
             EXPECT_NEAR(got.x, 3.0 * unit, tol) << i;
             EXPECT_NEAR(got.y, 2.0 * unit, tol) << i;
             EXPECT_NEAR(got.z, -1.0 * unit, tol) << i;

@@ -74,6 +74,7 @@ class ServerProtocol : public ::testing::Test {
         server_->stop();
         io_->stop();
         threads_.clear();
+        store_->stop();
         delete server_;
         service_->stop();
         delete service_;
@@ -359,6 +360,36 @@ TEST_F(ServerProtocol, ABrokenDatasetFileFailsItsLoadAndNothingElse) {
     EXPECT_EQ(roundtrip(c, R"({"type":"load","dataset":"small","seq":3})")["type"], "loaded");
     auto& other = connect();
     hello_and_load(other);
+}
+
+TEST_F(ServerProtocol, MessagesAfterALoadWaitForIt) {
+    auto& c = connect();
+    ASSERT_EQ(roundtrip(c, R"({"type":"hello","protocol":1,"client":"test"})")["type"], "welcome");
+    // No wait between them: the render must see the loaded dataset, and its frame must come
+    // after the "loaded" reply.
+    ASSERT_TRUE(c.send_text(R"({"type":"load","dataset":"small","seq":1})", 5s));
+    ASSERT_TRUE(c.send_text(
+        R"({"type":"update","seq":2,"scene":{"viewport":{"width":16,"height":8}}})", 5s));
+    ASSERT_TRUE(c.send_text(R"({"type":"render","seq":3})", 5s));
+    auto first = c.read(20s);
+    ASSERT_TRUE(first) << first.error();
+    ASSERT_FALSE(first->binary);
+    EXPECT_EQ(json::parse(first->text())["type"], "loaded");
+    auto second = c.read(20s);
+    ASSERT_TRUE(second) << second.error();
+    EXPECT_TRUE(second->binary) << second->text();  // the frame, not a no_dataset error
+    // Two loads back to back: replies in order, and the later one is the dataset rendered.
+    ASSERT_TRUE(c.send_text(R"({"type":"load","dataset":"fresh","seq":4})", 5s));
+    ASSERT_TRUE(c.send_text(R"({"type":"load","dataset":"small","seq":5})", 5s));
+    auto ra = c.read_json(20s);
+    auto rb = c.read_json(20s);
+    ASSERT_TRUE(ra && rb);
+    const json& a = *ra;
+    const json& b = *rb;
+    EXPECT_EQ(a["seq"], 4);
+    EXPECT_EQ(a["dataset"], "fresh");
+    EXPECT_EQ(b["seq"], 5);
+    EXPECT_EQ(b["dataset"], "small");
 }
 
 }  // namespace

@@ -5,6 +5,7 @@
 #include <condition_variable>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <mutex>
 
 #include <nlohmann/json.hpp>
@@ -446,6 +447,26 @@ TEST(DatasetStore, FileDatasetsShareVolumesAndWarnWhenMriMissesTheTensors) {
     EXPECT_NE(broken.error().message.find(dir / "broken.nii"), std::string::npos)
         << broken.error().message;
     EXPECT_TRUE(store.get("one"));  // everything else carries on
+}
+
+TEST(DatasetStore, DatasetsSharingAFileReportWhatItsLoadFound) {
+    TempDir dir("report");
+    RawVolume v;
+    v.header.dims = {2, 2, 2};
+    v.header.components = 6;
+    v.header.voxel_to_world = grid_affine(2, {0, 0, 0});
+    v.data.assign(8 * 6, 1e-3f);
+    v.data[3] = std::numeric_limits<float>::quiet_NaN();  // voxel 3, first component
+    NiftiWriteOptions o;
+    o.description = "MRtrix version: 3.0.4";
+    ASSERT_TRUE(write_nifti_volume(dir / "nan.nii", v, o));
+    DatasetStore store({files_entry("one", dir / "nan.nii"), files_entry("two", dir / "nan.nii")});
+    auto one = store.get("one");
+    auto two = store.get("two");  // reuses the volume "one" loaded
+    ASSERT_TRUE(one && two);
+    EXPECT_EQ((*one)->dti.get(), (*two)->dti.get());
+    EXPECT_EQ((*one)->describe().non_finite_voxels, 1u);
+    EXPECT_EQ((*two)->describe().non_finite_voxels, 1u);
 }
 
 TEST(DatasetStore, NrrdDataFilesMustStayInsideTheCataloguesRoot) {

@@ -1222,4 +1222,44 @@ TEST_F(VolumeLoader, UnknownExtensionIsRefused) {
 }
 
 }  // namespace
+TEST_F(VolumeLoader, NrrdTensorsWithoutAMeasurementFrameAreInTheSpacesCoordinates) {
+    // One voxel, LPS space, no measurement frame: the components are LPS coordinates (the NRRD
+    // spec), so in RAS the xz and yz components change sign and xy does not.
+    const float comps[7] = {1.0f, 1.0f, 0.1f, 0.2f, 2.0f, 0.3f, 3.0f};
+    const std::string path = file("lps.nrrd");
+    {
+        std::ofstream out(path, std::ios::binary);
+        out << "NRRD0004\ntype: float\ndimension: 4\nsizes: 7 1 1 1\nendian: little\n"
+               "encoding: raw\nspace: left-posterior-superior\n"
+               "space directions: none (1,0,0) (0,1,0) (0,0,1)\n"
+               "kinds: 3D-masked-symmetric-matrix domain domain domain\n\n";
+        out.write(reinterpret_cast<const char*>(comps), sizeof comps);
+    }
+    TensorSource s;
+    s.tensor = path;
+    LoadReport report;
+    auto v = load_tensor_volume(s, {}, {}, report);
+    ASSERT_TRUE(v) << v.error();
+    const Tensor6<float> t = v->at(0);
+    EXPECT_FLOAT_EQ(t.xx, 1.0f);
+    EXPECT_FLOAT_EQ(t.xy, 0.1f);
+    EXPECT_FLOAT_EQ(t.xz, -0.2f);
+    EXPECT_FLOAT_EQ(t.yy, 2.0f);
+    EXPECT_FLOAT_EQ(t.yz, -0.3f);
+    EXPECT_FLOAT_EQ(t.zz, 3.0f);
+    // A zero space direction is a singular grid: refused, naming the file.
+    const std::string bad = file("singular.nrrd");
+    {
+        std::ofstream out(bad, std::ios::binary);
+        out << "NRRD0004\ntype: float\ndimension: 3\nsizes: 1 1 1\nendian: little\n"
+               "encoding: raw\nspace: right-anterior-superior\n"
+               "space directions: (1,0,0) (0,0,0) (0,0,1)\n\n";
+        const float x = 1.0f;
+        out.write(reinterpret_cast<const char*>(&x), sizeof x);
+    }
+    auto h = read_volume_header(bad);
+    ASSERT_FALSE(h);
+    EXPECT_THAT(h.error(), AllOf(HasSubstr(bad), HasSubstr("singular")));
+}
+
 }  // namespace tc
