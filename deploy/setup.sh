@@ -26,6 +26,7 @@ test_packages=(
     mricron-data                                # the Colin27 T1 (ch2.nii.gz) the MRI tests load
     # libFuzzer (tests/fuzz); clang 19 because clang 14 cannot compile libstdc++ 12's <expected>
     clang-19 libclang-rt-19-dev
+    llvm-19                                     # llvm-symbolizer: the fuzz run's leak suppressions
 )
 
 wanted=("${runtime_packages[@]}")

@@ -24,10 +24,14 @@ scratch=$(mktemp -d "${TMPDIR:-/tmp}/tensorcast-fuzz.XXXXXX")
 echo "fuzz: scratch folder $scratch (corpora, logs, artifacts; kept on failure)"
 export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_leaks=1:strict_string_checks=1}
 export UBSAN_OPTIONS=${UBSAN_OPTIONS:-print_stacktrace=1:halt_on_error=1}
-# An explicit symbolizer (the suppressions match function names); clang 19 ships none of its own
-# here, so the real path of llvm-symbolizer (e.g. /usr/lib/llvm-14/bin/llvm-symbolizer).
+# An explicit symbolizer: the leak suppressions match function names, so without one a known
+# Teem leak would be reported. llvm-symbolizer-19 comes with Debian's llvm-19 (deploy/setup.sh).
 sym=$(command -v llvm-symbolizer-19 || command -v llvm-symbolizer || true)
-[[ -n $sym ]] && export ASAN_SYMBOLIZER_PATH=${ASAN_SYMBOLIZER_PATH:-$(readlink -f "$sym")}
+if [[ -z $sym ]]; then
+    echo "fuzz: llvm-symbolizer not found (Debian package llvm-19; run bash deploy/setup.sh)" >&2
+    exit 1
+fi
+export ASAN_SYMBOLIZER_PATH=${ASAN_SYMBOLIZER_PATH:-$(readlink -f "$sym")}
 if [[ -s tests/fuzz/lsan.supp ]]; then
     export LSAN_OPTIONS=${LSAN_OPTIONS:-suppressions=$root/tests/fuzz/lsan.supp:print_suppressions=0}
 fi
@@ -53,9 +57,11 @@ for t in "${targets[@]}"; do
     start=$SECONDS
     TMPDIR="$scratch/$t" "$build/tests/fuzz/$t" "${args[@]}" "$corpus" >"$log" 2>&1 || rc=$?
     elapsed=$((SECONDS - start))
-    runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1)
-    rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -1)
-    cov=$(grep -Eo 'cov: [0-9]+' "$log" | tail -1 | cut -d' ' -f2)
+    # (|| true: a run that fails at once prints no coverage line, and that must still be
+    # reported below rather than end the script under pipefail.)
+    runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1 || true)
+    rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -1 || true)
+    cov=$( (grep -Eo 'cov: [0-9]+' "$log" || true) | tail -1 | cut -d' ' -f2)
     line="$t: ${runs:-?} runs in $elapsed s (${rate:-?}/s), cov ${cov:-?}"
     if [[ $rc -ne 0 ]]; then
         status=1
