@@ -397,7 +397,19 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
                 }
             }
         }
-        const auto tensors = fitter->fit_volume(raw->data, n, {});
+        // With a mask, only the voxels inside it are fitted (the rest would be zeroed below).
+        std::vector<unsigned char> inside;
+        if (!s.mask.empty()) {
+            auto m = read_volume(s.mask, limits);
+            if (!m)
+                return std::unexpected(m.error());
+            if (m->header.components == 1 && m->data.size() == n) {
+                inside.resize(n);
+                for (std::size_t i = 0; i < n; ++i)
+                    inside[i] = m->data[i] != 0.0f && !std::isnan(m->data[i]);
+            }  // else apply_mask below reports the mismatch
+        }
+        const auto tensors = fitter->fit_volume(raw->data, n, inside);
         raw->data = {};
         const glm::dmat3 m = frame_to_world(h.voxel_to_world, TensorFrame::fsl);
         out.components.resize(n * 6);

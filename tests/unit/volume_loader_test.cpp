@@ -793,6 +793,27 @@ TEST_F(VolumeLoader, DwiIsFittedOnLoadInTheWorldFrame) {
         }
         for (const auto& [st, x] : events)
             EXPECT_TRUE(st == "read" || st == "fit") << st;
+
+        // With a mask: voxels outside are not fitted (zero), those inside are as before.
+        std::vector<float> inside(n);
+        for (std::size_t i = 0; i < n; ++i)
+            inside[i] = (i % 3 == 0) ? 0.0f : 1.0f;
+        s.mask =
+            nifti("dwi_mask" + std::to_string(sx > 0) + ".nii", raw_volume(dims, 1, a, inside));
+        LoadReport masked_report;
+        auto masked = load_tensor_volume(s, {}, {}, masked_report);
+        ASSERT_TRUE(masked) << masked.error();
+        for (std::size_t i = 0; i < n; ++i) {
+            const Tensor6<float> t = masked->at(i), u = v->at(i);
+            if (inside[i] == 0.0f) {
+                EXPECT_TRUE(t.xx == 0 && t.xy == 0 && t.xz == 0 && t.yy == 0 && t.yz == 0 &&
+                            t.zz == 0)
+                    << i;
+            } else {
+                EXPECT_EQ(t.xx, u.xx) << i;
+                EXPECT_EQ(t.yz, u.yz) << i;
+            }
+        }
     }
 }
 
