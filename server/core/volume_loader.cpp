@@ -91,9 +91,11 @@ class Throttle {
     double last_ = -1.0;
 };
 
-std::expected<void, std::string> apply_mask(const std::string& path, const Grid& grid,
-                                            const ReadLimits& limits, TensorVolume& v,
-                                            LoadReport& report) {
+/// Reads a mask on `grid`: one byte per voxel, 1 inside (non-zero and not NaN).
+std::expected<std::vector<unsigned char>, std::string> read_mask(const std::string& path,
+                                                                 const Grid& grid,
+                                                                 const ReadLimits& limits,
+                                                                 LoadReport& report) {
     auto m = read_volume(path, limits);
     if (!m)
         return std::unexpected(m.error());
@@ -119,17 +121,15 @@ std::expected<void, std::string> apply_mask(const std::string& path, const Grid&
             "by voxel",
             path, worst));
     }
+    std::vector<unsigned char> bytes(m->data.size());
     std::size_t inside = 0;
     for (std::size_t i = 0; i < m->data.size(); ++i) {
-        if (m->data[i] != 0.0f && !std::isnan(m->data[i])) {
-            ++inside;
-        } else {
-            v.set(i, {});
-        }
+        bytes[i] = m->data[i] != 0.0f && !std::isnan(m->data[i]);
+        inside += bytes[i];
     }
     report.notes.push_back(
         fmt::format("mask {}: {} of {} voxels inside", path, inside, m->data.size()));
-    return {};
+    return bytes;
 }
 
 }  // namespace
@@ -397,17 +397,13 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
                 }
             }
         }
-        // With a mask, only the voxels inside it are fitted (the rest would be zeroed below).
+        // With a mask, only the voxels inside it are fitted; the rest keep the zero tensor.
         std::vector<unsigned char> inside;
         if (!s.mask.empty()) {
-            auto m = read_volume(s.mask, limits);
+            auto m = read_mask(s.mask, out.grid, limits, report);
             if (!m)
                 return std::unexpected(m.error());
-            if (m->header.components == 1 && m->data.size() == n) {
-                inside.resize(n);
-                for (std::size_t i = 0; i < n; ++i)
-                    inside[i] = m->data[i] != 0.0f && !std::isnan(m->data[i]);
-            }  // else apply_mask below reports the mismatch
+            inside = std::move(*m);
         }
         const auto tensors = fitter->fit_volume(raw->data, n, inside);
         raw->data = {};
@@ -425,9 +421,14 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
                         s.fit_method == FitMethod::wls ? "WLS" : "OLS", table->bvals.size(),
                         fitter->b0_count()));
     }
-    if (!s.mask.empty()) {
-        if (auto ok = apply_mask(s.mask, out.grid, limits, out, report); !ok)
-            return std::unexpected(ok.error());
+    if (!s.mask.empty() && !s.tensor.empty()) {  // (a DWI fit honoured it already)
+        auto m = read_mask(s.mask, out.grid, limits, report);
+        if (!m)
+            return std::unexpected(m.error());
+        for (std::size_t i = 0; i < m->size(); ++i) {
+            if (!(*m)[i])
+                out.set(i, {});
+        }
     }
     return out;
 }
