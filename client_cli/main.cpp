@@ -2,8 +2,10 @@
 
 #include <fmt/format.h>
 #include <unistd.h>
+#include <cerrno>
 #include <chrono>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
@@ -17,6 +19,7 @@
 #include "core/encoder.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
+#include "tensorcast/protocol/scene.hpp"
 #include "ws_client.hpp"
 
 namespace po = boost::program_options;
@@ -67,6 +70,7 @@ int render_command(int argc, char** argv) {
     std::string out;
     std::string encoding;
     std::string eye, target, up;
+    std::string preset, scene_file;
     float fov = 35.0f;
     int quality = 95;
     double timeout_s = 30.0;
@@ -83,10 +87,21 @@ int render_command(int argc, char** argv) {
         "target", po::value(&target), "point looked at X,Y,Z (with --eye)")(
         "up", po::value(&up), "up vector X,Y,Z (with --eye; default 0,0,1)")(
         "fov", po::value(&fov)->default_value(fov), "vertical field of view, degrees")(
-        "fa-low", po::value<float>(), "FA ramp: opacity 0 at and below this FA")(
-        "fa-high", po::value<float>(), "FA ramp: full opacity at and above this FA")(
-        "fa-opacity", po::value<float>(), "FA ramp: opacity per voxel length at full")(
-        "samples-per-voxel", po::value<float>(), "ray samples per voxel (0.25..16)")(
+        "fa-low", po::value<float>(),
+        "DTI opacity ramp (dti.transfer.opacity [[low, 0], [high, opacity]]): opacity 0 at "
+        "and below this measure value (default 0.25)")(
+        "fa-high", po::value<float>(),
+        "DTI opacity ramp: full opacity at and above this value (default 0.7)")(
+        "fa-opacity", po::value<float>(),
+        "DTI opacity ramp: opacity per tensor voxel length at and above --fa-high (default "
+        "0.5)")("preset", po::value(&preset),
+                "quality preset: interactive, balanced (the server's default), refined or "
+                "reference")(
+        "samples-per-voxel", po::value<float>(),
+        "ray samples per tensor voxel, 0.25..16 (quality.samples_per_voxel; overrides the "
+        "preset's)")("scene", po::value(&scene_file),
+                     "a JSON file with a merge patch (RFC 7396) of the scene document, applied "
+                     "over what the other options set (see protocol/PROTOCOL.md)")(
         "timeout", po::value(&timeout_s)->default_value(timeout_s), "seconds per network step");
     po::variables_map vm;
     try {
@@ -95,7 +110,9 @@ int render_command(int argc, char** argv) {
             std::cout
                 << "Usage: tensorcast render --out FILE [options]\n\n"
                    "Connects to a tensorcast server, loads a dataset, renders one frame and\n"
-                   "saves it. Without --eye the server's default view frames the dataset.\n\n"
+                   "saves it. Without --eye the server's default view frames the dataset.\n"
+                   "The options build a scene patch; --scene FILE is merged over it, so the\n"
+                   "file wins where both set a field.\n\n"
                 << opts
                 << "\nExit codes: 0 saved, 2 bad command line, 3 cannot connect, 4 the server\n"
                    "answered with an error, 5 cannot write the output, 6 unexpected reply.\n";
@@ -145,13 +162,45 @@ int render_command(int argc, char** argv) {
             return usage("--up must be X,Y,Z");
         scene["camera"] = {{"eye", *e}, {"target", *t}, {"up", *u}, {"fov_deg", fov}};
     }
-    for (auto [flag, field] : {std::pair{"fa-low", "low"}, std::pair{"fa-high", "high"},
-                               std::pair{"fa-opacity", "max_opacity"}}) {
-        if (vm.count(flag))
-            scene["fa_ramp"][field] = vm[flag].as<float>();
+    if (vm.count("fa-low") || vm.count("fa-high") || vm.count("fa-opacity")) {
+        const auto& ramp = tc::protocol::DtiLayer{}.transfer.opacity.points;
+        const float low = vm.count("fa-low") ? vm["fa-low"].as<float>() : ramp.front().x;
+        const float high = vm.count("fa-high") ? vm["fa-high"].as<float>() : ramp.back().x;
+        const float opacity = vm.count("fa-opacity") ? vm["fa-opacity"].as<float>() : ramp.back().y;
+        if (!(low < high)) {
+            return usage(
+                fmt::format("--fa-high ({}) must be greater than --fa-low ({})", high, low));
+        }
+        scene["dti"]["transfer"]["opacity"] = {{low, 0.0f}, {high, opacity}};
+    }
+    if (!preset.empty()) {
+        if (!tc::protocol::parse_preset(preset)) {
+            return usage(fmt::format(
+                "--preset \"{}\": expected interactive, balanced, refined or reference", preset));
+        }
+        scene["quality"]["preset"] = preset;
     }
     if (vm.count("samples-per-voxel")) {
-        scene["samples_per_voxel"] = vm["samples-per-voxel"].as<float>();
+        scene["quality"]["samples_per_voxel"] = vm["samples-per-voxel"].as<float>();
+    }
+    if (!scene_file.empty()) {
+        std::ifstream f(scene_file);
+        if (!f) {
+            return usage(
+                fmt::format("--scene {}: cannot open it: {}", scene_file, std::strerror(errno)));
+        }
+        json patch;
+        try {
+            patch = json::parse(f);
+        } catch (const json::exception& e) {
+            return usage(fmt::format("--scene {}: not JSON: {}", scene_file, e.what()));
+        }
+        if (!patch.is_object()) {
+            return usage(fmt::format(
+                "--scene {}: must be a JSON object (a merge patch of the scene document)",
+                scene_file));
+        }
+        scene.merge_patch(patch);
     }
     auto url = tc::client::parse_url(server);
     if (!url)

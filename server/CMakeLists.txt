@@ -8,6 +8,7 @@ add_library(tensorcast_core STATIC
     core/log.cpp
     core/nifti_io.cpp
     core/nrrd_io.cpp
+    core/occupancy.cpp
     core/phantom.cpp
     core/shader_source.cpp
     core/volume.cpp

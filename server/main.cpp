@@ -72,7 +72,7 @@ int serve(int argc, char** argv) {
     std::string log_level = "info";
     unsigned threads = 2;
     double cpu_budget_mb = 16384, keep_unused_s = 0, gpu_budget_mb = 4096;
-    std::string tensor_precision = "fp32", mri_format = "unorm16";
+    std::string tensor_precision = "fp16", mri_format = "unorm16";
     po::options_description opts("serve options");
     opts.add_options()("help,h", "show this help")(
         "listen", po::value(&listen)->default_value(listen),
@@ -87,7 +87,8 @@ int serve(int argc, char** argv) {
         "texture memory for datasets; beyond it unused datasets' textures are evicted, else the "
         "load fails")("tensor-precision",
                       po::value(&tensor_precision)->default_value(tensor_precision),
-                      "tensor textures: fp32 (24 bytes/voxel) or fp16 (12 bytes/voxel)")(
+                      "tensor textures made at load: fp32 (24 bytes/voxel) or fp16 (12); a scene "
+                      "whose quality.precision names the other gets it on first use")(
         "mri-format", po::value(&mri_format)->default_value(mri_format),
         "MRI textures: unorm8 (1 byte/voxel), unorm16 (2) or float32 (4)")(
         "log-level", po::value(&log_level)->default_value(log_level), "debug, info, warn or error");

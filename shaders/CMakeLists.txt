@@ -5,7 +5,8 @@ set(TENSORCAST_SHADER_FILES
     tensor.glsl
     transfer.glsl
     camera.glsl
-    probe_eigen.comp)
+    probe_eigen.comp
+    occupancy.comp)
 
 set(_sources "")
 foreach(_f IN LISTS TENSORCAST_SHADER_FILES)

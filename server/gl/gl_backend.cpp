@@ -32,37 +32,34 @@ class GlBackend final : public RenderBackend {
             (d.mri ? d.mri->grid.voxel_count() * mri_bytes_per_voxel(options_.mri_format) : 0);
         if (auto room = make_room(need, d.id); !room)
             return std::unexpected(room.error());
-        auto tensors = renderer_.upload(*d.dti, options_.tensor_precision);
-        if (!tensors)
-            return std::unexpected(tensors.error());
+        auto gpu = renderer_.upload(d.dti.get(), d.mri.get(), options_.tensor_precision,
+                                    options_.mri_format);
+        if (!gpu)
+            return std::unexpected(gpu.error());
         Entry e;
         e.serial = dataset->serial;
         e.lease = dataset;
-        e.tensors = std::move(*tensors);
-        if (d.mri) {
-            auto mri = renderer_.upload(*d.mri, options_.mri_format);
-            if (!mri)
-                return std::unexpected(mri.error());
-            e.mri = std::move(*mri);
-        }
-        const Entry& resident = resident_.emplace(d.id, std::move(e)).first->second;
+        e.gpu = std::move(*gpu);
+        Entry& resident = resident_.emplace(d.id, std::move(e)).first->second;
         if (!warmed_up_) {
             // Drivers (llvmpipe among them) compile a program at its first draw: pay that here,
             // not in the first frame a user asked for.
             protocol::Scene tiny;
             tiny.viewport = {1, 1};
-            if (auto w = renderer_.render(resident.tensors, tiny, d.default_camera); !w) {
+            tiny.quality.precision = options_.tensor_precision;  // no second upload
+            if (auto w = renderer_.render(resident.gpu, tiny, d.default_camera); !w) {
                 return std::unexpected(w.error());
             }
             warmed_up_ = true;
         }
+        const GpuTensorVolume& tensors =
+            *resident.gpu.tensors[options_.tensor_precision == TensorPrecision::fp32 ? 0 : 1];
         log_info(
             "uploaded dataset \"{}\": {}x{}x{} tensors ({}, stored / {:g}; {} non-finite voxels "
             "zeroed){}; {:.1f} MiB of textures, {:.1f} MiB resident in all",
             d.id, d.dti->grid.dims.x, d.dti->grid.dims.y, d.dti->grid.dims.z,
-            to_string(options_.tensor_precision), resident.tensors.scale,
-            resident.tensors.non_finite_voxels,
-            resident.mri
+            to_string(options_.tensor_precision), tensors.scale, tensors.non_finite_voxels,
+            resident.gpu.mri
                 ? fmt::format(", {}x{}x{} MRI ({})", d.mri->grid.dims.x, d.mri->grid.dims.y,
                               d.mri->grid.dims.z, to_string(options_.mri_format))
                 : std::string(),
@@ -87,10 +84,17 @@ class GlBackend final : public RenderBackend {
         if (auto ok = prepare(dataset); !ok)
             return std::unexpected(ok.error());
         Entry& e = resident_.at(dataset->id);
-        // MRI gradients are made only when a scene shades the MRI; no scene field does so yet
-        // (the renderer issue adds MRI context), so none is computed here.
+        // Textures this scene makes on first use (the other precision, the fast solver's
+        // eigensystems, MRI gradients) count against the budget like the rest.
+        if (const std::uint64_t extra = lazy_bytes(e.gpu, *dataset, scene); extra > 0) {
+            if (auto room = make_room(extra, dataset->id); !room)
+                return std::unexpected(room.error());
+        }
+        // The sources live as long as the lease; lazy resources are made from them here only.
+        e.gpu.dti_source = dataset->dti.get();
+        e.gpu.mri_source = dataset->mri.get();
         FrameTimings t;
-        auto img = renderer_.render(e.tensors, scene, camera, &t);
+        auto img = renderer_.render(e.gpu, scene, camera, &t);
         timings.render_ms = t.render_ms;
         timings.readback_ms = t.readback_ms;
         return img;
@@ -104,12 +108,29 @@ class GlBackend final : public RenderBackend {
     }
 
   private:
+    static std::uint64_t lazy_bytes(const GpuDataset& g, const Dataset& d,
+                                    const protocol::Scene& s) {
+        std::uint64_t extra = 0;
+        const bool mri = s.mri.enabled && d.mri;
+        const bool tensor =
+            s.dti.enabled || (mri && s.mri.kind == protocol::MriTransferKind::value_fa);
+        const std::size_t pi = s.quality.precision == TensorPrecision::fp32 ? 0 : 1;
+        const auto& slot = s.quality.solver == protocol::Solver::fast ? g.eigen[pi] : g.tensors[pi];
+        if (tensor && !slot)
+            extra += d.dti->grid.voxel_count() * tensor_bytes_per_voxel(s.quality.precision);
+        const bool gradient = s.mri.shading.enabled ||
+                              s.mri.kind == protocol::MriTransferKind::value_gradient ||
+                              (s.lens.enabled && s.lens.model == protocol::LensModel::contour);
+        if (mri && gradient && !(g.mri && g.mri->gradient))
+            extra += d.mri->grid.voxel_count() * 8;
+        return extra;
+    }
+
     struct Entry {
         std::uint64_t serial = 0;  // the load it came from
         std::weak_ptr<const Dataset> lease;
-        GpuTensorVolume tensors;
-        std::optional<GpuScalarVolume> mri;
-        std::uint64_t bytes() const { return tensors.bytes() + (mri ? mri->bytes() : 0); }
+        GpuDataset gpu;
+        std::uint64_t bytes() const { return gpu.bytes(); }
     };
 
     std::expected<void, std::string> make_room(std::uint64_t need, const std::string& loading) {

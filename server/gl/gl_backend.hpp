@@ -17,7 +17,7 @@ struct GpuOptions {
     /// Texture memory for datasets. An upload beyond it first evicts the textures of datasets
     /// no session uses, then fails with a clear error.
     std::uint64_t budget_bytes = std::uint64_t{4} << 30;
-    TensorPrecision tensor_precision = TensorPrecision::fp32;
+    TensorPrecision tensor_precision = TensorPrecision::fp16;
     MriFormat mri_format = MriFormat::unorm16;
 };
 

@@ -5,36 +5,137 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <vector>
 
 #include <glm/gtc/type_ptr.hpp>
 
-#include "core/cpu_raycast.hpp"
+#include "core/occupancy.hpp"
+#include "core/tensor_solvers.hpp"
 #include "gl/program.hpp"
 
 namespace tc::gl {
 namespace {
 
+using protocol::Measure;
+using protocol::Scene;
+
 double ms_since(std::chrono::steady_clock::time_point t0) {
     return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
 
+constexpr int kTf1dSize = 1024;  // TF1D_SIZE in shaders/transfer.glsl
+constexpr int kTf2dSize = 256;   // TF2D_SIZE
+constexpr int kTfRows = 5;       // TF_ROWS
+
+std::size_t precision_index(TensorPrecision p) {
+    return p == TensorPrecision::fp32 ? 0 : 1;
+}
+
 }  // namespace
+
+std::uint64_t GpuDataset::bytes() const {
+    std::uint64_t total = 0;
+    for (const auto& t : tensors)
+        total += t ? t->bytes() : 0;
+    for (const auto& e : eigen)
+        total += e ? e->bytes() : 0;
+    total += mri ? mri->bytes() : 0;
+    for (const auto& [m, o] : dti_occupancy)
+        total += o.bytes();
+    total += mri_occupancy ? mri_occupancy->bytes() : 0;
+    return total;
+}
+
+std::string Variant::key() const {
+    return fmt::format("d{}m{}p{}M{}s{}b{}f{}c{}F{}k{}S{}l{}L{}j{}e{}", layer_dti, layer_mri, pass,
+                       measure, solver, brightness, filters, clip_planes, fa_clip, mri_kind,
+                       shading, lens, lens_model, jitter, ess);
+}
+
+namespace {
+
+std::vector<ShaderDefine> defines_of(const Variant& v) {
+    auto b = [](bool x) { return std::string(x ? "1" : "0"); };
+    auto i = [](int x) { return std::to_string(x); };
+    return {{"LAYER_DTI", b(v.layer_dti)},
+            {"LAYER_MRI", b(v.layer_mri)},
+            {"PASS", i(v.pass)},
+            {"MEASURE", i(v.measure)},
+            {"SOLVER", i(v.solver)},
+            {"BRIGHTNESS", b(v.brightness)},
+            {"NUM_FILTERS", i(v.filters)},
+            {"NUM_CLIP", i(v.clip_planes)},
+            {"FA_CLIP", b(v.fa_clip)},
+            {"MRI_KIND", i(v.mri_kind)},
+            {"SHADING", b(v.shading)},
+            {"LENS", b(v.lens)},
+            {"LENS_MODEL", i(v.lens_model)},
+            {"JITTER", b(v.jitter)},
+            {"ESS", b(v.ess)}};
+}
+
+}  // namespace
+
+Variant Renderer::variant_for(const Scene& s, bool has_mri, int pass) {
+    Variant v;
+    v.layer_dti = s.dti.enabled;
+    v.layer_mri = s.mri.enabled && has_mri;
+    v.pass = pass;
+    v.measure = static_cast<int>(s.dti.measure);
+    v.solver = static_cast<int>(s.quality.solver);
+    v.brightness = s.dti.transfer.brightness.has_value();
+    v.filters = static_cast<int>(s.dti.filters.size());
+    v.clip_planes = static_cast<int>(s.clip_planes.size());
+    v.fa_clip = s.dti.fa_clip > 0.0f;
+    v.mri_kind = static_cast<int>(s.mri.kind);
+    v.shading = s.mri.shading.enabled;
+    v.lens = s.lens.enabled;
+    v.lens_model = static_cast<int>(s.lens.model);
+    v.jitter = s.quality.jitter;
+    v.ess = s.quality.empty_space_skipping;
+    // Features of an absent layer do not make a different program.
+    if (!v.layer_dti) {
+        v.measure = 0;
+        v.brightness = false;
+        v.filters = 0;
+        v.fa_clip = false;
+    }
+    if (!v.layer_mri) {
+        v.mri_kind = 0;
+        v.shading = false;
+        v.lens_model = 0;
+    }
+    if (!v.lens)
+        v.lens_model = 0;
+    if (!v.layer_dti && !v.layer_mri)
+        v.ess = false;
+    const bool needs_tensor = v.layer_dti || (v.layer_mri && v.mri_kind == 1);
+    if (!needs_tensor)
+        v.solver = 0;
+    return v;
+}
 
 std::expected<Renderer, std::string> Renderer::create(const ShaderLibrary& library) {
     Renderer r;
-    auto prog = build_program(library, "fullscreen.vert", "raycast.frag");
-    if (!prog)
-        return std::unexpected(prog.error());
-    r.raycast_ = std::move(*prog);
-    const GLuint p = r.raycast_.name();
-    auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
-    r.u_ = {loc("u_inv_view_proj"), loc("u_eye"),        loc("u_world_to_tex"),
-            loc("u_viewport"),      loc("u_step_mm"),    loc("u_ref_step_mm"),
-            loc("u_fa_ramp"),       loc("u_background"), loc("u_termination")};
+    r.library_ = &library;
     r.empty_vao_ = make_vertex_array();
+    auto p = r.program_for(variant_for(Scene{}, false));
+    if (!p)
+        return std::unexpected(p.error());
     if (auto e = check("Renderer::create"); !e)
         return std::unexpected(e.error());
     return r;
+}
+
+std::expected<GLuint, std::string> Renderer::program_for(const Variant& v) {
+    const std::string key = v.key();
+    if (auto it = programs_.find(key); it != programs_.end())
+        return it->second.name();
+    const auto defines = defines_of(v);
+    auto prog = build_program(*library_, "fullscreen.vert", "raycast.frag", defines);
+    if (!prog)
+        return std::unexpected(fmt::format("ray-casting variant {}: {}", key, prog.error()));
+    return programs_.emplace(key, std::move(*prog)).first->second.name();
 }
 
 std::optional<TensorPrecision> parse_tensor_precision(std::string_view name) {
@@ -43,10 +144,6 @@ std::optional<TensorPrecision> parse_tensor_precision(std::string_view name) {
     if (name == "fp16")
         return TensorPrecision::fp16;
     return std::nullopt;
-}
-
-std::string_view to_string(TensorPrecision p) {
-    return p == TensorPrecision::fp32 ? "fp32" : "fp16";
 }
 
 std::optional<MriFormat> parse_mri_format(std::string_view name) {
@@ -137,22 +234,15 @@ std::expected<GpuScalarVolume, std::string> Renderer::upload(const ScalarVolume&
     const std::size_t n = v.grid.voxel_count();
     if (v.values.size() != n)
         return std::unexpected("upload: MRI value count does not match the grid");
-    float lo = 0.0f, hi = 0.0f;
-    bool any = false;
-    for (float x : v.values) {
-        if (!std::isfinite(x))
-            continue;
-        lo = any ? std::min(lo, x) : x;
-        hi = any ? std::max(hi, x) : x;
-        any = true;
-    }
+    float lo = 0.0f, range = 1.0f;
+    mri_value_range(v, lo, range);
     GpuScalarVolume g;
     g.format = format;
     g.grid = v.grid;
-    g.range = hi > lo ? hi - lo : 1.0f;
+    g.range = range;
+    g.min_value = lo;
     const glm::ivec3 d = v.grid.dims;
     auto normalised = [&]<class T>(T max_code) {
-        const float range = hi > lo ? hi - lo : 1.0f;
         std::vector<T> codes(n);
         for (std::size_t i = 0; i < n; ++i) {
             const float x = std::isfinite(v.values[i]) ? v.values[i] : lo;
@@ -191,97 +281,531 @@ std::expected<void, std::string> Renderer::ensure_gradients(GpuScalarVolume& g,
                                                             const ScalarVolume& v) const {
     if (g.gradient)
         return {};
-    const glm::ivec3 d = v.grid.dims;
-    const std::size_t n = v.grid.voxel_count();
-    if (v.values.size() != n)
+    if (v.values.size() != v.grid.voxel_count())
         return std::unexpected("gradients: MRI value count does not match the grid");
-    // Central differences along i, j, k (one-sided at the faces), then into world units:
-    // grad_world = A^-T grad_ijk, A the voxel-to-world matrix.
-    const glm::dmat3 to_world = glm::transpose(glm::inverse(glm::dmat3(v.grid.voxel_to_world)));
-    const float inv_scale = 1.0f / g.range;
-    std::vector<float> out(n * 4, 0.0f);
-    auto at = [&](int i, int j, int k) {
-        const float x = v.values[v.grid.index(i, j, k)];
-        return std::isfinite(x) ? x : 0.0f;
-    };
-    for (int k = 0; k < d.z; ++k) {
-        for (int j = 0; j < d.y; ++j) {
-            for (int i = 0; i < d.x; ++i) {
-                auto diff = [&](int axis) -> double {
-                    glm::ivec3 lo(i, j, k), hi(i, j, k);
-                    lo[axis] = std::max(0, lo[axis] - 1);
-                    hi[axis] = std::min(d[axis] - 1, hi[axis] + 1);
-                    if (hi[axis] == lo[axis])
-                        return 0.0;
-                    return (at(hi.x, hi.y, hi.z) - at(lo.x, lo.y, lo.z)) /
-                           static_cast<double>(hi[axis] - lo[axis]);
-                };
-                const glm::dvec3 gw = to_world * glm::dvec3(diff(0), diff(1), diff(2));
-                float* o = &out[v.grid.index(i, j, k) * 4];
-                for (int c = 0; c < 3; ++c)
-                    o[c] = static_cast<float>(gw[c]) * inv_scale;
-                o[3] = static_cast<float>(glm::length(gw)) * inv_scale;
-            }
-        }
-    }
-    g.gradient = make_volume_texture(d, GL_RGBA16F, GL_RGBA, GL_FLOAT, out.data());
+    const std::vector<float> out = mri_gradients(v);
+    g.gradient = make_volume_texture(v.grid.dims, GL_RGBA16F, GL_RGBA, GL_FLOAT, out.data());
     return check("uploading the MRI gradient texture");
 }
 
-std::expected<void, std::string> Renderer::ensure_target(int w, int h) {
-    if (fbo_ && w == target_w_ && h == target_h_)
-        return {};
-    fbo_ = make_framebuffer();
-    colour_ = make_renderbuffer();
-    glNamedRenderbufferStorage(colour_.name(), GL_RGBA8, w, h);
-    glNamedFramebufferRenderbuffer(fbo_.name(), GL_COLOR_ATTACHMENT0, GL_RENDERBUFFER,
-                                   colour_.name());
-    const GLenum status = glCheckNamedFramebufferStatus(fbo_.name(), GL_FRAMEBUFFER);
-    if (status != GL_FRAMEBUFFER_COMPLETE) {
-        fbo_.reset();
-        return std::unexpected(fmt::format("framebuffer {}x{} incomplete: 0x{:04x}", w, h, status));
+std::expected<GpuDataset, std::string> Renderer::upload(const TensorVolume* dti,
+                                                        const ScalarVolume* mri,
+                                                        TensorPrecision precision,
+                                                        MriFormat mri_format) const {
+    if (!dti)
+        return std::unexpected("upload: a dataset needs a tensor volume");
+    GpuDataset d;
+    d.dti_source = dti;
+    d.mri_source = mri;
+    d.mri_format = mri_format;
+    auto t = upload(*dti, precision);
+    if (!t)
+        return std::unexpected(t.error());
+    d.tensors[precision_index(precision)] = std::move(*t);
+    if (mri) {
+        auto m = upload(*mri, mri_format);
+        if (!m)
+            return std::unexpected(m.error());
+        d.mri = std::move(*m);
     }
-    target_w_ = w;
-    target_h_ = h;
-    return check("creating the framebuffer");
+    return d;
 }
 
-std::expected<Image, std::string> Renderer::render(const GpuTensorVolume& volume,
-                                                   const protocol::Scene& scene,
+std::expected<GpuTensorVolume, std::string> Renderer::upload_eigensystems(
+    const TensorVolume& v, TensorPrecision precision) const {
+    const std::size_t n = v.grid.voxel_count();
+    if (v.components.size() != n * 6)
+        return std::unexpected("eigensystems: tensor component count does not match the grid");
+    float scale = 0.0f;
+    for (std::size_t i = 0; i < n; ++i) {
+        const Tensor6<float> t = v.at(i);
+        if (all_finite(t))
+            scale = std::max(scale, max_abs_component(t));
+    }
+    const double inv = scale > 0.0f ? 1.0 / scale : 0.0;
+    std::vector<float> a(n * 4, 0.0f), b(n * 2, 0.0f);
+    for (std::size_t i = 0; i < n; ++i) {
+        const Tensor6<float> f = v.at(i);
+        a[i * 4] = 1.0f;  // zero and non-finite: e1 = +x, eigenvalues 0
+        if (!all_finite(f))
+            continue;
+        const Tensor6<double> t{f.xx * inv, f.xy * inv, f.xz * inv,
+                                f.yy * inv, f.yz * inv, f.zz * inv};
+        const auto e = eigen_robust(t);
+        if (!e.valid)
+            continue;
+        for (int c = 0; c < 3; ++c)
+            a[i * 4 + c] = static_cast<float>(e.e1[c]);
+        a[i * 4 + 3] = static_cast<float>(e.values.x);
+        b[i * 2] = static_cast<float>(e.values.y);
+        b[i * 2 + 1] = static_cast<float>(e.values.z);
+    }
+    GpuTensorVolume g;
+    g.grid = v.grid;
+    g.scale = scale;
+    g.precision = precision;
+    const bool half = precision == TensorPrecision::fp16;
+    g.a = make_volume_texture(v.grid.dims, half ? GL_RGBA16F : GL_RGBA32F, GL_RGBA, GL_FLOAT,
+                              a.data());
+    g.b = make_volume_texture(v.grid.dims, half ? GL_RG16F : GL_RG32F, GL_RG, GL_FLOAT, b.data());
+    if (auto e = check("uploading the eigensystem textures"); !e)
+        return std::unexpected(e.error());
+    return g;
+}
+
+namespace {
+
+/// The values of a curve on the table's lattice over its own x range.
+void bake_curve(const protocol::Curve& c, float* row, glm::vec2& domain) {
+    const float x0 = c.points.empty() ? 0.0f : c.points.front().x;
+    const float x1 = c.points.empty() ? 0.0f : c.points.back().x;
+    domain = {x0, x1 > x0 ? 1.0f / (x1 - x0) : 0.0f};
+    for (int k = 0; k < kTf1dSize; ++k) {
+        const double x = x0 + (x1 - x0) * static_cast<double>(k) / (kTf1dSize - 1);
+        row[k] = static_cast<float>(c.eval(x));
+    }
+}
+
+void bake_2d(const protocol::Tf2d& t, float* layer, glm::vec4& domain) {
+    const float x0 = t.x.empty() ? 0.0f : t.x.front(), x1 = t.x.empty() ? 0.0f : t.x.back();
+    const float y0 = t.y.empty() ? 0.0f : t.y.front(), y1 = t.y.empty() ? 0.0f : t.y.back();
+    domain = {x0, x1 > x0 ? 1.0f / (x1 - x0) : 0.0f, y0, y1 > y0 ? 1.0f / (y1 - y0) : 0.0f};
+    for (int j = 0; j < kTf2dSize; ++j) {
+        const double y = y0 + (y1 - y0) * static_cast<double>(j) / (kTf2dSize - 1);
+        for (int i = 0; i < kTf2dSize; ++i) {
+            const double x = x0 + (x1 - x0) * static_cast<double>(i) / (kTf2dSize - 1);
+            layer[j * kTf2dSize + i] = static_cast<float>(t.eval(x, y));
+        }
+    }
+}
+
+std::string curve_key(const protocol::Curve& c) {
+    std::string k;
+    for (const auto& p : c.points)
+        k += fmt::format("{},{};", p.x, p.y);
+    return k + "|";
+}
+
+std::string tf2d_key(const protocol::Tf2d& t) {
+    return fmt::format("{}/{}/{}|", fmt::join(t.x, ","), fmt::join(t.y, ","),
+                       fmt::join(t.opacity, ","));
+}
+
+const protocol::Curve kOne{{{0.0f, 1.0f}}};
+
+}  // namespace
+
+std::expected<void, std::string> Renderer::bake_tables(const Scene& s) {
+    const protocol::Curve& dti_out = s.dti.transfer.opacity;
+    const protocol::Curve& dti_in = s.lens.dti_transfer ? s.lens.dti_transfer->opacity : dti_out;
+    const protocol::Curve& bright = s.dti.transfer.brightness ? *s.dti.transfer.brightness : kOne;
+    const protocol::Curve& mri_out = s.mri.transfer.opacity;
+    const protocol::Curve& mri_in = s.lens.mri_transfer ? s.lens.mri_transfer->opacity : mri_out;
+    const std::array<const protocol::Curve*, kTfRows> rows{&dti_out, &dti_in, &bright, &mri_out,
+                                                           &mri_in};
+    std::string key;
+    for (const auto* c : rows)
+        key += curve_key(*c);
+    if (!tf1d_ || key != tf1d_key_) {
+        std::vector<float> table(static_cast<std::size_t>(kTf1dSize) * kTfRows);
+        for (int r = 0; r < kTfRows; ++r)
+            bake_curve(*rows[r], &table[static_cast<std::size_t>(r) * kTf1dSize], tf_domain_[r]);
+        if (!tf1d_) {
+            tf1d_ = make_texture(GL_TEXTURE_2D);
+            glTextureStorage2D(tf1d_.name(), 1, GL_R32F, kTf1dSize, kTfRows);
+            glTextureParameteri(tf1d_.name(), GL_TEXTURE_MIN_FILTER, GL_LINEAR);
+            glTextureParameteri(tf1d_.name(), GL_TEXTURE_MAG_FILTER, GL_LINEAR);
+            glTextureParameteri(tf1d_.name(), GL_TEXTURE_WRAP_S, GL_CLAMP_TO_EDGE);
+            glTextureParameteri(tf1d_.name(), GL_TEXTURE_WRAP_T, GL_CLAMP_TO_EDGE);
+        }
+        glPixelStorei(GL_UNPACK_ALIGNMENT, 1);
+        glTextureSubImage2D(tf1d_.name(), 0, 0, 0, kTf1dSize, kTfRows, GL_RED, GL_FLOAT,
+                            table.data());
+        tf1d_key_ = key;
+    }
+    const bool needs_2d = s.mri.enabled && s.mri.kind != protocol::MriTransferKind::value;
+    if (needs_2d) {
+        const protocol::Tf2d& out = s.mri.transfer2d;
+        const protocol::Tf2d& in = s.lens.mri_transfer2d ? *s.lens.mri_transfer2d : out;
+        const std::string k2 = tf2d_key(out) + tf2d_key(in);
+        if (!tf2d_ || k2 != tf2d_key_) {
+            const std::size_t layer = static_cast<std::size_t>(kTf2dSize) * kTf2dSize;
+            std::vector<float> table(layer * 2);
+            bake_2d(out, table.data(), tf2d_domain_[0]);
+            bake_2d(in, table.data() + layer, tf2d_domain_[1]);
+            if (!tf2d_) {
+                tf2d_ = make_texture(GL_TEXTURE_2D_ARRAY);
+                glTextureStorage3D(tf2d_.name(), 1, GL_R32F, kTf2dSize, kTf2dSize, 2);
+                glTextureParameteri(tf2d_.name(), GL_TEXTURE_MIN_FILTER, GL_LINEAR);
+                glTextureParameteri(tf2d_.name(), GL_TEXTURE_MAG_FILTER, GL_LINEAR);
+                glTextureParameteri(tf2d_.name(), GL_TEXTURE_WRAP_S, GL_CLAMP_TO_EDGE);
+                glTextureParameteri(tf2d_.name(), GL_TEXTURE_WRAP_T, GL_CLAMP_TO_EDGE);
+            }
+            glPixelStorei(GL_UNPACK_ALIGNMENT, 1);
+            glTextureSubImage3D(tf2d_.name(), 0, 0, 0, 0, kTf2dSize, kTf2dSize, 2, GL_RED, GL_FLOAT,
+                                table.data());
+            // Cell maxima for the occupancy builder (TF2D_MAX_CELL in occupancy.comp).
+            constexpr int kCell = 8, kCells = kTf2dSize / kCell;
+            std::vector<float> maxima(static_cast<std::size_t>(kCells) * kCells * 2, 0.0f);
+            for (std::size_t l = 0; l < 2; ++l) {
+                for (int j = 0; j < kTf2dSize; ++j) {
+                    for (int i = 0; i < kTf2dSize; ++i) {
+                        const std::size_t cell =
+                            (l * kCells + static_cast<std::size_t>(j / kCell)) * kCells +
+                            static_cast<std::size_t>(i / kCell);
+                        const float v = table[l * layer + static_cast<std::size_t>(j) * kTf2dSize +
+                                              static_cast<std::size_t>(i)];
+                        maxima[cell] = std::max(maxima[cell], v);
+                    }
+                }
+            }
+            if (!tf2d_max_) {
+                tf2d_max_ = make_texture(GL_TEXTURE_2D_ARRAY);
+                glTextureStorage3D(tf2d_max_.name(), 1, GL_R32F, kCells, kCells, 2);
+                glTextureParameteri(tf2d_max_.name(), GL_TEXTURE_MIN_FILTER, GL_NEAREST);
+                glTextureParameteri(tf2d_max_.name(), GL_TEXTURE_MAG_FILTER, GL_NEAREST);
+            }
+            glTextureSubImage3D(tf2d_max_.name(), 0, 0, 0, 0, kCells, kCells, 2, GL_RED, GL_FLOAT,
+                                maxima.data());
+            tf2d_key_ = k2;
+        }
+    }
+    return check("baking the transfer-function tables");
+}
+
+namespace {
+
+GpuOccupancy make_occupancy(const BlockBounds& b) {
+    GpuOccupancy o;
+    o.blocks = b.blocks;
+    o.bounds = make_texture(GL_TEXTURE_3D);
+    glTextureStorage3D(o.bounds.name(), 1, GL_RGBA32F, b.blocks.x, b.blocks.y, b.blocks.z);
+    glPixelStorei(GL_UNPACK_ALIGNMENT, 1);
+    glTextureSubImage3D(o.bounds.name(), 0, 0, 0, 0, b.blocks.x, b.blocks.y, b.blocks.z, GL_RGBA,
+                        GL_FLOAT, b.values.data());
+    o.grid = make_texture(GL_TEXTURE_3D);
+    glTextureStorage3D(o.grid.name(), 1, GL_R8UI, b.blocks.x, b.blocks.y, b.blocks.z);
+    for (GLuint t : {o.bounds.name(), o.grid.name()}) {
+        glTextureParameteri(t, GL_TEXTURE_MIN_FILTER, GL_NEAREST);
+        glTextureParameteri(t, GL_TEXTURE_MAG_FILTER, GL_NEAREST);
+    }
+    return o;
+}
+
+}  // namespace
+
+std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const Scene& s, bool dti,
+                                                            bool mri) {
+    auto program = [&](int kind) -> std::expected<GLuint, std::string> {
+        if (auto it = occupancy_programs_.find(kind); it != occupancy_programs_.end())
+            return it->second.name();
+        const std::vector<ShaderDefine> defs{{"KIND", std::to_string(kind)}};
+        auto src = assemble_shader(*library_, "occupancy.comp", defs);
+        if (!src)
+            return std::unexpected(src.error());
+        auto shader = compile_shader(GL_COMPUTE_SHADER, *src);
+        if (!shader)
+            return std::unexpected("compiling occupancy.comp failed:\n" + shader.error());
+        Program p = make_program();
+        glAttachShader(p.name(), shader->name());
+        glLinkProgram(p.name());
+        GLint ok = GL_FALSE;
+        glGetProgramiv(p.name(), GL_LINK_STATUS, &ok);
+        glDetachShader(p.name(), shader->name());
+        if (ok != GL_TRUE)
+            return std::unexpected("linking occupancy.comp failed");
+        return occupancy_programs_.emplace(kind, std::move(p)).first->second.name();
+    };
+    auto build = [&](GpuOccupancy& o, int kind, const std::string& key, glm::ivec2 rows, int layers,
+                     float weight, float fa_clip) -> std::expected<void, std::string> {
+        if (o.built_for == key)
+            return {};
+        auto p = program(kind);
+        if (!p)
+            return std::unexpected(p.error());
+        glUseProgram(*p);
+        glBindTextureUnit(0, o.bounds.name());
+        glBindTextureUnit(4, tf1d_.name());
+        if (tf2d_) {
+            glBindTextureUnit(5, tf2d_.name());
+            glBindTextureUnit(1, tf2d_max_.name());
+        }
+        glBindImageTexture(0, o.grid.name(), 0, GL_TRUE, 0, GL_WRITE_ONLY, GL_R8UI);
+        const GLint dom = glGetUniformLocation(*p, "u_tf_domain");
+        if (dom >= 0)
+            glProgramUniform2fv(*p, dom, kTfRows, glm::value_ptr(tf_domain_[0]));
+        const GLint dom2 = glGetUniformLocation(*p, "u_tf2d_domain");
+        if (dom2 >= 0)
+            glProgramUniform4fv(*p, dom2, 2, glm::value_ptr(tf2d_domain_[0]));
+        glProgramUniform2i(*p, glGetUniformLocation(*p, "u_rows"), rows.x, rows.y);
+        glProgramUniform1i(*p, glGetUniformLocation(*p, "u_layers"), layers);
+        glProgramUniform1f(*p, glGetUniformLocation(*p, "u_weight"), weight);
+        glProgramUniform1f(*p, glGetUniformLocation(*p, "u_fa_clip"), fa_clip);
+        glDispatchCompute((o.blocks.x + 3) / 4, (o.blocks.y + 3) / 4, (o.blocks.z + 3) / 4);
+        glMemoryBarrier(GL_TEXTURE_FETCH_BARRIER_BIT | GL_SHADER_IMAGE_ACCESS_BARRIER_BIT);
+        o.built_for = key;
+        return check("building an occupancy grid");
+    };
+    const bool lens = s.lens.enabled;
+    if (dti) {
+        auto it = d.dti_occupancy.find(s.dti.measure);
+        if (it == d.dti_occupancy.end()) {
+            const BlockBounds b = dti_block_bounds(*d.dti_source, s.dti.measure, kOccupancyBlock);
+            it = d.dti_occupancy.emplace(s.dti.measure, make_occupancy(b)).first;
+        }
+        const float w = std::max(s.dti.weight, lens ? s.lens.dti_weight : 0.0f);
+        const glm::ivec2 rows(0, lens ? 1 : 0);
+        const std::string key = fmt::format("{}{}{}|{}|{}", curve_key(s.dti.transfer.opacity),
+                                            lens ? tf1d_key_ : "", rows.y, w, s.dti.fa_clip);
+        if (auto e = build(it->second, 0, key, rows, 1, w, s.dti.fa_clip); !e)
+            return e;
+    }
+    if (mri && d.mri_source) {
+        if (!d.mri_occupancy)
+            d.mri_occupancy = make_occupancy(mri_block_bounds(*d.mri_source, kOccupancyBlock));
+        const int kind = 1 + static_cast<int>(s.mri.kind);
+        const float w = std::max(s.mri.weight, lens ? s.lens.mri_weight : 0.0f);
+        const glm::ivec2 rows(3, lens ? 4 : 3);
+        const std::string key =
+            fmt::format("{}|{}|{}|{}|{}", kind, kind == 1 ? curve_key(s.mri.transfer.opacity) : "",
+                        lens ? tf1d_key_ + tf2d_key_ : (kind == 1 ? "" : tf2d_key_), w, lens);
+        if (auto e = build(*d.mri_occupancy, kind, key, rows, lens ? 2 : 1, w, 0.0f); !e)
+            return e;
+    }
+    return {};
+}
+
+std::expected<void, std::string> Renderer::ensure_targets(int w, int h, int fw, int fh,
+                                                          bool first_pass) {
+    auto make = [](Framebuffer& fbo, Renderbuffer& rb, int width,
+                   int height) -> std::expected<void, std::string> {
+        fbo = make_framebuffer();
+        rb = make_renderbuffer();
+        glNamedRenderbufferStorage(rb.name(), GL_RGBA8, width, height);
+        glNamedFramebufferRenderbuffer(fbo.name(), GL_COLOR_ATTACHMENT0, GL_RENDERBUFFER,
+                                       rb.name());
+        const GLenum status = glCheckNamedFramebufferStatus(fbo.name(), GL_FRAMEBUFFER);
+        if (status != GL_FRAMEBUFFER_COMPLETE) {
+            fbo.reset();
+            return std::unexpected(
+                fmt::format("framebuffer {}x{} incomplete: 0x{:04x}", width, height, status));
+        }
+        return {};
+    };
+    if (!fbo_ || w != target_w_ || h != target_h_) {
+        if (auto e = make(fbo_, colour_, w, h); !e)
+            return e;
+        target_w_ = w;
+        target_h_ = h;
+    }
+    if ((w != fw || h != fh) && (!full_fbo_ || fw != full_w_ || fh != full_h_)) {
+        if (auto e = make(full_fbo_, full_colour_, fw, fh); !e)
+            return e;
+        full_w_ = fw;
+        full_h_ = fh;
+    }
+    if (first_pass && (!first_fbo_ || w != first_w_ || h != first_h_)) {
+        first_fbo_ = make_framebuffer();
+        first_colour_ = make_texture(GL_TEXTURE_2D);
+        glTextureStorage2D(first_colour_.name(), 1, GL_RGBA32F, w, h);
+        glTextureParameteri(first_colour_.name(), GL_TEXTURE_MIN_FILTER, GL_NEAREST);
+        glTextureParameteri(first_colour_.name(), GL_TEXTURE_MAG_FILTER, GL_NEAREST);
+        glNamedFramebufferTexture(first_fbo_.name(), GL_COLOR_ATTACHMENT0, first_colour_.name(), 0);
+        const GLenum status = glCheckNamedFramebufferStatus(first_fbo_.name(), GL_FRAMEBUFFER);
+        if (status != GL_FRAMEBUFFER_COMPLETE) {
+            first_fbo_.reset();
+            return std::unexpected(fmt::format("float framebuffer incomplete: 0x{:04x}", status));
+        }
+        first_w_ = w;
+        first_h_ = h;
+    }
+    return check("creating the framebuffers");
+}
+
+std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s,
                                                    const protocol::Camera& camera,
                                                    FrameTimings* timings) {
-    const int w = scene.viewport.width, h = scene.viewport.height;
-    if (auto e = ensure_target(w, h); !e)
+    const auto t_prepare = std::chrono::steady_clock::now();
+    const int fw = s.viewport.width, fh = s.viewport.height;
+    const float scale = std::clamp(s.quality.resolution_scale, protocol::kMinResolutionScale, 1.0f);
+    const int w = std::max(1, static_cast<int>(std::floor(fw * scale)));
+    const int h = std::max(1, static_cast<int>(std::floor(fh * scale)));
+    const bool has_mri = d.mri_source != nullptr;
+    const Variant base = variant_for(s, has_mri);
+    const bool importance =
+        s.compositing == protocol::Compositing::importance && base.layer_dti && base.layer_mri;
+    const bool needs_tensor = base.layer_dti || (base.layer_mri && base.mri_kind == 1);
+    const bool needs_gradient =
+        base.layer_mri && (base.shading || base.mri_kind == 2 || base.lens_model == 1);
+    const std::size_t pi = precision_index(s.quality.precision);
+
+    // Resources this scene needs that are not resident yet.
+    const GpuTensorVolume* tensors = nullptr;
+    if (needs_tensor || base.layer_dti) {
+        auto& slot = base.solver == 2 ? d.eigen[pi] : d.tensors[pi];
+        if (!slot) {
+            auto t = base.solver == 2 ? upload_eigensystems(*d.dti_source, s.quality.precision)
+                                      : upload(*d.dti_source, s.quality.precision);
+            if (!t)
+                return std::unexpected(t.error());
+            slot = std::move(*t);
+        }
+        tensors = &*slot;
+    }
+    if (base.layer_mri) {
+        if (!d.mri) {
+            auto m = upload(*d.mri_source, d.mri_format);
+            if (!m)
+                return std::unexpected(m.error());
+            d.mri = std::move(*m);
+        }
+        if (needs_gradient) {
+            if (auto e = ensure_gradients(*d.mri, *d.mri_source); !e)
+                return std::unexpected(e.error());
+        }
+    }
+    if (auto e = bake_tables(s); !e)
         return std::unexpected(e.error());
+    if (base.ess) {
+        if (auto e = ensure_occupancy(d, s, base.layer_dti, base.layer_mri); !e)
+            return std::unexpected(e.error());
+    }
+    std::vector<Variant> passes;
+    if (importance) {
+        Variant a = base, b = base;
+        a.pass = 1;
+        b.pass = 2;
+        passes = {a, b};
+    } else {
+        passes = {base};
+    }
+    std::vector<GLuint> programs;
+    for (const Variant& v : passes) {
+        auto p = program_for(v);
+        if (!p)
+            return std::unexpected(p.error());
+        programs.push_back(*p);
+    }
+    if (auto e = ensure_targets(w, h, fw, fh, importance); !e)
+        return std::unexpected(e.error());
+    const double prepare_ms = ms_since(t_prepare);
+
     const auto t0 = std::chrono::steady_clock::now();
     const CameraModel cam = make_camera(camera, w, h);
     const glm::mat4 inv_vp(cam.inverse_view_projection);
-    const glm::mat4 w2t(volume.grid.world_to_texture());
-    const glm::dvec3 spacing = volume.grid.spacing();
-    const float ref_step = static_cast<float>(std::min({spacing.x, spacing.y, spacing.z}));
-    const GLuint p = raycast_.name();
+    const Grid& dti_grid = d.dti_source->grid;
+    const glm::dvec3 sp = dti_grid.spacing();
+    const double ref_step = std::min({sp.x, sp.y, sp.z});
+    // Samples per voxel of the tensor grid when the DTI layer is active, else of the MRI grid.
+    double grid_step = ref_step;
+    if (!base.layer_dti && base.layer_mri) {
+        const glm::dvec3 ms = d.mri_source->grid.spacing();
+        grid_step = std::min({ms.x, ms.y, ms.z});
+    }
+    const float step = static_cast<float>(grid_step / s.quality.samples_per_voxel);
 
-    glBindFramebuffer(GL_FRAMEBUFFER, fbo_.name());
-    glViewport(0, 0, w, h);
     glDisable(GL_DEPTH_TEST);
     glDisable(GL_BLEND);
-    glUseProgram(p);
-    glProgramUniformMatrix4fv(p, u_.inv_view_proj, 1, GL_FALSE, glm::value_ptr(inv_vp));
-    glProgramUniform3f(p, u_.eye, static_cast<float>(cam.eye.x), static_cast<float>(cam.eye.y),
-                       static_cast<float>(cam.eye.z));
-    glProgramUniformMatrix4fv(p, u_.world_to_tex, 1, GL_FALSE, glm::value_ptr(w2t));
-    glProgramUniform2f(p, u_.viewport, static_cast<float>(w), static_cast<float>(h));
-    glProgramUniform1f(p, u_.step_mm, ref_step / scene.samples_per_voxel);
-    glProgramUniform1f(p, u_.ref_step_mm, ref_step);
-    glProgramUniform3f(p, u_.fa_ramp, scene.fa_ramp.low, scene.fa_ramp.high,
-                       scene.fa_ramp.max_opacity);
-    glProgramUniform4f(p, u_.background, scene.background[0], scene.background[1],
-                       scene.background[2], scene.background[3]);
-    glProgramUniform1f(p, u_.termination, static_cast<float>(kEarlyTermination));
-    glBindTextureUnit(0, volume.a.name());
-    glBindTextureUnit(1, volume.b.name());
     glBindVertexArray(empty_vao_.name());
-    glDrawArrays(GL_TRIANGLES, 0, 3);
+    for (std::size_t k = 0; k < passes.size(); ++k) {
+        const GLuint p = programs[k];
+        auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
+        glUseProgram(p);
+        glProgramUniformMatrix4fv(p, loc("u_inv_view_proj"), 1, GL_FALSE, glm::value_ptr(inv_vp));
+        glProgramUniform3f(p, loc("u_eye"), static_cast<float>(cam.eye.x),
+                           static_cast<float>(cam.eye.y), static_cast<float>(cam.eye.z));
+        glProgramUniform2f(p, loc("u_viewport"), static_cast<float>(w), static_cast<float>(h));
+        const glm::mat4 dw2t(dti_grid.world_to_texture());
+        glProgramUniformMatrix4fv(p, loc("u_dti_world_to_tex"), 1, GL_FALSE, glm::value_ptr(dw2t));
+        glProgramUniform1f(p, loc("u_step_mm"), step);
+        glProgramUniform1f(p, loc("u_ref_step_mm"), static_cast<float>(ref_step));
+        glProgramUniform4f(p, loc("u_background"), s.background[0], s.background[1],
+                           s.background[2], s.background[3]);
+        glProgramUniform1f(p, loc("u_termination"), s.quality.termination);
+        glProgramUniform1f(p, loc("u_tensor_scale"), tensors ? tensors->scale : 1.0f);
+        glProgramUniform2f(p, loc("u_weights_out"), s.dti.weight, s.mri.weight);
+        glProgramUniform2f(p, loc("u_weights_in"), s.lens.dti_weight, s.lens.mri_weight);
+        glProgramUniform1f(p, loc("u_context"), s.dti.context);
+        glProgramUniform1f(p, loc("u_fa_clip"), s.dti.fa_clip);
+        glProgramUniform2fv(p, loc("u_tf_domain"), kTfRows, glm::value_ptr(tf_domain_[0]));
+        glProgramUniform4fv(p, loc("u_tf2d_domain"), 2, glm::value_ptr(tf2d_domain_[0]));
+        std::array<glm::vec3, protocol::kMaxFilters> dirs{};
+        std::array<glm::vec4, protocol::kMaxFilters> pars{};
+        for (std::size_t f = 0; f < s.dti.filters.size() && f < dirs.size(); ++f) {
+            const auto& flt = s.dti.filters[f];
+            const float cut = std::cos(glm::radians(flt.cutoff_deg));
+            dirs[f] = glm::normalize(flt.direction);
+            pars[f] = {cut, std::max(flt.sharpness, 1e-6f) * (1.0f - cut),
+                       flt.kind == protocol::SmoothStepKind::degree9 ? 1.0f : 0.0f,
+                       (flt.hide ? 1.0f : 0.0f) + (flt.mirrored ? 2.0f : 0.0f)};
+        }
+        glProgramUniform3fv(p, loc("u_filter_dir"), static_cast<GLsizei>(dirs.size()),
+                            glm::value_ptr(dirs[0]));
+        glProgramUniform4fv(p, loc("u_filter_par"), static_cast<GLsizei>(pars.size()),
+                            glm::value_ptr(pars[0]));
+        std::array<glm::vec4, protocol::kMaxClipPlanes> clips{};
+        for (std::size_t c = 0; c < s.clip_planes.size() && c < clips.size(); ++c)
+            clips[c] =
+                glm::vec4(glm::normalize(s.clip_planes[c].normal), s.clip_planes[c].offset_mm);
+        glProgramUniform4fv(p, loc("u_clip"), static_cast<GLsizei>(clips.size()),
+                            glm::value_ptr(clips[0]));
+        glProgramUniform4f(p, loc("u_lens"), s.lens.centre.x * static_cast<float>(w),
+                           s.lens.centre.y * static_cast<float>(h), s.lens.radius, s.lens.edge);
+        glProgramUniform1f(p, loc("u_contour_exponent"), s.lens.contour_exponent);
+        const auto& sh = s.mri.shading;
+        glProgramUniform4f(p, loc("u_material"), sh.ambient, sh.diffuse, sh.specular, sh.shininess);
+        const glm::vec3 light =
+            glm::length(sh.light_dir) > 0.0f ? glm::normalize(sh.light_dir) : glm::vec3(0, 0, 1);
+        glProgramUniform3f(p, loc("u_light_dir"), light.x, light.y, light.z);
+        glProgramUniform1i(p, loc("u_headlight"), sh.headlight ? 1 : 0);
+        glProgramUniform1f(p, loc("u_importance_strength"), s.importance_strength);
+        if (tensors) {
+            glBindTextureUnit(0, tensors->a.name());
+            glBindTextureUnit(1, tensors->b.name());
+        }
+        if (base.layer_mri && d.mri) {
+            const GpuScalarVolume& m = *d.mri;
+            glBindTextureUnit(2, m.values.name());
+            if (m.gradient)
+                glBindTextureUnit(3, m.gradient.name());
+            const glm::mat4 mw2t(m.grid.world_to_texture());
+            glProgramUniformMatrix4fv(p, loc("u_mri_world_to_tex"), 1, GL_FALSE,
+                                      glm::value_ptr(mw2t));
+            glProgramUniform2f(p, loc("u_mri_norm"), (m.offset - m.min_value) / m.range,
+                               m.scale / m.range);
+            if (d.mri_occupancy) {
+                glBindTextureUnit(7, d.mri_occupancy->grid.name());
+                const glm::vec3 bpt = glm::vec3(m.grid.dims) / static_cast<float>(kOccupancyBlock);
+                glProgramUniform3f(p, loc("u_mri_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
+            }
+        }
+        glBindTextureUnit(4, tf1d_.name());
+        if (tf2d_)
+            glBindTextureUnit(5, tf2d_.name());
+        if (base.ess && d.dti_occupancy.count(s.dti.measure)) {
+            const GpuOccupancy& o = d.dti_occupancy.at(s.dti.measure);
+            glBindTextureUnit(6, o.grid.name());
+            const glm::vec3 bpt = glm::vec3(dti_grid.dims) / static_cast<float>(kOccupancyBlock);
+            glProgramUniform3f(p, loc("u_dti_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
+        }
+        if (passes[k].pass == 1) {
+            glBindFramebuffer(GL_FRAMEBUFFER, first_fbo_.name());
+        } else {
+            glBindFramebuffer(GL_FRAMEBUFFER, fbo_.name());
+            if (passes[k].pass == 2)
+                glBindTextureUnit(8, first_colour_.name());
+        }
+        glViewport(0, 0, w, h);
+        glDrawArrays(GL_TRIANGLES, 0, 3);
+        if (passes[k].pass == 1)
+            glMemoryBarrier(GL_TEXTURE_FETCH_BARRIER_BIT);
+    }
+    GLuint read_fbo = fbo_.name();
+    if (w != fw || h != fh) {
+        glBlitNamedFramebuffer(fbo_.name(), full_fbo_.name(), 0, 0, w, h, 0, 0, fw, fh,
+                               GL_COLOR_BUFFER_BIT, GL_LINEAR);
+        read_fbo = full_fbo_.name();
+    }
     glFinish();
     if (auto e = check("the ray-casting draw"); !e)
         return std::unexpected(e.error());
@@ -289,15 +813,17 @@ std::expected<Image, std::string> Renderer::render(const GpuTensorVolume& volume
 
     const auto t1 = std::chrono::steady_clock::now();
     Image img;
-    img.width = w;
-    img.height = h;
-    img.rgba.resize(static_cast<std::size_t>(w) * h * 4);
+    img.width = fw;
+    img.height = fh;
+    img.rgba.resize(static_cast<std::size_t>(fw) * fh * 4);
+    glBindFramebuffer(GL_FRAMEBUFFER, read_fbo);
     glPixelStorei(GL_PACK_ALIGNMENT, 1);
-    glReadPixels(0, 0, w, h, GL_RGBA, GL_UNSIGNED_BYTE, img.rgba.data());
+    glReadPixels(0, 0, fw, fh, GL_RGBA, GL_UNSIGNED_BYTE, img.rgba.data());
     if (auto e = check("glReadPixels"); !e)
         return std::unexpected(e.error());
     glBindFramebuffer(GL_FRAMEBUFFER, 0);
     if (timings) {
+        timings->prepare_ms = prepare_ms;
         timings->render_ms = render_ms;
         timings->readback_ms = ms_since(t1);
     }

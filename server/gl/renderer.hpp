@@ -1,8 +1,13 @@
 #pragma once
-// The GPU ray caster: tensor volumes resident as two float textures (RGBA32F xx xy xz yy, and
-// RG32F yz zz), one fragment-shader pass into an offscreen RGBA8 framebuffer, readback.
-// The framebuffer holds the image top row first, so readback is a single copy.
+// The GPU ray caster (protocol/RENDERING.md): tensor volumes resident as two float textures
+// (RGBA xx xy xz yy and RG yz zz) at fp32 or fp16, the MRI as one normalised or float texture
+// with an optional gradient texture, transfer functions baked into small tables when they
+// change, occupancy grids for empty-space skipping rebuilt on the GPU when the transfer
+// functions change, and one program variant per combination of enabled features, compiled on
+// first use and cached. The framebuffer holds the image top row first, so readback is a copy.
 
+#include <array>
+#include <cstdint>
 #include <expected>
 #include <map>
 #include <optional>
@@ -21,9 +26,9 @@ namespace tc::gl {
 /// Tensor texture precision (a quality knob): fp32 holds 24 bytes per voxel (RGBA32F + RG32F),
 /// fp16 12 bytes (RGBA16F + RG16F). Components are stored divided by the volume's largest
 /// |component|, so fp16 keeps a relative precision of 2^-11 of that maximum.
-enum class TensorPrecision { fp32, fp16 };
+using TensorPrecision = protocol::Precision;
 std::optional<TensorPrecision> parse_tensor_precision(std::string_view name);
-std::string_view to_string(TensorPrecision p);
+using protocol::to_string;
 inline std::uint64_t tensor_bytes_per_voxel(TensorPrecision p) {
     return p == TensorPrecision::fp32 ? 24 : 12;
 }
@@ -42,8 +47,8 @@ struct GpuTensorVolume {
     Grid grid;
     float scale = 1.0f;  // textures hold components / scale (largest finite |component|)
     std::size_t non_finite_voxels = 0;  // zeroed at upload
-    Texture a;                          // xx xy xz yy
-    Texture b;                          // yz zz
+    Texture a;                          // xx xy xz yy  (eigensystems: e1.xyz, l1)
+    Texture b;                          // yz zz        (eigensystems: l2, l3)
     std::uint64_t bytes() const { return grid.voxel_count() * tensor_bytes_per_voxel(precision); }
 };
 
@@ -52,55 +57,121 @@ struct GpuScalarVolume {
     Grid grid;
     /// value = offset + scale * texel (texel in 0..1 for the normalised formats).
     float offset = 0.0f, scale = 1.0f;
-    float range = 1.0f;  // max - min of the finite values (1 when constant)
+    float min_value = 0.0f;  // of the finite values
+    float range = 1.0f;      // max - min of the finite values (1 when constant)
     Texture values;
     /// World-space gradient (per mm) of the values divided by their finite range (so it fits
     /// half floats whatever the intensities), and its length; RGBA16F, 8 bytes per voxel, made
-    /// only when a scene shades the MRI (ensure_gradients).
+    /// only when a scene needs it (ensure_gradients).
     Texture gradient;
     std::uint64_t bytes() const {
         return grid.voxel_count() * (mri_bytes_per_voxel(format) + (gradient ? 8 : 0));
     }
 };
 
+/// An occupancy grid: one R8UI texel per block of kOccupancyBlock^3 voxels, and the per-block
+/// bounds (RGBA32F) it is rebuilt from.
+inline constexpr int kOccupancyBlock = 8;
+struct GpuOccupancy {
+    glm::ivec3 blocks{0};
+    Texture bounds;
+    Texture grid;
+    std::string built_for;  // the classification it shows ("" = not built)
+    std::uint64_t bytes() const {
+        return static_cast<std::uint64_t>(blocks.x) * blocks.y * blocks.z * 17;
+    }
+};
+
+/// Everything of one dataset on the GPU. Only the initial textures are made at upload; the
+/// rest (the other tensor precision, eigensystems for the fast solver, MRI gradients,
+/// occupancy grids) on the first frame that needs them. The sources must outlive it.
+struct GpuDataset {
+    const TensorVolume* dti_source = nullptr;
+    const ScalarVolume* mri_source = nullptr;  // may be null
+    MriFormat mri_format = MriFormat::unorm16;
+    std::array<std::optional<GpuTensorVolume>, 2> tensors;  // by precision
+    std::array<std::optional<GpuTensorVolume>, 2> eigen;    // the fast solver's, by precision
+    std::optional<GpuScalarVolume> mri;
+    std::map<protocol::Measure, GpuOccupancy> dti_occupancy;
+    std::optional<GpuOccupancy> mri_occupancy;
+    std::uint64_t bytes() const;
+};
+
 struct FrameTimings {
     double render_ms = 0.0;
     double readback_ms = 0.0;
+    double prepare_ms = 0.0;  // lazy resources, table baking, occupancy, program compilation
+};
+
+/// The features a scene enables, as the program variant sees them.
+struct Variant {
+    bool layer_dti = true, layer_mri = false;
+    int pass = 0;
+    int measure = 0, solver = 0;
+    bool brightness = false;
+    int filters = 0, clip_planes = 0;
+    bool fa_clip = false;
+    int mri_kind = 0;
+    bool shading = false;
+    bool lens = false;
+    int lens_model = 0;
+    bool jitter = false, ess = false;
+    std::string key() const;
 };
 
 class Renderer {
   public:
-    /// Needs a current context; builds the ray-casting program.
+    /// Needs a current context; builds the default program variant.
     static std::expected<Renderer, std::string> create(const ShaderLibrary& library);
 
     std::expected<GpuTensorVolume, std::string> upload(
         const TensorVolume& volume, TensorPrecision precision = TensorPrecision::fp32) const;
     std::expected<GpuScalarVolume, std::string> upload(const ScalarVolume& volume,
                                                        MriFormat format) const;
+    /// The tensors at `precision` and the MRI (when given); the rest is made on demand.
+    std::expected<GpuDataset, std::string> upload(const TensorVolume* dti, const ScalarVolume* mri,
+                                                  TensorPrecision precision,
+                                                  MriFormat mri_format) const;
     /// Computes the MRI's gradient texture (central differences, world units) if absent.
     std::expected<void, std::string> ensure_gradients(GpuScalarVolume& gpu,
                                                       const ScalarVolume& volume) const;
+    /// Per-voxel eigenvalues and major eigenvectors, for the fast solver.
+    std::expected<GpuTensorVolume, std::string> upload_eigensystems(
+        const TensorVolume& volume, TensorPrecision precision) const;
 
-    std::expected<Image, std::string> render(const GpuTensorVolume& volume,
-                                             const protocol::Scene& scene,
+    /// Renders the scene; makes the lazy resources it needs first.
+    std::expected<Image, std::string> render(GpuDataset& dataset, const protocol::Scene& scene,
                                              const protocol::Camera& camera,
                                              FrameTimings* timings = nullptr);
 
+    /// The variant `scene` needs for `dataset` (exposed for tests and the benchmark).
+    static Variant variant_for(const protocol::Scene& scene, bool has_mri, int pass = 0);
+    std::size_t cached_programs() const { return programs_.size(); }
+
   private:
     Renderer() = default;
-    std::expected<void, std::string> ensure_target(int width, int height);
+    std::expected<void, std::string> ensure_targets(int width, int height, int full_width,
+                                                    int full_height, bool first_pass);
+    std::expected<GLuint, std::string> program_for(const Variant& v);
+    std::expected<void, std::string> bake_tables(const protocol::Scene& scene);
+    std::expected<void, std::string> ensure_occupancy(GpuDataset& d, const protocol::Scene& scene,
+                                                      bool dti, bool mri);
 
-    struct Uniforms {
-        GLint inv_view_proj = -1, eye = -1, world_to_tex = -1, viewport = -1, step_mm = -1,
-              ref_step_mm = -1, fa_ramp = -1, background = -1, termination = -1;
-    };
-
-    Program raycast_;
-    Uniforms u_;
+    const ShaderLibrary* library_ = nullptr;
+    std::map<std::string, Program> programs_;
+    std::map<int, Program> occupancy_programs_;  // by KIND
     VertexArray empty_vao_;
-    Framebuffer fbo_;
-    Renderbuffer colour_;
-    int target_w_ = 0, target_h_ = 0;
+    // The rendered image (possibly reduced), the delivered one when reduced, and the float
+    // image of the importance mode's first pass.
+    Framebuffer fbo_, full_fbo_, first_fbo_;
+    Renderbuffer colour_, full_colour_;
+    Texture first_colour_;
+    int target_w_ = 0, target_h_ = 0, full_w_ = 0, full_h_ = 0, first_w_ = 0, first_h_ = 0;
+    // Baked transfer functions and what they were baked from.
+    Texture tf1d_, tf2d_, tf2d_max_;
+    std::string tf1d_key_, tf2d_key_;
+    std::array<glm::vec2, 5> tf_domain_{};
+    std::array<glm::vec4, 2> tf2d_domain_{};
 };
 
 }  // namespace tc::gl

@@ -9,6 +9,7 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <memory>
 #include <numbers>
 #include <optional>
 
@@ -23,8 +24,9 @@ namespace {
 struct World {
     std::optional<tc::gl::EglPlatform> platform;
     std::optional<tc::gl::Renderer> renderer;
-    std::optional<tc::gl::GpuTensorVolume> volume;
-    std::optional<tc::gl::GpuTensorVolume> volume_fp16;
+    std::shared_ptr<tc::Dataset> dataset;  // the sources the GPU dataset points into
+    // The phantom's tensors at both precisions (fp16 made by the first fp16 frame) and its MRI.
+    std::optional<tc::gl::GpuDataset> volume;
     tc::protocol::Camera default_camera;  // what a client gets without a camera
 };
 
@@ -43,16 +45,18 @@ World* world() {
         if (!r)
             return x;
         x->renderer.emplace(std::move(*r));
-        const auto dataset = tc::build_dataset(tc::builtin_phantom_entry());
+        auto dataset = tc::build_dataset(tc::builtin_phantom_entry());
         if (!dataset)
             return x;
-        x->default_camera = (*dataset)->default_camera;
-        auto v = x->renderer->upload(*(*dataset)->dti);
-        if (v)
-            x->volume.emplace(std::move(*v));
-        auto h = x->renderer->upload(*(*dataset)->dti, tc::gl::TensorPrecision::fp16);
-        if (h)
-            x->volume_fp16.emplace(std::move(*h));
+        x->dataset = std::move(*dataset);
+        x->default_camera = x->dataset->default_camera;
+        auto v = x->renderer->upload(x->dataset->dti.get(), x->dataset->mri.get(),
+                                     tc::gl::TensorPrecision::fp32, tc::gl::MriFormat::unorm16);
+        if (!v) {
+            std::fprintf(stderr, "render_bench: %s\n", v.error().c_str());
+            return x;
+        }
+        x->volume.emplace(std::move(*v));
         return x;
     }();
     return w;
@@ -76,7 +80,8 @@ void BM_Render(benchmark::State& state) {
     }
     tc::protocol::Scene s;
     s.viewport = {static_cast<int>(state.range(0)), static_cast<int>(state.range(1))};
-    s.samples_per_voxel = 2.0f;  // half-voxel steps
+    s.quality.samples_per_voxel = 2.0f;  // half-voxel steps
+    s.quality.precision = tc::protocol::Precision::fp32;
     int frame = 0;
     double render = 0, readback = 0;
     for (auto _ : state) {
@@ -109,7 +114,8 @@ void BM_RenderDefaultView(benchmark::State& state) {
     tc::protocol::Scene s;
     s.viewport = {static_cast<int>(state.range(0)), static_cast<int>(state.range(0))};
     for (auto _ : state) {
-        auto img = w->renderer->render(*w->volume, s, w->default_camera);
+        tc::gl::FrameTimings t;
+        auto img = w->renderer->render(*w->volume, s, w->default_camera, &t);
         if (!img) {
             state.SkipWithError(img.error().c_str());
             return;
@@ -123,23 +129,30 @@ BENCHMARK(BM_RenderDefaultView)->Arg(512)->Unit(benchmark::kMillisecond)->UseRea
 // textures (the image error is measured in gl_tests: GlResidency.Fp16...).
 void BM_RenderDefaultViewPrecision(benchmark::State& state) {
     World* w = world();
-    const auto& v = state.range(1) == 16 ? w->volume_fp16 : w->volume;
-    if (!v) {
+    if (!w->volume) {
         state.SkipWithError("no GL context");
         return;
     }
+    const bool half = state.range(1) == 16;
     tc::protocol::Scene s;
     s.viewport = {static_cast<int>(state.range(0)), static_cast<int>(state.range(0))};
+    s.quality.precision = half ? tc::protocol::Precision::fp16 : tc::protocol::Precision::fp32;
+    // One untimed frame makes the textures of this precision resident (and the program).
+    if (auto first = w->renderer->render(*w->volume, s, w->default_camera); !first) {
+        state.SkipWithError(first.error().c_str());
+        return;
+    }
     for (auto _ : state) {
-        auto img = w->renderer->render(*v, s, w->default_camera);
+        auto img = w->renderer->render(*w->volume, s, w->default_camera);
         if (!img) {
             state.SkipWithError(img.error().c_str());
             return;
         }
         benchmark::DoNotOptimize(img->rgba.data());
     }
-    state.counters["texture_MiB"] = static_cast<double>(v->bytes()) / 1048576.0;
-    state.SetLabel(state.range(1) == 16 ? "fp16" : "fp32");
+    const auto& tex = w->volume->tensors[half ? 1 : 0];
+    state.counters["texture_MiB"] = tex ? static_cast<double>(tex->bytes()) / 1048576.0 : 0.0;
+    state.SetLabel(half ? "fp16" : "fp32");
 }
 BENCHMARK(BM_RenderDefaultViewPrecision)
     ->Args({512, 32})
@@ -186,25 +199,18 @@ void BM_LoadDataset(benchmark::State& state) {
             state.SkipWithError(d.error().c_str());
             return;
         }
-        auto t = w->renderer->upload(*(*d)->dti);
-        if (!t) {
-            state.SkipWithError(t.error().c_str());
+        auto g = w->renderer->upload((*d)->dti.get(), (*d)->mri.get(),
+                                     tc::gl::TensorPrecision::fp32, tc::gl::MriFormat::unorm16);
+        if (!g) {
+            state.SkipWithError(g.error().c_str());
             return;
         }
-        std::uint64_t mri = 0;
-        if ((*d)->mri) {
-            auto m = w->renderer->upload(*(*d)->mri, tc::gl::MriFormat::unorm16);
-            if (!m) {
-                state.SkipWithError(m.error().c_str());
-                return;
-            }
-            mri = m->bytes();
-        }
+        const std::uint64_t mri = g->mri ? g->mri->bytes() : 0;
         const auto t2 = std::chrono::steady_clock::now();
         load_s += std::chrono::duration<double>(t1 - t0).count();
         upload_s += std::chrono::duration<double>(t2 - t1).count();
         cpu = (*d)->cpu_bytes;
-        gpu32 = t->bytes() + mri;
+        gpu32 = g->bytes();
         gpu16 = (*d)->dti->grid.voxel_count() * 12 + mri;
     }
     const double n = static_cast<double>(state.iterations());

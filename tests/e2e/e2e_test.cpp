@@ -547,7 +547,8 @@ TEST(EndToEnd, GpuBudgetEvictsUnusedTexturesAndRefusesBeyondTheInUseOnes) {
     std::ofstream(cat) << R"({"datasets":[
         {"id":"a","kind":"phantom","dims":[64,64,64],"spacing_mm":3,"mri_factor":1},
         {"id":"b","kind":"phantom","dims":[64,64,64],"spacing_mm":3,"mri_factor":1}]})";
-    Server server({"--catalog", cat, "--gpu-budget-mb", "31", "--keep-unused-s", "600"});
+    Server server({"--catalog", cat, "--gpu-budget-mb", "31", "--keep-unused-s", "600",
+                   "--tensor-precision", "fp32"});
     ASSERT_TRUE(server.ready());
     {
         tc::client::WsClient first;

@@ -28,8 +28,8 @@ namespace {
 struct GlWorld {
     std::optional<EglPlatform> platform;
     std::optional<Renderer> renderer;
-    std::optional<GpuTensorVolume> volume;
     Phantom phantom;
+    std::optional<GpuDataset> dataset;  // the phantom's tensors (fp32 at upload) and its T1
     std::string failure;
 };
 
@@ -49,17 +49,19 @@ GlWorld& world() {
         }
         g->renderer.emplace(std::move(*r));
         g->phantom = make_phantom();
-        auto v = g->renderer->upload(g->phantom.dti);
-        if (!v) {
-            g->failure = v.error();
+        auto d = g->renderer->upload(&g->phantom.dti, &g->phantom.t1, TensorPrecision::fp32,
+                                     MriFormat::unorm16);
+        if (!d) {
+            g->failure = d.error();
             return g;
         }
-        g->volume.emplace(std::move(*v));
+        g->dataset.emplace(std::move(*d));
         return g;
     }();
     return *w;
 }
 
+// Other test files of this binary hold contexts of their own: make this one current.
 #define REQUIRE_GL()                                                      \
     do {                                                                  \
         if (!world().failure.empty()) {                                   \
@@ -67,12 +69,33 @@ GlWorld& world() {
                 FAIL() << world().failure;                                \
             GTEST_SKIP() << "no OpenGL 4.3 context: " << world().failure; \
         }                                                                 \
+        ASSERT_TRUE(world().platform->make_current());                    \
     } while (0)
 
 Image render_gpu(const protocol::Scene& s, const protocol::Camera& c) {
-    auto img = world().renderer->render(*world().volume, s, c);
+    FrameTimings t;
+    auto img = world().renderer->render(*world().dataset, s, c, &t);
     EXPECT_TRUE(img) << (img ? "" : img.error());
     return img ? *img : Image{};
+}
+
+/// The scene quality under which the GPU image is comparable with the CPU reference: fp32
+/// tensors, a fixed lattice (jitter off) and the given samples per voxel.
+protocol::Scene comparable_scene() {
+    protocol::Scene s;
+    s.quality.precision = protocol::Precision::fp32;
+    s.quality.jitter = false;
+    s.quality.solver = protocol::Solver::robust;
+    return s;
+}
+
+/// A dataset of `v` alone (no MRI) at fp32.
+std::optional<GpuDataset> upload_dataset(const TensorVolume& v) {
+    auto d = world().renderer->upload(&v, nullptr, TensorPrecision::fp32, MriFormat::unorm16);
+    EXPECT_TRUE(d) << (d ? "" : d.error());
+    if (!d)
+        return std::nullopt;
+    return std::move(*d);
 }
 
 protocol::Camera camera(glm::vec3 eye, glm::vec3 up, glm::vec3 target = {0, 0, 0}) {
@@ -234,7 +257,8 @@ Diff compare(const Image& a, const Image& b, int threshold) {
 
 TEST(GlRender, MatchesTheCpuReferenceRenderer) {
     REQUIRE_GL();
-    protocol::Scene s;
+    // fp32 tensors and no jitter: the GPU and the reference take the same samples.
+    protocol::Scene s = comparable_scene();
     s.viewport = {96, 96};
     int n = 0;
     for (const auto& c : {camera({150, 200, 120}, {0, 0, 1}), camera({0, 0, 400}, {0, 1, 0}),
@@ -268,15 +292,16 @@ TEST(GlRender, MatchesTheCpuReferenceRenderer) {
 
 TEST(GlRender, UnitsAndNonFiniteVoxelsDoNotChangeTheImage) {
     REQUIRE_GL();
-    protocol::Scene s;
+    protocol::Scene s = comparable_scene();
     s.viewport = {64, 64};
     const auto c = camera({150, 200, 120}, {0, 0, 1});
     const Image reference = render_gpu(s, c);
     auto upload_and_render = [&](const TensorVolume& v) {
-        auto gpu = world().renderer->upload(v);
-        EXPECT_TRUE(gpu) << (gpu ? "" : gpu.error());
+        auto gpu = upload_dataset(v);
+        if (!gpu)
+            return Image{};
         auto img = world().renderer->render(*gpu, s, c);
-        EXPECT_TRUE(img);
+        EXPECT_TRUE(img) << (img ? "" : img.error());
         return img ? *img : Image{};
     };
     // The same field in other units (m^2/s, and an absurd 1e-25 mm^2/s): FA and e1 are
@@ -298,15 +323,17 @@ TEST(GlRender, UnitsAndNonFiniteVoxelsDoNotChangeTheImage) {
         for (int k = 0; k < 6; ++k)
             zeroed.components[vox * 6 + static_cast<std::size_t>(k)] = 0;
     }
-    auto gpu = world().renderer->upload(bad);
+    auto gpu = upload_dataset(bad);
     ASSERT_TRUE(gpu);
-    EXPECT_EQ(gpu->non_finite_voxels, static_cast<std::size_t>(n));
+    ASSERT_TRUE(gpu->tensors[0]);
+    EXPECT_EQ(gpu->tensors[0]->non_finite_voxels, static_cast<std::size_t>(n));
     EXPECT_EQ(upload_and_render(bad).rgba, upload_and_render(zeroed).rgba);
 }
 
 TEST(GlRender, MirroredCameraGivesTheMirroredImage) {
     REQUIRE_GL();
-    protocol::Scene s;
+    // Jitter off: the jitter hash of pixel (x, y) is not that of its mirror (W - 1 - x, y).
+    protocol::Scene s = comparable_scene();
     s.viewport = {120, 90};
     const Image a = render_gpu(s, camera({150, 200, 120}, {0, 0, 1}));
     const Image b = render_gpu(s, camera({-150, 200, 120}, {0, 0, 1}));
@@ -351,7 +378,8 @@ TEST(GlResidency, Fp16TensorsHoldHalfTheBytesAndBarelyChangeTheImage) {
     const auto& dti = world().phantom.dti;
     auto half = world().renderer->upload(dti, TensorPrecision::fp16);
     ASSERT_TRUE(half) << half.error();
-    EXPECT_EQ(world().volume->bytes(), dti.grid.voxel_count() * 24);
+    ASSERT_TRUE(world().dataset->tensors[0]);
+    EXPECT_EQ(world().dataset->tensors[0]->bytes(), dti.grid.voxel_count() * 24);
     EXPECT_EQ(half->bytes(), dti.grid.voxel_count() * 12);
     // The stored components: fp16 keeps 11 significant bits of the unit-scaled values.
     const auto a16 = read_texture(half->a, GL_RGBA, 4, dti.grid.voxel_count());
@@ -366,13 +394,17 @@ TEST(GlResidency, Fp16TensorsHoldHalfTheBytesAndBarelyChangeTheImage) {
     // lets the float-to-half conversion truncate rather than round (llvmpipe does: measured
     // 4.7e-4), so the bound is one step, not half of one.
     EXPECT_LE(worst, std::ldexp(1.0, -11) + 1e-9) << worst;
-    protocol::Scene s;
+    protocol::Scene s = comparable_scene();
     s.viewport = {128, 128};
     const auto c = camera({150, 200, 120}, {0, 0, 1});
     const Image ref = render_gpu(s, c);
-    auto img = world().renderer->render(*half, s, c);
-    ASSERT_TRUE(img) << img.error();
-    const Diff d = compare(*img, ref, 4);
+    // The same dataset at the fp16 knob: the renderer makes the fp16 textures on first use.
+    s.quality.precision = protocol::Precision::fp16;
+    const Image img = render_gpu(s, c);
+    ASSERT_TRUE(world().dataset->tensors[1]);
+    EXPECT_EQ(world().dataset->tensors[1]->bytes(), dti.grid.voxel_count() * 12);
+    EXPECT_EQ(world().dataset->tensors[1]->scale, half->scale);
+    const Diff d = compare(img, ref, 4);
     std::printf(
         "fp16 vs fp32 tensors: mean %.4f, max %d, >4 levels %.4f%% (12 vs 24 bytes/voxel)\n",
         d.mean, d.max, 100.0 * d.over);
@@ -548,10 +580,10 @@ TEST(GlRender, OneFieldWrittenInThreeLayoutsAndFramesRendersTheSameImage) {
         files.back().source.tensor = (dir / "sym.nii").string();
         files.back().source.frame = TensorFrame::voxel;
     }
-    protocol::Scene s;
+    protocol::Scene s = comparable_scene();
     s.viewport = {96, 96};
     const auto cam = camera({150, 200, 120}, {0, 0, 1});
-    auto truth_gpu = world().renderer->upload(ph.dti);
+    auto truth_gpu = upload_dataset(ph.dti);
     ASSERT_TRUE(truth_gpu);
     auto truth = world().renderer->render(*truth_gpu, s, cam);
     ASSERT_TRUE(truth);
@@ -560,7 +592,7 @@ TEST(GlRender, OneFieldWrittenInThreeLayoutsAndFramesRendersTheSameImage) {
         LoadReport report;
         auto v = load_tensor_volume(f.source, {}, {}, report);
         ASSERT_TRUE(v) << v.error();
-        auto gpu = world().renderer->upload(*v);
+        auto gpu = upload_dataset(*v);
         ASSERT_TRUE(gpu);
         auto img = world().renderer->render(*gpu, s, cam);
         ASSERT_TRUE(img);

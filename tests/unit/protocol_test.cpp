@@ -4,7 +4,10 @@
 
 #include <gtest/gtest.h>
 
+#include <fstream>
 #include <ostream>
+#include <sstream>
+#include <string>
 
 namespace tc::protocol {
 namespace {
@@ -44,7 +47,7 @@ TEST(Messages, DecodesEachClientMessage) {
 TEST(Messages, EncodeDecodeRoundTrip) {
     const std::vector<ClientMessage> messages{
         Hello{1, "cli", std::string("tok")}, Load{"phantom", 2},
-        Update{3, json{{"fa_ramp", {{"low", 0.1}}}}}, Render{7, Encoding::jpeg, 55}};
+        Update{3, json{{"dti", {{"weight", 0.5}}}}}, Render{7, Encoding::jpeg, 55}};
     for (const auto& m : messages) {
         auto back = parse_client_message(to_json(m).dump());
         ASSERT_TRUE(back) << to_json(m).dump();
@@ -179,11 +182,520 @@ INSTANTIATE_TEST_SUITE_P(
         BadPatch{R"({"camera":{"eye":[0,"a",1],"target":[0,0,0],"up":[0,1,0]}})", "camera.eye[1]"},
         BadPatch{R"({"camera":{"eye":[0,0,1],"target":[0,0,0],"up":[0,1,0],"fov_deg":180}})",
                  "camera.fov_deg"},
-        BadPatch{R"({"fa_ramp":{"low":0.8,"high":0.2}})", "fa_ramp.high"},
-        BadPatch{R"({"fa_ramp":{"max_opacity":2}})", "fa_ramp.max_opacity"},
-        BadPatch{R"({"samples_per_voxel":0})", "samples_per_voxel"},
+        BadPatch{R"({"fa_ramp":{"low":0.2}})", "fa_ramp"},  // the walking skeleton's, gone
+        BadPatch{R"({"samples_per_voxel":2})", "samples_per_voxel"},  // now under quality
         BadPatch{R"({"background":[0,0,0]})", "background"},
         BadPatch{R"({"background":[0,0,2,1]})", "background[2]"}));
+
+INSTANTIATE_TEST_SUITE_P(
+    Limits, SceneRejects,
+    ::testing::Values(
+        // DTI layer
+        BadPatch{R"({"dti":7})", "dti"}, BadPatch{R"({"dti":{"enabled":"yes"}})", "dti.enabled"},
+        BadPatch{R"({"dti":{"measure":"adc"}})", "dti.measure"},
+        BadPatch{R"({"dti":{"weight":1.5}})", "dti.weight"},
+        BadPatch{R"({"dti":{"context":-0.1}})", "dti.context"},
+        BadPatch{R"({"dti":{"fa_clip":2}})", "dti.fa_clip"},
+        BadPatch{R"({"dti":{"colour":1}})", "dti.colour"},
+        BadPatch{R"({"dti":{"transfer":{"gamma":1}}})", "dti.transfer.gamma"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[]}}})", "dti.transfer.opacity"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[[0.5,0],[0.5,1]]}}})",
+                 "dti.transfer.opacity[1][0]"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[[0.5,0],[0.4,1]]}}})",
+                 "dti.transfer.opacity[1][0]"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[[0,1.5]]}}})", "dti.transfer.opacity[0][1]"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[[0,-0.5]]}}})", "dti.transfer.opacity[0][1]"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[[2000,0]]}}})", "dti.transfer.opacity[0][0]"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[[0,0,0]]}}})", "dti.transfer.opacity[0]"},
+        BadPatch{R"({"dti":{"transfer":{"opacity":[["a",0]]}}})", "dti.transfer.opacity[0][0]"},
+        BadPatch{R"({"dti":{"transfer":{"brightness":[[0,2.5]]}}})",
+                 "dti.transfer.brightness[0][1]"},
+        BadPatch{R"({"dti":{"filters":{}}})", "dti.filters"},
+        BadPatch{R"({"dti":{"filters":[{},{},{},{},{},{},{},{},{}]}})", "dti.filters"},
+        BadPatch{R"({"dti":{"filters":[{},{},{"cutoff_deg":0}]}})", "dti.filters[2].cutoff_deg"},
+        BadPatch{R"({"dti":{"filters":[{"cutoff_deg":90.5}]}})", "dti.filters[0].cutoff_deg"},
+        BadPatch{R"({"dti":{"filters":[{"sharpness":0}]}})", "dti.filters[0].sharpness"},
+        BadPatch{R"({"dti":{"filters":[{"sharpness":1.01}]}})", "dti.filters[0].sharpness"},
+        BadPatch{R"({"dti":{"filters":[{"direction":[0,0,0]}]}})", "dti.filters[0].direction"},
+        BadPatch{R"({"dti":{"filters":[{"direction":[1,0]}]}})", "dti.filters[0].direction"},
+        BadPatch{R"({"dti":{"filters":[{"kind":"quintic"}]}})", "dti.filters[0].kind"},
+        BadPatch{R"({"dti":{"filters":[{"hide":1}]}})", "dti.filters[0].hide"},
+        BadPatch{R"({"dti":{"filters":[{},{"mirror":true}]}})", "dti.filters[1].mirror"},
+        // MRI layer
+        BadPatch{R"({"mri":{"kind":"t2"}})", "mri.kind"},
+        BadPatch{R"({"mri":{"weight":-1}})", "mri.weight"},
+        BadPatch{R"({"mri":{"transfer":{"opacity":[[0,2]]}}})", "mri.transfer.opacity[0][1]"},
+        BadPatch{R"({"mri":{"enabled":true,"kind":"value_fa"}})", "mri.transfer2d"},
+        BadPatch{R"({"mri":{"enabled":true,"kind":"value_gradient"}})", "mri.transfer2d"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0],"y":[0,1],"opacity":[[0],[1]]}}})",
+                 "mri.transfer2d.x"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,0],"y":[0,1],"opacity":[[0,0],[1,1]]}}})",
+                 "mri.transfer2d.x[1]"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,1],"y":[1,0],"opacity":[[0,0],[1,1]]}}})",
+                 "mri.transfer2d.y[1]"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,1],"opacity":[[0,0],[1,1]]}}})",
+                 "mri.transfer2d.y"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,1],"y":[0,1],"opacity":[[0,0]]}}})",
+                 "mri.transfer2d.opacity"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,1],"y":[0,1],"opacity":[[0,0],[1]]}}})",
+                 "mri.transfer2d.opacity[1]"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,1],"y":[0,1],"opacity":[[0,1.5],[1,1]]}}})",
+                 "mri.transfer2d.opacity[0][1]"},
+        BadPatch{R"({"mri":{"transfer2d":{"x":[0,1],"y":[0,1],"opacity":[[0,0],[1,1]],"z":1}}})",
+                 "mri.transfer2d.z"},
+        BadPatch{R"({"mri":{"shading":{"ambient":2.5}}})", "mri.shading.ambient"},
+        BadPatch{R"({"mri":{"shading":{"diffuse":-0.1}}})", "mri.shading.diffuse"},
+        BadPatch{R"({"mri":{"shading":{"specular":3}}})", "mri.shading.specular"},
+        BadPatch{R"({"mri":{"shading":{"shininess":0.5}}})", "mri.shading.shininess"},
+        BadPatch{R"({"mri":{"shading":{"shininess":300}}})", "mri.shading.shininess"},
+        BadPatch{R"({"mri":{"shading":{"light_dir":[0,0,0]}}})", "mri.shading.light_dir"},
+        BadPatch{R"({"mri":{"shading":{"headlight":"on"}}})", "mri.shading.headlight"},
+        // Compositing and lens
+        BadPatch{R"({"compositing":"additive"})", "compositing"},
+        BadPatch{R"({"importance_strength":1.5})", "importance_strength"},
+        BadPatch{R"({"lens":{"centre":[0.5]}})", "lens.centre"},
+        BadPatch{R"({"lens":{"centre":[2.5,0.5]}})", "lens.centre[0]"},
+        BadPatch{R"({"lens":{"centre":[0.5,-1.5]}})", "lens.centre[1]"},
+        BadPatch{R"({"lens":{"radius":0}})", "lens.radius"},
+        BadPatch{R"({"lens":{"radius":4.5}})", "lens.radius"},
+        BadPatch{R"({"lens":{"edge":-0.01}})", "lens.edge"},
+        BadPatch{R"({"lens":{"edge":0.3}})", "lens.edge"},     // beyond the default radius 0.2
+        BadPatch{R"({"lens":{"radius":0.01}})", "lens.edge"},  // now below the default edge
+        BadPatch{R"({"lens":{"model":"xray"}})", "lens.model"},
+        BadPatch{R"({"lens":{"dti_weight":2}})", "lens.dti_weight"},
+        BadPatch{R"({"lens":{"mri_weight":-1}})", "lens.mri_weight"},
+        BadPatch{R"({"lens":{"contour_exponent":0.2}})", "lens.contour_exponent"},
+        BadPatch{R"({"lens":{"contour_exponent":17}})", "lens.contour_exponent"},
+        BadPatch{R"({"lens":{"dti_transfer":{}}})", "lens.dti_transfer.opacity"},
+        BadPatch{R"({"lens":{"mri_transfer":{"opacity":[[0,0],[0,1]]}}})",
+                 "lens.mri_transfer.opacity[1][0]"},
+        BadPatch{R"({"lens":{"mri_transfer2d":{"x":[0,1]}}})", "lens.mri_transfer2d.y"},
+        // Clip planes
+        BadPatch{R"({"clip_planes":[{},{},{},{},{},{},{}]})", "clip_planes"},
+        BadPatch{R"({"clip_planes":[{"normal":[0,0,0]}]})", "clip_planes[0].normal"},
+        BadPatch{R"({"clip_planes":[{},{"offset_mm":2e4}]})", "clip_planes[1].offset_mm"},
+        BadPatch{R"({"clip_planes":[{"d":1}]})", "clip_planes[0].d"},
+        BadPatch{R"({"clip_planes":[3]})", "clip_planes[0]"},
+        // Quality
+        BadPatch{R"({"quality":{"preset":"ultra"}})", "quality.preset"},
+        BadPatch{R"({"quality":{"samples_per_voxel":0.2}})", "quality.samples_per_voxel"},
+        BadPatch{R"({"quality":{"samples_per_voxel":17}})", "quality.samples_per_voxel"},
+        BadPatch{R"({"quality":{"resolution_scale":0.1}})", "quality.resolution_scale"},
+        BadPatch{R"({"quality":{"resolution_scale":1.5}})", "quality.resolution_scale"},
+        BadPatch{R"({"quality":{"solver":"jacobi"}})", "quality.solver"},
+        BadPatch{R"({"quality":{"precision":"fp64"}})", "quality.precision"},
+        BadPatch{R"({"quality":{"termination":0.4}})", "quality.termination"},
+        BadPatch{R"({"quality":{"termination":1.01}})", "quality.termination"},
+        BadPatch{R"({"quality":{"jitter":"no"}})", "quality.jitter"},
+        BadPatch{R"({"quality":{"empty_space_skipping":0}})", "quality.empty_space_skipping"},
+        BadPatch{R"({"quality":{"speed":1}})", "quality.speed"}));
+
+std::string field_of(const json& patch) {
+    auto r = apply_scene_patch(default_scene_json(), patch);
+    return r ? std::string("(accepted)") : r.error().field;
+}
+
+TEST(Scene, CountLimitsAreInclusive) {
+    json curve = json::array();
+    for (std::size_t i = 0; i < kMaxTfPoints; ++i)
+        curve.push_back({static_cast<double>(i) / kMaxTfPoints, 0.5});
+    EXPECT_EQ(field_of({{"dti", {{"transfer", {{"opacity", curve}}}}}}), "(accepted)");
+    curve.push_back({2.0, 0.5});
+    EXPECT_EQ(field_of({{"dti", {{"transfer", {{"opacity", curve}}}}}}), "dti.transfer.opacity");
+
+    json axis = json::array(), row = json::array(), rows = json::array();
+    for (std::size_t i = 0; i < kMaxTf2dPoints; ++i) {
+        axis.push_back(static_cast<double>(i));
+        row.push_back(0.25);
+    }
+    for (std::size_t i = 0; i < kMaxTf2dPoints; ++i)
+        rows.push_back(row);
+    json tf2d{{"x", axis}, {"y", axis}, {"opacity", rows}};
+    EXPECT_EQ(field_of({{"mri", {{"transfer2d", tf2d}}}}), "(accepted)");
+    tf2d["x"].push_back(1000.0);
+    EXPECT_EQ(field_of({{"mri", {{"transfer2d", tf2d}}}}), "mri.transfer2d.x");
+
+    EXPECT_EQ(field_of({{"dti", {{"filters", json::array()}}}}), "(accepted)");
+    json filters = json::array();
+    for (std::size_t i = 0; i < kMaxFilters; ++i)
+        filters.push_back(json::object());
+    EXPECT_EQ(field_of({{"dti", {{"filters", filters}}}}), "(accepted)");
+    filters.push_back(json::object());
+    EXPECT_EQ(field_of({{"dti", {{"filters", filters}}}}), "dti.filters");
+
+    json planes = json::array();
+    for (std::size_t i = 0; i < kMaxClipPlanes; ++i)
+        planes.push_back(json::object());
+    EXPECT_EQ(field_of({{"clip_planes", planes}}), "(accepted)");
+    planes.push_back(json::object());
+    EXPECT_EQ(field_of({{"clip_planes", planes}}), "clip_planes");
+}
+
+TEST(Scene, BoundsAreInclusiveWhereDocumented) {
+    for (const char* ok : {
+             R"({"dti":{"filters":[{"cutoff_deg":90,"sharpness":1}]}})",
+             R"({"dti":{"filters":[{"cutoff_deg":0.01,"sharpness":0.01}]}})",
+             R"({"dti":{"transfer":{"opacity":[[-1000,0],[1000,1]],"brightness":[[0,2]]}}})",
+             R"({"dti":{"measure":"md","transfer":{"opacity":[[0.0005,0],[0.002,0.4]]}}})",
+             R"({"lens":{"radius":4,"edge":4,"centre":[-1,2],"contour_exponent":16}})",
+             R"({"lens":{"radius":0.1,"edge":0}})",
+             R"({"mri":{"shading":{"ambient":0,"diffuse":2,"specular":2,"shininess":256}}})",
+             R"({"clip_planes":[{"offset_mm":-1e4},{"offset_mm":1e4}]})",
+             R"({"quality":{"samples_per_voxel":0.25,"resolution_scale":0.125,"termination":0.5}})",
+             R"({"quality":{"samples_per_voxel":16,"resolution_scale":1,"termination":1}})",
+             R"({"mri":{"enabled":false,"kind":"value_fa"}})",  // not needed while disabled
+         }) {
+        EXPECT_EQ(field_of(json::parse(ok)), "(accepted)") << ok;
+    }
+}
+
+TEST(Scene, TwoDimensionalMriKindsNeedATransfer2d) {
+    auto r = apply_scene_patch(default_scene_json(),
+                               json::parse(R"({"mri":{"enabled":true,"kind":"value_fa"}})"));
+    ASSERT_FALSE(r);
+    EXPECT_EQ(r.error().field, "mri.transfer2d");
+    EXPECT_EQ(r.error().field + " " + r.error().message,
+              "mri.transfer2d is required for kind value_fa (an object with x, y and opacity)");
+    auto g = apply_scene_patch(
+        default_scene_json(),
+        json::parse(R"({"mri":{"enabled":true,"kind":"value_gradient","transfer2d":
+            {"x":[0.2,0.8],"y":[0,0.05],"opacity":[[0,0],[0,0.3]]}}})"));
+    ASSERT_TRUE(g) << g.error().field << ": " << g.error().message;
+    EXPECT_EQ(g->scene.mri.kind, MriTransferKind::value_gradient);
+    EXPECT_EQ(g->scene.mri.transfer2d.opacity, (std::vector<float>{0, 0, 0, 0.3f}));
+    // Removing the 2-D function by null while the kind needs it is an error again.
+    auto n = apply_scene_patch(g->doc, json::parse(R"({"mri":{"transfer2d":null}})"));
+    ASSERT_FALSE(n);
+    EXPECT_EQ(n.error().message.find("value_gradient") != std::string::npos, true);
+}
+
+TEST(Scene, EveryFieldRoundTrips) {
+    const json doc = json::parse(R"({
+        "viewport": {"width": 640, "height": 480},
+        "camera": {"eye": [0, -300, 20], "target": [0, 0, 10], "up": [0, 0, 1], "fov_deg": 30},
+        "background": [0.1, 0.2, 0.3, 0.5],
+        "dti": {"enabled": false, "measure": "cl",
+                "transfer": {"opacity": [[0.1, 0], [0.4, 0.3], [0.9, 0.6]],
+                             "brightness": [[0, 0.5], [1, 1.5]]},
+                "weight": 0.8,
+                "filters": [{"direction": [0, 0, 2], "cutoff_deg": 25, "sharpness": 0.25,
+                             "kind": "degree9", "hide": false, "mirrored": true},
+                            {"direction": [1, 0, 0], "cutoff_deg": 40, "sharpness": 1,
+                             "kind": "cubic", "hide": true, "mirrored": false}],
+                "context": 0.1, "fa_clip": 0.15},
+        "mri": {"enabled": true, "kind": "value_fa",
+                "transfer": {"opacity": [[0.2, 0], [0.9, 0.1]]},
+                "transfer2d": {"x": [0, 0.5, 1], "y": [0, 1],
+                               "opacity": [[0, 0.1, 0.2], [0.3, 0.4, 0.5]]},
+                "weight": 0.7,
+                "shading": {"enabled": true, "headlight": false, "light_dir": [0, 3, 4],
+                            "ambient": 0.2, "diffuse": 0.9, "specular": 0.5, "shininess": 40}},
+        "compositing": "importance", "importance_strength": 0.6,
+        "lens": {"enabled": true, "centre": [0.3, 0.7], "radius": 0.25, "edge": 0.05,
+                 "model": "contour", "dti_weight": 0.4, "mri_weight": 0.9,
+                 "dti_transfer": {"opacity": [[0.3, 0], [0.6, 0.8]]},
+                 "mri_transfer": {"opacity": [[0.1, 0.2]], "brightness": [[0, 1]]},
+                 "mri_transfer2d": {"x": [0, 1], "y": [0, 1], "opacity": [[0, 1], [1, 0]]},
+                 "contour_exponent": 3},
+        "clip_planes": [{"normal": [0, 1, 0], "offset_mm": -10}, {"normal": [-1, 0, 0]}],
+        "quality": {"preset": "refined", "samples_per_voxel": 3, "solver": "hasan",
+                    "jitter": false}
+    })");
+    auto s = scene_from_json(doc);
+    ASSERT_TRUE(s) << s.error().field << ": " << s.error().message;
+    EXPECT_EQ(s->viewport.width, 640);
+    EXPECT_FALSE(s->dti.enabled);
+    EXPECT_EQ(s->dti.measure, Measure::cl);
+    ASSERT_EQ(s->dti.filters.size(), 2u);
+    EXPECT_EQ(s->dti.filters[0].direction, glm::vec3(0, 0, 1));  // normalised
+    EXPECT_EQ(s->dti.filters[0].kind, SmoothStepKind::degree9);
+    EXPECT_TRUE(s->dti.filters[1].hide);
+    EXPECT_FLOAT_EQ(s->mri.shading.light_dir.y, 0.6f);
+    EXPECT_FLOAT_EQ(s->mri.shading.light_dir.z, 0.8f);
+    EXPECT_EQ(s->compositing, Compositing::importance);
+    EXPECT_EQ(s->lens.model, LensModel::contour);
+    ASSERT_TRUE(s->lens.mri_transfer && s->lens.mri_transfer->brightness);
+    EXPECT_FALSE(s->lens.dti_transfer->brightness);
+    EXPECT_EQ(s->clip_planes[1].normal, glm::vec3(-1, 0, 0));
+    EXPECT_FLOAT_EQ(s->clip_planes[1].offset_mm, 0.0f);
+    EXPECT_EQ(s->quality.preset, Preset::refined);
+    EXPECT_FLOAT_EQ(s->quality.samples_per_voxel, 3.0f);  // explicit
+    EXPECT_EQ(s->quality.precision, Precision::fp32);     // from the preset
+    EXPECT_FLOAT_EQ(s->quality.termination, 0.99f);       // from the preset
+    EXPECT_EQ(s->quality.solver, Solver::hasan);
+    EXPECT_FALSE(s->quality.jitter);
+
+    const json out = scene_to_json(*s);
+    auto back = scene_from_json(out);
+    ASSERT_TRUE(back) << back.error().field << ": " << back.error().message;
+    EXPECT_EQ(scene_to_json(*back), out);
+    EXPECT_EQ(back->dti, s->dti);
+    EXPECT_EQ(back->mri, s->mri);
+    EXPECT_EQ(back->lens, s->lens);
+    EXPECT_EQ(back->clip_planes, s->clip_planes);
+    EXPECT_EQ(back->quality, s->quality);
+    // Numbers are written in their short form, and only the overriding quality knobs.
+    EXPECT_EQ(out["background"], json::parse("[0.1, 0.2, 0.3, 0.5]"));
+    EXPECT_EQ(out["dti"]["filters"][0]["direction"], json::parse("[0, 0, 1]"));
+    EXPECT_EQ(out["quality"], json::parse(R"({"preset":"refined","samples_per_voxel":3,
+                                              "solver":"hasan","jitter":false})"));
+}
+
+TEST(Scene, NullRemovesOptionalTransferFunctions) {
+    auto a = apply_scene_patch(default_scene_json(), json::parse(R"({
+        "dti": {"transfer": {"brightness": [[0, 1], [1, 2]]}},
+        "lens": {"dti_transfer": {"opacity": [[0, 1]]}}})"));
+    ASSERT_TRUE(a) << a.error().field << ": " << a.error().message;
+    EXPECT_TRUE(a->scene.dti.transfer.brightness);
+    EXPECT_EQ(a->scene.dti.transfer.opacity, DtiLayer{}.transfer.opacity);  // kept
+    EXPECT_TRUE(a->scene.lens.dti_transfer);
+    auto b = apply_scene_patch(
+        a->doc,
+        json::parse(R"({"dti":{"transfer":{"brightness":null}},"lens":{"dti_transfer":null}})"));
+    ASSERT_TRUE(b);
+    EXPECT_FALSE(b->scene.dti.transfer.brightness);
+    EXPECT_FALSE(b->scene.lens.dti_transfer);
+    EXPECT_EQ(scene_to_json(b->scene), default_scene_json());
+}
+
+TEST(Scene, DefaultDocumentNamesOnlyThePreset) {
+    const json doc = default_scene_json();
+    EXPECT_EQ(doc["quality"], json::parse(R"({"preset":"balanced"})"));
+    EXPECT_FALSE(doc.contains("camera"));
+    EXPECT_FALSE(doc["mri"].contains("transfer2d"));
+    EXPECT_EQ(doc["dti"]["transfer"]["opacity"], json::parse("[[0.25, 0], [0.7, 0.5]]"));
+    auto s = scene_from_json(doc);
+    ASSERT_TRUE(s);
+    EXPECT_EQ(s->quality, Quality{});
+    EXPECT_EQ(s->dti, DtiLayer{});
+    EXPECT_EQ(s->mri, MriLayer{});
+    EXPECT_EQ(s->lens, Lens{});
+    // The empty document is the default scene too.
+    auto e = scene_from_json(json::object());
+    ASSERT_TRUE(e);
+    EXPECT_EQ(scene_to_json(*e), doc);
+}
+
+TEST(Scene, PresetsHaveTheirKnobs) {
+    EXPECT_EQ(Quality{}, preset_quality(Preset::balanced));
+    const Quality i = preset_quality(Preset::interactive);
+    EXPECT_EQ(i.preset, Preset::interactive);
+    EXPECT_EQ(i.samples_per_voxel, 1.0f);
+    EXPECT_EQ(i.resolution_scale, 0.5f);
+    EXPECT_EQ(i.precision, Precision::fp16);
+    EXPECT_EQ(i.termination, 0.95f);
+    EXPECT_TRUE(i.jitter);
+    const Quality b = preset_quality(Preset::balanced);
+    EXPECT_EQ(b.samples_per_voxel, 2.0f);
+    EXPECT_EQ(b.resolution_scale, 1.0f);
+    EXPECT_EQ(b.precision, Precision::fp16);
+    EXPECT_EQ(b.termination, 0.98f);
+    const Quality r = preset_quality(Preset::refined);
+    EXPECT_EQ(r.samples_per_voxel, 4.0f);
+    EXPECT_EQ(r.precision, Precision::fp32);
+    EXPECT_EQ(r.termination, 0.99f);
+    EXPECT_TRUE(r.jitter);
+    const Quality f = preset_quality(Preset::reference);
+    EXPECT_EQ(f.samples_per_voxel, 8.0f);
+    EXPECT_EQ(f.resolution_scale, 1.0f);
+    EXPECT_EQ(f.precision, Precision::fp32);
+    EXPECT_EQ(f.termination, 0.999f);
+    EXPECT_FALSE(f.jitter);
+    for (Preset p : {Preset::interactive, Preset::balanced, Preset::refined, Preset::reference}) {
+        const Quality q = preset_quality(p);
+        EXPECT_EQ(q.solver, Solver::robust);
+        EXPECT_TRUE(q.empty_space_skipping);
+        EXPECT_EQ(parse_preset(to_string(p)), p);
+        // In JSON the preset alone gives exactly its knobs.
+        auto s = scene_from_json({{"quality", {{"preset", to_string(p)}}}});
+        ASSERT_TRUE(s);
+        EXPECT_EQ(s->quality, q);
+    }
+    EXPECT_FALSE(parse_preset("Balanced"));
+    EXPECT_EQ(to_string(Solver::hasan), "hasan");
+    EXPECT_EQ(to_string(Precision::fp16), "fp16");
+    for (Measure m : {Measure::fa, Measure::ra, Measure::cl, Measure::cp, Measure::cs, Measure::md})
+        EXPECT_EQ(parse_measure(to_string(m)), m);
+    EXPECT_EQ(to_string(Measure::md), "md");
+    EXPECT_FALSE(parse_measure("adc"));
+}
+
+TEST(Scene, PresetChangeByPatchTakesEffect) {
+    // The stored document names only the preset, so a later preset patch moves every knob.
+    auto a = apply_scene_patch(default_scene_json(),
+                               json::parse(R"({"quality":{"preset":"interactive"}})"));
+    ASSERT_TRUE(a);
+    EXPECT_EQ(a->scene.quality, preset_quality(Preset::interactive));
+    auto b = apply_scene_patch(a->doc, json::parse(R"({"quality":{"preset":"refined"}})"));
+    ASSERT_TRUE(b);
+    EXPECT_EQ(b->scene.quality, preset_quality(Preset::refined));
+    // Also when the document was written back by scene_to_json.
+    auto c = apply_scene_patch(scene_to_json(b->scene),
+                               json::parse(R"({"quality":{"preset":"reference"}})"));
+    ASSERT_TRUE(c);
+    EXPECT_EQ(c->scene.quality, preset_quality(Preset::reference));
+}
+
+TEST(Scene, ExplicitKnobSurvivesPatchesOfOtherFields) {
+    auto a = apply_scene_patch(default_scene_json(),
+                               json::parse(R"({"quality":{"samples_per_voxel":5}})"));
+    ASSERT_TRUE(a);
+    EXPECT_FLOAT_EQ(a->scene.quality.samples_per_voxel, 5.0f);
+    auto b = apply_scene_patch(a->doc, json::parse(R"({"viewport":{"width":100}})"));
+    ASSERT_TRUE(b);
+    EXPECT_FLOAT_EQ(b->scene.quality.samples_per_voxel, 5.0f);
+    // A preset change keeps the override and takes the preset's other knobs...
+    auto c = apply_scene_patch(b->doc, json::parse(R"({"quality":{"preset":"reference"}})"));
+    ASSERT_TRUE(c);
+    EXPECT_FLOAT_EQ(c->scene.quality.samples_per_voxel, 5.0f);
+    EXPECT_FLOAT_EQ(c->scene.quality.termination, 0.999f);
+    EXPECT_FALSE(c->scene.quality.jitter);
+    // ...and the override goes with null.
+    auto d = apply_scene_patch(c->doc, json::parse(R"({"quality":{"samples_per_voxel":null}})"));
+    ASSERT_TRUE(d);
+    EXPECT_EQ(d->scene.quality, preset_quality(Preset::reference));
+    // A knob equal to its preset's is not written back as an override.
+    Quality q = preset_quality(Preset::refined);
+    q.jitter = false;
+    Scene s;
+    s.quality = q;
+    EXPECT_EQ(scene_to_json(s)["quality"], json::parse(R"({"preset":"refined","jitter":false})"));
+}
+
+// The example scenes of PROTOCOL.md.
+constexpr const char* kRemoveLeftRight = R"({
+  "dti": {"filters": [{"direction": [1, 0, 0], "cutoff_deg": 30, "sharpness": 0.5, "hide": true}],
+          "context": 0}
+})";
+
+constexpr const char* kPyramidalTract = R"({
+  "dti": {"filters": [{"direction": [0, 0, 1], "cutoff_deg": 25, "sharpness": 0.4,
+                       "kind": "degree9", "mirrored": true}],
+          "context": 0.1, "fa_clip": 0.2},
+  "mri": {"enabled": true, "transfer": {"opacity": [[0.3, 0], [0.8, 0.05]]},
+          "shading": {"enabled": true}},
+  "compositing": "importance", "importance_strength": 0.8
+})";
+
+TEST(Scene, ExampleRemoveTheLeftRightDirection) {
+    auto r = apply_scene_patch(default_scene_json(), json::parse(kRemoveLeftRight));
+    ASSERT_TRUE(r) << r.error().field << ": " << r.error().message;
+    ASSERT_EQ(r->scene.dti.filters.size(), 1u);
+    const DirectionFilter& f = r->scene.dti.filters[0];
+    EXPECT_TRUE(f.hide);
+    EXPECT_FALSE(f.mirrored);
+    EXPECT_EQ(f.direction, glm::vec3(1, 0, 0));
+    EXPECT_FLOAT_EQ(f.cutoff_deg, 30.0f);
+    EXPECT_EQ(f.kind, SmoothStepKind::cubic);
+    EXPECT_EQ(r->scene.dti.context, 0.0f);
+}
+
+TEST(Scene, ExampleHighlightThePyramidalTract) {
+    auto r = apply_scene_patch(default_scene_json(), json::parse(kPyramidalTract));
+    ASSERT_TRUE(r) << r.error().field << ": " << r.error().message;
+    ASSERT_EQ(r->scene.dti.filters.size(), 1u);
+    EXPECT_FALSE(r->scene.dti.filters[0].hide);
+    EXPECT_TRUE(r->scene.dti.filters[0].mirrored);
+    EXPECT_EQ(r->scene.dti.filters[0].direction, glm::vec3(0, 0, 1));
+    EXPECT_FLOAT_EQ(r->scene.dti.context, 0.1f);
+    EXPECT_FLOAT_EQ(r->scene.dti.fa_clip, 0.2f);
+    EXPECT_TRUE(r->scene.mri.enabled);
+    EXPECT_EQ(r->scene.mri.kind, MriTransferKind::value);
+    EXPECT_TRUE(r->scene.mri.shading.enabled);
+    EXPECT_EQ(r->scene.compositing, Compositing::importance);
+    EXPECT_FLOAT_EQ(r->scene.importance_strength, 0.8f);
+}
+
+// Every JSON example in PROTOCOL.md's scene section is a valid patch of the default scene
+// (and the two examples above are among them, verbatim).
+TEST(Scene, ProtocolDocumentExamplesAreValid) {
+    std::ifstream in(TENSORCAST_SOURCE_DIR "/protocol/PROTOCOL.md");
+    ASSERT_TRUE(in);
+    std::stringstream text;
+    text << in.rdbuf();
+    const std::string doc = text.str();
+    const auto begin = doc.find("\n## The scene document");
+    ASSERT_NE(begin, std::string::npos);
+    const auto end = doc.find("\n## ", begin + 1);
+    const std::string section = doc.substr(begin, end - begin);
+    int examples = 0;
+    for (auto at = section.find("```json\n"); at != std::string::npos;
+         at = section.find("```json\n", at)) {
+        const auto body = at + 8;
+        const auto close = section.find("```", body);
+        ASSERT_NE(close, std::string::npos);
+        const std::string block = section.substr(body, close - body);
+        auto j = json::parse(block, nullptr, false);
+        ASSERT_FALSE(j.is_discarded()) << block;
+        auto r = apply_scene_patch(default_scene_json(), j);
+        EXPECT_TRUE(r) << block << "\n" << (r ? "" : r.error().field + ": " + r.error().message);
+        ++examples;
+        at = close + 3;
+    }
+    EXPECT_GE(examples, 3);
+    EXPECT_NE(section.find(kRemoveLeftRight), std::string::npos);
+    EXPECT_NE(section.find(kPyramidalTract), std::string::npos);
+}
+
+TEST(SceneTransfer, CurveEvalIsPiecewiseLinearAndConstantBeyondTheEnds) {
+    EXPECT_EQ(Curve{}.eval(0.5), 0.0);
+    const Curve one{{{0.4f, 0.3f}}};
+    EXPECT_DOUBLE_EQ(one.eval(-5.0), 0.3f);
+    EXPECT_DOUBLE_EQ(one.eval(0.4), 0.3f);
+    EXPECT_DOUBLE_EQ(one.eval(7.0), 0.3f);
+    const Curve c{{{0.0f, 0.0f}, {0.5f, 1.0f}, {1.0f, 0.5f}}};
+    EXPECT_DOUBLE_EQ(c.eval(-1.0), 0.0);   // before the first point
+    EXPECT_DOUBLE_EQ(c.eval(0.0), 0.0);    // at a point
+    EXPECT_DOUBLE_EQ(c.eval(0.25), 0.5);   // between
+    EXPECT_DOUBLE_EQ(c.eval(0.5), 1.0);    // at an inner point
+    EXPECT_DOUBLE_EQ(c.eval(0.75), 0.75);  // on the falling segment
+    EXPECT_DOUBLE_EQ(c.eval(1.0), 0.5);    // at the last point
+    EXPECT_DOUBLE_EQ(c.eval(3.0), 0.5);    // beyond it
+    // The default DTI ramp.
+    const Curve& ramp = DtiLayer{}.transfer.opacity;
+    EXPECT_DOUBLE_EQ(ramp.eval(0.1), 0.0);
+    EXPECT_NEAR(ramp.eval(0.475), 0.25, 1e-6);
+    EXPECT_DOUBLE_EQ(ramp.eval(0.9), 0.5);
+}
+
+TEST(SceneTransfer, Tf2dEvalIsBilinearAndClampedAtTheEdges) {
+    EXPECT_EQ(Tf2d{}.eval(0.5, 0.5), 0.0);
+    Tf2d tf;
+    tf.x = {0.0f, 1.0f, 3.0f};
+    tf.y = {0.0f, 2.0f};
+    tf.opacity = {0.0f, 0.2f, 0.6f,            // y = 0
+                  0.4f, 0.6f, 1.0f};           // y = 2
+    EXPECT_DOUBLE_EQ(tf.eval(0.0, 0.0), 0.0);  // at grid points
+    EXPECT_NEAR(tf.eval(1.0, 0.0), 0.2, 1e-7);
+    EXPECT_NEAR(tf.eval(3.0, 2.0), 1.0, 1e-7);
+    EXPECT_NEAR(tf.eval(0.5, 0.0), 0.1, 1e-7);  // along x
+    EXPECT_NEAR(tf.eval(2.0, 0.0), 0.4, 1e-7);  // the second cell
+    EXPECT_NEAR(tf.eval(0.0, 1.0), 0.2, 1e-7);  // along y
+    // Bilinear in the cell [1, 3] x [0, 2]: corners 0.2, 0.6 / 0.6, 1.0.
+    EXPECT_NEAR(tf.eval(2.0, 1.0), 0.6, 1e-7);
+    EXPECT_NEAR(tf.eval(1.5, 0.5), 0.2 + 0.25 * 0.4 + 0.25 * 0.4, 1e-7);
+    // Constant beyond the edges: clamped per axis.
+    EXPECT_NEAR(tf.eval(-4.0, -4.0), 0.0, 1e-7);
+    EXPECT_NEAR(tf.eval(10.0, -1.0), 0.6, 1e-7);
+    EXPECT_NEAR(tf.eval(10.0, 10.0), 1.0, 1e-7);
+    EXPECT_NEAR(tf.eval(-1.0, 10.0), 0.4, 1e-7);
+    EXPECT_NEAR(tf.eval(0.5, 5.0), 0.5, 1e-7);
+    EXPECT_NEAR(tf.eval(5.0, 1.0), 0.8, 1e-7);
+}
+
+TEST(Scene, DirectionsAreNormalised) {
+    auto r = apply_scene_patch(default_scene_json(), json::parse(R"({
+        "dti": {"filters": [{"direction": [3, 0, 4]}]},
+        "clip_planes": [{"normal": [0, -2, 0], "offset_mm": 5}]})"));
+    ASSERT_TRUE(r);
+    EXPECT_FLOAT_EQ(r->scene.dti.filters[0].direction.x, 0.6f);
+    EXPECT_FLOAT_EQ(r->scene.dti.filters[0].direction.z, 0.8f);
+    EXPECT_EQ(r->scene.clip_planes[0].normal, glm::vec3(0, -1, 0));
+    auto zero = apply_scene_patch(default_scene_json(),
+                                  json::parse(R"({"clip_planes":[{"normal":[0,0,0]}]})"));
+    ASSERT_FALSE(zero);
+    EXPECT_EQ(zero.error().message, "must not be the zero vector");
+}
 
 TEST(Scene, PatchMergesAndNullRemovesTheCamera) {
     json doc = default_scene_json();
