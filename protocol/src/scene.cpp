@@ -774,14 +774,14 @@ Quality preset_quality(Preset p) {
             q.samples_per_voxel = 2.0f;
             q.resolution_scale = 1.0f;
             q.precision = Precision::fp16;
-            q.termination = 0.98f;
+            q.termination = 0.99f;
             q.jitter = true;
             break;
         case Preset::refined:
             q.samples_per_voxel = 4.0f;
             q.resolution_scale = 1.0f;
             q.precision = Precision::fp32;
-            q.termination = 0.99f;
+            q.termination = 0.995f;
             q.jitter = true;
             break;
         case Preset::reference:

@@ -17,10 +17,6 @@
 
 namespace tc {
 
-/// Former fixed early-termination threshold (now scene.quality.termination); still read by
-/// the GL renderer until it takes the scene's value.
-inline constexpr double kEarlyTermination = 0.99;
-
 struct ReferenceOptions {
     int threads = 0;  // worker threads over rows; 0 = std::thread::hardware_concurrency()
 };

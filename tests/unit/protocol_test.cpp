@@ -421,7 +421,7 @@ TEST(Scene, EveryFieldRoundTrips) {
     EXPECT_EQ(s->quality.preset, Preset::refined);
     EXPECT_FLOAT_EQ(s->quality.samples_per_voxel, 3.0f);  // explicit
     EXPECT_EQ(s->quality.precision, Precision::fp32);     // from the preset
-    EXPECT_FLOAT_EQ(s->quality.termination, 0.99f);       // from the preset
+    EXPECT_FLOAT_EQ(s->quality.termination, 0.995f);       // from the preset
     EXPECT_EQ(s->quality.solver, Solver::hasan);
     EXPECT_FALSE(s->quality.jitter);
 
@@ -489,11 +489,11 @@ TEST(Scene, PresetsHaveTheirKnobs) {
     EXPECT_EQ(b.samples_per_voxel, 2.0f);
     EXPECT_EQ(b.resolution_scale, 1.0f);
     EXPECT_EQ(b.precision, Precision::fp16);
-    EXPECT_EQ(b.termination, 0.98f);
+    EXPECT_EQ(b.termination, 0.99f);
     const Quality r = preset_quality(Preset::refined);
     EXPECT_EQ(r.samples_per_voxel, 4.0f);
     EXPECT_EQ(r.precision, Precision::fp32);
-    EXPECT_EQ(r.termination, 0.99f);
+    EXPECT_EQ(r.termination, 0.995f);
     EXPECT_TRUE(r.jitter);
     const Quality f = preset_quality(Preset::reference);
     EXPECT_EQ(f.samples_per_voxel, 8.0f);

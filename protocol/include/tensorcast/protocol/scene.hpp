@@ -190,7 +190,7 @@ struct Quality {
     float resolution_scale = 1.0f;   // render at this fraction of the viewport, then upscale
     Solver solver = Solver::robust;
     Precision precision = Precision::fp16;
-    float termination = 0.98f;  // early ray termination at this accumulated opacity
+    float termination = 0.99f;  // early ray termination at this accumulated opacity
     bool jitter = true;         // per-pixel ray offset against wood-grain artefacts
     bool empty_space_skipping = true;
     bool operator==(const Quality&) const = default;
