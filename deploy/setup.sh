@@ -24,6 +24,7 @@ test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format
     mrtrix3                                     # reference tensor fit for the real-scan test
     mricron-data                                # the Colin27 T1 (ch2.nii.gz) the MRI tests load
+    gnuplot-nox                                 # tests/bench/plot_pareto.gp: the quality benchmark's plot
     # libFuzzer (tests/fuzz); clang 19 because clang 14 cannot compile libstdc++ 12's <expected>
     clang-19 libclang-rt-19-dev
     llvm-19                                     # llvm-symbolizer: the fuzz run's leak suppressions

@@ -86,5 +86,16 @@ if(NOT TENSORCAST_SANITIZE)
         add_test(NAME bench_smoke COMMAND render_bench --benchmark_min_time=0.01
                  --benchmark_filter=BM_Render/512)
         set_tests_properties(bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
+
+        # Speed against accuracy (presets, knob sweep, feature costs, scaling) against the CPU
+        # reference; the full run writes tests/bench/results (see README "Quality and speed").
+        add_executable(quality_bench bench/quality_bench.cpp)
+        target_link_libraries(quality_bench PRIVATE tensorcast_gl)
+        target_compile_definitions(quality_bench PRIVATE
+            TENSORCAST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+            TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
+        add_test(NAME quality_bench_smoke
+                 COMMAND quality_bench --smoke --out "${CMAKE_CURRENT_BINARY_DIR}/quality_bench_smoke")
+        set_tests_properties(quality_bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
     endif()
 endif()
