@@ -421,7 +421,7 @@ TEST(Scene, EveryFieldRoundTrips) {
     EXPECT_EQ(s->quality.preset, Preset::refined);
     EXPECT_FLOAT_EQ(s->quality.samples_per_voxel, 3.0f);  // explicit
     EXPECT_EQ(s->quality.precision, Precision::fp32);     // from the preset
-    EXPECT_FLOAT_EQ(s->quality.termination, 0.995f);       // from the preset
+    EXPECT_FLOAT_EQ(s->quality.termination, 0.995f);      // from the preset
     EXPECT_EQ(s->quality.solver, Solver::hasan);
     EXPECT_FALSE(s->quality.jitter);
 
