@@ -379,18 +379,6 @@ void bake_2d(const protocol::Tf2d& t, float* layer, glm::vec4& domain) {
     }
 }
 
-std::string curve_key(const protocol::Curve& c) {
-    std::string k;
-    for (const auto& p : c.points)
-        k += fmt::format("{},{};", p.x, p.y);
-    return k + "|";
-}
-
-std::string tf2d_key(const protocol::Tf2d& t) {
-    return fmt::format("{}/{}/{}|", fmt::join(t.x, ","), fmt::join(t.y, ","),
-                       fmt::join(t.opacity, ","));
-}
-
 const protocol::Curve kOne{{{0.0f, 1.0f}}};
 
 }  // namespace
@@ -403,10 +391,10 @@ std::expected<void, std::string> Renderer::bake_tables(const Scene& s) {
     const protocol::Curve& mri_in = s.lens.mri_transfer ? s.lens.mri_transfer->opacity : mri_out;
     const std::array<const protocol::Curve*, kTfRows> rows{&dti_out, &dti_in, &bright, &mri_out,
                                                            &mri_in};
-    std::string key;
-    for (const auto* c : rows)
-        key += curve_key(*c);
-    if (!tf1d_ || key != tf1d_key_) {
+    bool same = tf1d_bakes_ > 0;
+    for (int r = 0; r < kTfRows; ++r)
+        same = same && *rows[r] == baked_rows_[r];
+    if (!same) {
         std::vector<float> table(static_cast<std::size_t>(kTf1dSize) * kTfRows);
         for (int r = 0; r < kTfRows; ++r)
             bake_curve(*rows[r], &table[static_cast<std::size_t>(r) * kTf1dSize], tf_domain_[r]);
@@ -421,14 +409,15 @@ std::expected<void, std::string> Renderer::bake_tables(const Scene& s) {
         glPixelStorei(GL_UNPACK_ALIGNMENT, 1);
         glTextureSubImage2D(tf1d_.name(), 0, 0, 0, kTf1dSize, kTfRows, GL_RED, GL_FLOAT,
                             table.data());
-        tf1d_key_ = key;
+        for (int r = 0; r < kTfRows; ++r)
+            baked_rows_[r] = *rows[r];
+        ++tf1d_bakes_;
     }
     const bool needs_2d = s.mri.enabled && s.mri.kind != protocol::MriTransferKind::value;
     if (needs_2d) {
         const protocol::Tf2d& out = s.mri.transfer2d;
         const protocol::Tf2d& in = s.lens.mri_transfer2d ? *s.lens.mri_transfer2d : out;
-        const std::string k2 = tf2d_key(out) + tf2d_key(in);
-        if (!tf2d_ || k2 != tf2d_key_) {
+        if (tf2d_bakes_ == 0 || !(out == baked_2d_[0]) || !(in == baked_2d_[1])) {
             const std::size_t layer = static_cast<std::size_t>(kTf2dSize) * kTf2dSize;
             std::vector<float> table(layer * 2);
             bake_2d(out, table.data(), tf2d_domain_[0]);
@@ -467,7 +456,8 @@ std::expected<void, std::string> Renderer::bake_tables(const Scene& s) {
             }
             glTextureSubImage3D(tf2d_max_.name(), 0, 0, 0, 0, kCells, kCells, 2, GL_RED, GL_FLOAT,
                                 maxima.data());
-            tf2d_key_ = k2;
+            baked_2d_ = {out, in};
+            ++tf2d_bakes_;
         }
     }
     return check("baking the transfer-function tables");
@@ -516,11 +506,10 @@ std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const
             return std::unexpected("linking occupancy.comp failed");
         return occupancy_programs_.emplace(kind, std::move(p)).first->second.name();
     };
-    auto build = [&](GpuOccupancy& o, int kind, const std::string& key, glm::ivec2 rows, int layers,
-                     float weight, float fa_clip) -> std::expected<void, std::string> {
+    auto build = [&](GpuOccupancy& o, const OccupancyKey& key) -> std::expected<void, std::string> {
         if (o.built_for == key)
             return {};
-        auto p = program(kind);
+        auto p = program(key.kind);
         if (!p)
             return std::unexpected(p.error());
         glUseProgram(*p);
@@ -537,10 +526,10 @@ std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const
         const GLint dom2 = glGetUniformLocation(*p, "u_tf2d_domain");
         if (dom2 >= 0)
             glProgramUniform4fv(*p, dom2, 2, glm::value_ptr(tf2d_domain_[0]));
-        glProgramUniform2i(*p, glGetUniformLocation(*p, "u_rows"), rows.x, rows.y);
-        glProgramUniform1i(*p, glGetUniformLocation(*p, "u_layers"), layers);
-        glProgramUniform1f(*p, glGetUniformLocation(*p, "u_weight"), weight);
-        glProgramUniform1f(*p, glGetUniformLocation(*p, "u_fa_clip"), fa_clip);
+        glProgramUniform2i(*p, glGetUniformLocation(*p, "u_rows"), key.rows.x, key.rows.y);
+        glProgramUniform1i(*p, glGetUniformLocation(*p, "u_layers"), key.layers);
+        glProgramUniform1f(*p, glGetUniformLocation(*p, "u_weight"), key.weight);
+        glProgramUniform1f(*p, glGetUniformLocation(*p, "u_fa_clip"), key.fa_clip);
         glDispatchCompute((o.blocks.x + 3) / 4, (o.blocks.y + 3) / 4, (o.blocks.z + 3) / 4);
         glMemoryBarrier(GL_TEXTURE_FETCH_BARRIER_BIT | GL_SHADER_IMAGE_ACCESS_BARRIER_BIT);
         o.built_for = key;
@@ -555,9 +544,7 @@ std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const
         }
         const float w = std::max(s.dti.weight, lens ? s.lens.dti_weight : 0.0f);
         const glm::ivec2 rows(0, lens ? 1 : 0);
-        const std::string key = fmt::format("{}{}{}|{}|{}", curve_key(s.dti.transfer.opacity),
-                                            lens ? tf1d_key_ : "", rows.y, w, s.dti.fa_clip);
-        if (auto e = build(it->second, 0, key, rows, 1, w, s.dti.fa_clip); !e)
+        if (auto e = build(it->second, {tf1d_bakes_, 0, rows, 1, w, s.dti.fa_clip}); !e)
             return e;
     }
     if (mri && d.mri_source) {
@@ -566,10 +553,8 @@ std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const
         const int kind = 1 + static_cast<int>(s.mri.kind);
         const float w = std::max(s.mri.weight, lens ? s.lens.mri_weight : 0.0f);
         const glm::ivec2 rows(3, lens ? 4 : 3);
-        const std::string key =
-            fmt::format("{}|{}|{}|{}|{}", kind, kind == 1 ? curve_key(s.mri.transfer.opacity) : "",
-                        lens ? tf1d_key_ + tf2d_key_ : (kind == 1 ? "" : tf2d_key_), w, lens);
-        if (auto e = build(*d.mri_occupancy, kind, key, rows, lens ? 2 : 1, w, 0.0f); !e)
+        const std::uint64_t tables = kind == 1 ? tf1d_bakes_ : tf2d_bakes_;
+        if (auto e = build(*d.mri_occupancy, {tables, kind, rows, lens ? 2 : 1, w, 0.0f}); !e)
             return e;
     }
     return {};

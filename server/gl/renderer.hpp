@@ -72,11 +72,21 @@ struct GpuScalarVolume {
 /// An occupancy grid: one R8UI texel per block of kOccupancyBlock^3 voxels, and the per-block
 /// bounds (RGBA32F) it is rebuilt from.
 inline constexpr int kOccupancyBlock = 8;
+/// What an occupancy grid was built from: the bake of the tables it consulted, which rows or
+/// layers, the largest weight and the FA clip. kind -1: not built.
+struct OccupancyKey {
+    std::uint64_t tables = 0;
+    int kind = -1;
+    glm::ivec2 rows{0};
+    int layers = 0;
+    float weight = 0.0f, fa_clip = 0.0f;
+    bool operator==(const OccupancyKey&) const = default;
+};
 struct GpuOccupancy {
     glm::ivec3 blocks{0};
     Texture bounds;
     Texture grid;
-    std::string built_for;  // the classification it shows ("" = not built)
+    OccupancyKey built_for;
     std::uint64_t bytes() const {
         return static_cast<std::uint64_t>(blocks.x) * blocks.y * blocks.z * 17;
     }
@@ -169,7 +179,9 @@ class Renderer {
     int target_w_ = 0, target_h_ = 0, full_w_ = 0, full_h_ = 0, first_w_ = 0, first_h_ = 0;
     // Baked transfer functions and what they were baked from.
     Texture tf1d_, tf2d_, tf2d_max_;
-    std::string tf1d_key_, tf2d_key_;
+    std::array<protocol::Curve, 5> baked_rows_;  // what the tables hold, and how often they
+    std::array<protocol::Tf2d, 2> baked_2d_;     // were baked (occupancy grids compare it)
+    std::uint64_t tf1d_bakes_ = 0, tf2d_bakes_ = 0;
     std::array<glm::vec2, 5> tf_domain_{};
     std::array<glm::vec4, 2> tf2d_domain_{};
 };

@@ -45,6 +45,7 @@
 #include "core/cpu_raycast.hpp"
 #include "core/phantom.hpp"
 #include "gl/egl_platform.hpp"
+#include "gl/gl_world.hpp"
 #include "gl/renderer.hpp"
 
 namespace tc::gl {
@@ -53,53 +54,7 @@ namespace {
 using protocol::Camera;
 using protocol::Scene;
 
-/// One context for this file's tests (other files of the binary hold their own: each test makes
-/// this one current).
-struct World {
-    std::optional<EglPlatform> platform;
-    std::optional<Renderer> renderer;
-    Phantom phantom;
-    std::optional<GpuDataset> dataset;  // tensors (fp32 at upload) and the T1 MRI
-    std::string failure;
-};
-
-World& world() {
-    static World* w = [] {
-        auto* g = new World;
-        auto p = EglPlatform::create(EglPlatform::options_from_environment());
-        if (!p) {
-            g->failure = p.error();
-            return g;
-        }
-        g->platform.emplace(std::move(*p));
-        auto r = Renderer::create(ShaderLibrary::embedded());
-        if (!r) {
-            g->failure = r.error();
-            return g;
-        }
-        g->renderer.emplace(std::move(*r));
-        g->phantom = make_phantom();
-        auto d = g->renderer->upload(&g->phantom.dti, &g->phantom.t1, TensorPrecision::fp32,
-                                     MriFormat::unorm16);
-        if (!d) {
-            g->failure = d.error();
-            return g;
-        }
-        g->dataset.emplace(std::move(*d));
-        return g;
-    }();
-    return *w;
-}
-
-#define REQUIRE_GL()                                                      \
-    do {                                                                  \
-        if (!world().failure.empty()) {                                   \
-            if (std::getenv("TENSORCAST_REQUIRE_GL"))                     \
-                FAIL() << world().failure;                                \
-            GTEST_SKIP() << "no OpenGL 4.3 context: " << world().failure; \
-        }                                                                 \
-        ASSERT_TRUE(world().platform->make_current());                    \
-    } while (0)
+using testing::world;
 
 bool on_llvmpipe() {
     return !world().platform->hardware();

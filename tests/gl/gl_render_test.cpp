@@ -18,59 +18,14 @@
 #include "core/phantom.hpp"
 #include "core/volume_loader.hpp"
 #include "gl/egl_platform.hpp"
+#include "gl/gl_world.hpp"
 #include "gl/program.hpp"
 #include "gl/renderer.hpp"
 
 namespace tc::gl {
 namespace {
 
-/// One context for the whole binary (EGL displays are per process).
-struct GlWorld {
-    std::optional<EglPlatform> platform;
-    std::optional<Renderer> renderer;
-    Phantom phantom;
-    std::optional<GpuDataset> dataset;  // the phantom's tensors (fp32 at upload) and its T1
-    std::string failure;
-};
-
-GlWorld& world() {
-    static GlWorld* w = [] {
-        auto* g = new GlWorld;
-        auto p = EglPlatform::create(EglPlatform::options_from_environment());
-        if (!p) {
-            g->failure = p.error();
-            return g;
-        }
-        g->platform.emplace(std::move(*p));
-        auto r = Renderer::create(ShaderLibrary::embedded());
-        if (!r) {
-            g->failure = r.error();
-            return g;
-        }
-        g->renderer.emplace(std::move(*r));
-        g->phantom = make_phantom();
-        auto d = g->renderer->upload(&g->phantom.dti, &g->phantom.t1, TensorPrecision::fp32,
-                                     MriFormat::unorm16);
-        if (!d) {
-            g->failure = d.error();
-            return g;
-        }
-        g->dataset.emplace(std::move(*d));
-        return g;
-    }();
-    return *w;
-}
-
-// Other test files of this binary hold contexts of their own: make this one current.
-#define REQUIRE_GL()                                                      \
-    do {                                                                  \
-        if (!world().failure.empty()) {                                   \
-            if (std::getenv("TENSORCAST_REQUIRE_GL"))                     \
-                FAIL() << world().failure;                                \
-            GTEST_SKIP() << "no OpenGL 4.3 context: " << world().failure; \
-        }                                                                 \
-        ASSERT_TRUE(world().platform->make_current());                    \
-    } while (0)
+using testing::world;
 
 Image render_gpu(const protocol::Scene& s, const protocol::Camera& c) {
     FrameTimings t;
