@@ -57,7 +57,7 @@ tc_add_test(protocol_tests protocol
 if(NOT TENSORCAST_SANITIZE)
     # GL tests on the headless EGL context (llvmpipe in CI).
     tc_add_test(gl_tests gl
-        SOURCES gl/gl_render_test.cpp gl/gl_features_test.cpp
+        SOURCES gl/gl_render_test.cpp gl/gl_features_test.cpp gl/gl_readback_test.cpp
         LIBS tensorcast_gl)
 
     # The GLSL tensor math on the GPU through the probe: both a GL and a numerics test.

@@ -5,6 +5,8 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <memory>
+#include <type_traits>
 #include <vector>
 
 #include <glm/gtc/type_ptr.hpp>
@@ -797,22 +799,101 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
     const double render_ms = ms_since(t0);
 
     const auto t1 = std::chrono::steady_clock::now();
-    Image img;
-    img.width = fw;
-    img.height = fh;
-    img.rgba.resize(static_cast<std::size_t>(fw) * fh * 4);
-    glBindFramebuffer(GL_FRAMEBUFFER, read_fbo);
-    glPixelStorei(GL_PACK_ALIGNMENT, 1);
-    glReadPixels(0, 0, fw, fh, GL_RGBA, GL_UNSIGNED_BYTE, img.rgba.data());
-    if (auto e = check("glReadPixels"); !e)
-        return std::unexpected(e.error());
-    glBindFramebuffer(GL_FRAMEBUFFER, 0);
+    auto img = read_pixels(read_fbo, fw, fh, readback_);
+    if (!img)
+        return std::unexpected(img.error());
     if (timings) {
         timings->prepare_ms = prepare_ms;
         timings->render_ms = render_ms;
         timings->readback_ms = ms_since(t1);
     }
     return img;
+}
+
+std::string_view to_string(Readback r) {
+    return r == Readback::sync ? "sync" : "pbo";
+}
+
+namespace {
+
+struct FenceDeleter {
+    void operator()(GLsync s) const noexcept { glDeleteSync(s); }
+};
+using Fence = std::unique_ptr<std::remove_pointer_t<GLsync>, FenceDeleter>;
+
+/// How long a readback waits for its fence before giving up.
+constexpr GLuint64 kFenceTimeoutNs = GLuint64{10'000'000'000};
+
+}  // namespace
+
+std::expected<Image, std::string> Renderer::read_pixels(GLuint framebuffer, int width, int height,
+                                                        Readback mode) {
+    Image img;
+    img.width = width;
+    img.height = height;
+    img.rgba.resize(static_cast<std::size_t>(width) * static_cast<std::size_t>(height) * 4);
+    glBindFramebuffer(GL_FRAMEBUFFER, framebuffer);
+    glPixelStorei(GL_PACK_ALIGNMENT, 1);
+    std::expected<void, std::string> done;
+    if (mode == Readback::pbo) {
+        done = read_through_pbo(width, height, img.rgba.data());
+    } else {
+        glBindBuffer(GL_PIXEL_PACK_BUFFER, 0);  // a bound pack buffer would take the pixels
+        glReadPixels(0, 0, width, height, GL_RGBA, GL_UNSIGNED_BYTE, img.rgba.data());
+        done = check("glReadPixels");
+    }
+    glBindFramebuffer(GL_FRAMEBUFFER, 0);
+    if (!done)
+        return std::unexpected(done.error());
+    return img;
+}
+
+std::expected<void, std::string> Renderer::read_through_pbo(int w, int h, std::uint8_t* out) {
+    const std::size_t bytes = static_cast<std::size_t>(w) * static_cast<std::size_t>(h) * 4;
+    if (!pack_buffer_ || w != pack_w_ || h != pack_h_) {
+        pack_w_ = pack_h_ = 0;
+        pack_buffer_ = make_buffer();
+        // Read back by the CPU only: client storage is the hint for memory on the host side.
+        glNamedBufferStorage(pack_buffer_.name(), static_cast<GLsizeiptr>(bytes), nullptr,
+                             GL_MAP_READ_BIT | GL_CLIENT_STORAGE_BIT);
+        if (auto e = check("allocating the pixel pack buffer"); !e) {
+            pack_buffer_.reset();
+            return e;
+        }
+        pack_w_ = w;
+        pack_h_ = h;
+    }
+    glBindBuffer(GL_PIXEL_PACK_BUFFER, pack_buffer_.name());
+    glReadPixels(0, 0, w, h, GL_RGBA, GL_UNSIGNED_BYTE, nullptr);
+    const Fence fence(glFenceSync(GL_SYNC_GPU_COMMANDS_COMPLETE, 0));
+    // Unbound at once: any other glReadPixels would otherwise write into the buffer.
+    glBindBuffer(GL_PIXEL_PACK_BUFFER, 0);
+    if (auto e = check("glReadPixels into the pixel pack buffer"); !e)
+        return e;
+    if (!fence)
+        return std::unexpected("glFenceSync after the readback gave no fence");
+    const GLenum waited =
+        glClientWaitSync(fence.get(), GL_SYNC_FLUSH_COMMANDS_BIT, kFenceTimeoutNs);
+    if (waited == GL_TIMEOUT_EXPIRED)
+        return std::unexpected("the readback fence was not signalled within 10 s");
+    if (waited != GL_ALREADY_SIGNALED && waited != GL_CONDITION_SATISFIED) {
+        auto e = check("glClientWaitSync");
+        return std::unexpected(e ? fmt::format("glClientWaitSync failed: 0x{:04x}", waited)
+                                 : e.error());
+    }
+    const void* mapped = glMapNamedBufferRange(pack_buffer_.name(), 0,
+                                               static_cast<GLsizeiptr>(bytes), GL_MAP_READ_BIT);
+    if (!mapped) {
+        auto e = check("glMapNamedBufferRange");
+        return std::unexpected(e ? "glMapNamedBufferRange gave no pointer" : e.error());
+    }
+    std::memcpy(out, mapped, bytes);
+    const GLboolean intact = glUnmapNamedBuffer(pack_buffer_.name());
+    if (auto e = check("glUnmapNamedBuffer"); !e)
+        return e;
+    if (intact != GL_TRUE)
+        return std::unexpected("the pixel pack buffer's contents were lost while it was mapped");
+    return {};
 }
 
 }  // namespace tc::gl

@@ -4,7 +4,8 @@
 // with an optional gradient texture, transfer functions baked into small tables when they
 // change, occupancy grids for empty-space skipping rebuilt on the GPU when the transfer
 // functions change, and one program variant per combination of enabled features, compiled on
-// first use and cached. The framebuffer holds the image top row first, so readback is a copy.
+// first use and cached. The framebuffer holds the image top row first, so readback is a copy,
+// either straight into the image or through pixel pack buffers (Readback).
 
 #include <array>
 #include <cstdint>
@@ -107,6 +108,13 @@ struct GpuDataset {
     std::uint64_t bytes() const;
 };
 
+/// How a frame leaves the GPU. sync: glReadPixels into the image. pbo: glReadPixels into a pixel
+/// pack buffer (sized for the frame, remade when the size changes), a fence, then a copy from
+/// the mapped buffer into the image. Both give the same bytes; which is faster depends on the
+/// driver (gl_backend measures it).
+enum class Readback { sync, pbo };
+std::string_view to_string(Readback r);
+
 struct FrameTimings {
     double render_ms = 0.0;
     double readback_ms = 0.0;
@@ -154,12 +162,21 @@ class Renderer {
                                              const protocol::Camera& camera,
                                              FrameTimings* timings = nullptr);
 
+    /// How render() reads frames back (sync until set).
+    void set_readback(Readback mode) { readback_ = mode; }
+    Readback readback() const { return readback_; }
+    /// Reads colour attachment 0 of `framebuffer` (width x height, RGBA8, top row first) into
+    /// an image by `mode`: what render() does after its draws.
+    std::expected<Image, std::string> read_pixels(GLuint framebuffer, int width, int height,
+                                                  Readback mode);
+
     /// The variant `scene` needs for `dataset` (exposed for tests and the benchmark).
     static Variant variant_for(const protocol::Scene& scene, bool has_mri, int pass = 0);
     std::size_t cached_programs() const { return programs_.size(); }
 
   private:
     Renderer() = default;
+    std::expected<void, std::string> read_through_pbo(int width, int height, std::uint8_t* out);
     std::expected<void, std::string> ensure_targets(int width, int height, int full_width,
                                                     int full_height, bool first_pass);
     std::expected<GLuint, std::string> program_for(const Variant& v);
@@ -184,6 +201,10 @@ class Renderer {
     std::uint64_t tf1d_bakes_ = 0, tf2d_bakes_ = 0;
     std::array<glm::vec2, 5> tf_domain_{};
     std::array<glm::vec4, 2> tf2d_domain_{};
+    // Readback: the mode, and the pixel pack buffer with the frame size it was made for.
+    Readback readback_ = Readback::sync;
+    Buffer pack_buffer_;
+    int pack_w_ = 0, pack_h_ = 0;
 };
 
 }  // namespace tc::gl
