@@ -12,8 +12,12 @@ namespace {
 
 class GlBackend final : public RenderBackend {
   public:
-    GlBackend(EglPlatform platform, Renderer renderer, GpuOptions options)
-        : platform_(std::move(platform)), renderer_(std::move(renderer)), options_(options) {}
+    GlBackend(EglPlatform platform, Renderer renderer, GpuOptions options, ReadbackReport readback)
+        : platform_(std::move(platform)),
+          renderer_(std::move(renderer)),
+          options_(options),
+          readback_(std::move(readback)) {}
+    const ReadbackReport& readback() const { return readback_; }
     BackendInfo info() const override {
         return {platform_.renderer(), platform_.gl_version(), platform_.description()};
     }
@@ -168,9 +172,61 @@ class GlBackend final : public RenderBackend {
     GpuOptions options_;
     std::map<std::string, Entry, std::less<>> resident_;
     bool warmed_up_ = false;
+    ReadbackReport readback_;
 };
 
 }  // namespace
+
+std::optional<ReadbackChoice> readback_from_string(std::string_view name) {
+    if (name == "auto")
+        return ReadbackChoice::automatic;
+    if (name == "sync")
+        return ReadbackChoice::sync;
+    if (name == "pbo")
+        return ReadbackChoice::pbo;
+    return std::nullopt;
+}
+
+std::string_view to_string(ReadbackChoice c) {
+    return c == ReadbackChoice::automatic ? "auto" : c == ReadbackChoice::sync ? "sync" : "pbo";
+}
+
+std::string ReadbackReport::summary() const {
+    if (requested != ReadbackChoice::automatic)
+        return fmt::format("{} (requested)", to_string(chosen));
+    if (!measured)
+        return fmt::format("{} (measurement failed: {})", to_string(chosen), failure);
+    return fmt::format("sync {:.2f} ms, pbo {:.2f} ms at {}x{} -> {}", measured->sync_ms,
+                       measured->pbo_ms, measured->width, measured->height, to_string(chosen));
+}
+
+ReadbackReport choose_readback(Renderer& renderer, ReadbackChoice choice) {
+    ReadbackReport r;
+    r.requested = choice;
+    if (choice == ReadbackChoice::automatic) {
+        if (auto m = renderer.measure_readback(kReadbackProbeWidth, kReadbackProbeHeight)) {
+            r.measured = *m;
+            r.chosen = m->faster();
+        } else {
+            r.failure = m.error();
+            r.chosen = Readback::sync;
+        }
+    } else {
+        r.chosen = choice == ReadbackChoice::pbo ? Readback::pbo : Readback::sync;
+    }
+    renderer.set_readback(r.chosen);
+    if (r.failure.empty())
+        log_info("readback: {}", r.summary());
+    else
+        log_warn("readback: {}", r.summary());
+    return r;
+}
+
+std::optional<ReadbackReport> readback_report(const RenderBackend& backend) {
+    if (const auto* gl = dynamic_cast<const GlBackend*>(&backend))
+        return gl->readback();
+    return std::nullopt;
+}
 
 std::expected<std::unique_ptr<RenderBackend>, std::string> make_gl_backend(
     const EglPlatform::Options& options, const GpuOptions& gpu) {
@@ -182,7 +238,9 @@ std::expected<std::unique_ptr<RenderBackend>, std::string> make_gl_backend(
     auto renderer = Renderer::create(ShaderLibrary::embedded());
     if (!renderer)
         return std::unexpected(renderer.error());
-    return std::make_unique<GlBackend>(std::move(*platform), std::move(*renderer), gpu);
+    ReadbackReport readback = choose_readback(*renderer, gpu.readback);
+    return std::make_unique<GlBackend>(std::move(*platform), std::move(*renderer), gpu,
+                                       std::move(readback));
 }
 
 }  // namespace tc::gl

@@ -896,4 +896,73 @@ std::expected<void, std::string> Renderer::read_through_pbo(int w, int h, std::u
     return {};
 }
 
+std::expected<ReadbackTarget, std::string> make_readback_target(int width, int height) {
+    if (width < 1 || height < 1)
+        return std::unexpected(fmt::format("readback target {}x{}: empty", width, height));
+    ReadbackTarget t;
+    t.width = width;
+    t.height = height;
+    std::vector<std::uint8_t> texels(static_cast<std::size_t>(width) *
+                                     static_cast<std::size_t>(height) * 4);
+    std::size_t i = 0;
+    for (int y = 0; y < height; ++y) {
+        for (int x = 0; x < width; ++x) {
+            for (int c = 0; c < 4; ++c)
+                texels[i++] = readback_pattern(x, y, c);
+        }
+    }
+    t.colour = make_texture(GL_TEXTURE_2D);
+    glTextureStorage2D(t.colour.name(), 1, GL_RGBA8, width, height);
+    glPixelStorei(GL_UNPACK_ALIGNMENT, 1);
+    // Row y of the texture is row y of the image, as in the renderer's framebuffers.
+    glTextureSubImage2D(t.colour.name(), 0, 0, 0, width, height, GL_RGBA, GL_UNSIGNED_BYTE,
+                        texels.data());
+    t.framebuffer = make_framebuffer();
+    glNamedFramebufferTexture(t.framebuffer.name(), GL_COLOR_ATTACHMENT0, t.colour.name(), 0);
+    const GLenum status = glCheckNamedFramebufferStatus(t.framebuffer.name(), GL_FRAMEBUFFER);
+    if (status != GL_FRAMEBUFFER_COMPLETE) {
+        return std::unexpected(
+            fmt::format("readback target {}x{} incomplete: 0x{:04x}", width, height, status));
+    }
+    if (auto e = check("making the readback target"); !e)
+        return std::unexpected(e.error());
+    glFinish();
+    return t;
+}
+
+std::expected<ReadbackMeasurement, std::string> Renderer::measure_readback(int width, int height,
+                                                                           int repetitions,
+                                                                           int warmup) {
+    auto target = make_readback_target(width, height);
+    if (!target)
+        return std::unexpected(target.error());
+    constexpr std::array<Readback, 2> modes = {Readback::sync, Readback::pbo};
+    std::array<std::vector<double>, 2> ms;
+    for (int r = 0; r < warmup + std::max(repetitions, 1); ++r) {
+        for (std::size_t m = 0; m < modes.size(); ++m) {
+            const auto t0 = std::chrono::steady_clock::now();
+            auto img = read_pixels(target->framebuffer.name(), width, height, modes[m]);
+            const double elapsed = ms_since(t0);
+            if (!img) {
+                return std::unexpected(
+                    fmt::format("measuring the {} readback: {}", to_string(modes[m]), img.error()));
+            }
+            if (r >= warmup)
+                ms[m].push_back(elapsed);
+        }
+    }
+    auto median = [](std::vector<double> v) {
+        std::sort(v.begin(), v.end());
+        const std::size_t n = v.size();
+        return n % 2 == 1 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+    };
+    ReadbackMeasurement out;
+    out.width = width;
+    out.height = height;
+    out.repetitions = static_cast<int>(ms[0].size());
+    out.sync_ms = median(ms[0]);
+    out.pbo_ms = median(ms[1]);
+    return out;
+}
+
 }  // namespace tc::gl

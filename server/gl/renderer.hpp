@@ -115,6 +115,33 @@ struct GpuDataset {
 enum class Readback { sync, pbo };
 std::string_view to_string(Readback r);
 
+/// Median milliseconds of each readback mode reading one target size (Renderer::
+/// measure_readback): read_pixels into a new image, as render() does.
+struct ReadbackMeasurement {
+    int width = 0, height = 0;
+    int repetitions = 0;  // timed reads of each mode, after the warm-up ones
+    double sync_ms = 0.0, pbo_ms = 0.0;
+    Readback faster() const { return pbo_ms < sync_ms ? Readback::pbo : Readback::sync; }
+};
+
+/// The bytes of a readback target: a hash of the position, so that a misplaced row, column or
+/// channel shows.
+inline std::uint8_t readback_pattern(int x, int y, int channel) {
+    const auto h = static_cast<std::uint32_t>(x) * 73856093u ^
+                   static_cast<std::uint32_t>(y) * 19349663u ^
+                   static_cast<std::uint32_t>(channel + 1) * 83492791u;
+    return static_cast<std::uint8_t>(h >> 11);
+}
+/// An offscreen RGBA8 framebuffer whose pixel (x, y) (y from the top, as in Image) holds
+/// readback_pattern: what the readback measurement, its tests and the benchmark read.
+struct ReadbackTarget {
+    Framebuffer framebuffer;
+    Texture colour;
+    int width = 0, height = 0;
+};
+/// Needs a current context.
+std::expected<ReadbackTarget, std::string> make_readback_target(int width, int height);
+
 struct FrameTimings {
     double render_ms = 0.0;
     double readback_ms = 0.0;
@@ -169,6 +196,11 @@ class Renderer {
     /// an image by `mode`: what render() does after its draws.
     std::expected<Image, std::string> read_pixels(GLuint framebuffer, int width, int height,
                                                   Readback mode);
+    /// Times both modes reading a width x height target: `warmup` untimed reads of each, then
+    /// `repetitions` timed reads of each, interleaved; medians. Leaves readback() as it was.
+    std::expected<ReadbackMeasurement, std::string> measure_readback(int width, int height,
+                                                                     int repetitions = 9,
+                                                                     int warmup = 2);
 
     /// The variant `scene` needs for `dataset` (exposed for tests and the benchmark).
     static Variant variant_for(const protocol::Scene& scene, bool has_mri, int pass = 0);

@@ -1,10 +1,14 @@
 // Frame readback: the synchronous read and the read through pixel pack buffers give the same
-// bytes, at odd sizes, across size changes and through the reduced-resolution blit.
+// bytes, at odd sizes, across size changes and through the reduced-resolution blit; the
+// backend's automatic choice measures both.
 #include <gtest/gtest.h>
 
+#include <cstdio>
+#include <string>
 #include <utility>
 #include <vector>
 
+#include "gl/gl_backend.hpp"
 #include "gl/gl_world.hpp"
 #include "gl/renderer.hpp"
 
@@ -112,6 +116,71 @@ TEST(GlReadback, PboFramesInARowStayCorrectAndLeaveNoPackBufferBound) {
     GLint bound = -1;
     glGetIntegerv(GL_PIXEL_PACK_BUFFER_BINDING, &bound);
     EXPECT_EQ(bound, 0);
+}
+
+TEST(GlReadback, BothModesReadAKnownPatternExactly) {
+    REQUIRE_GL();
+    for (const auto& [w, h] : std::vector<std::pair<int, int>>{{317, 211}, {1024, 768}, {3, 1}}) {
+        auto target = make_readback_target(w, h);
+        ASSERT_TRUE(target) << target.error();
+        for (Readback mode : {Readback::sync, Readback::pbo}) {
+            SCOPED_TRACE(::testing::Message() << w << "x" << h << " " << to_string(mode));
+            auto img = world().renderer->read_pixels(target->framebuffer.name(), w, h, mode);
+            ASSERT_TRUE(img) << img.error();
+            int wrong = 0;
+            for (int y = 0; y < h; ++y) {
+                for (int x = 0; x < w; ++x) {
+                    for (int c = 0; c < 4; ++c)
+                        wrong += img->pixel(x, y)[c] != readback_pattern(x, y, c);
+                }
+            }
+            EXPECT_EQ(wrong, 0);
+        }
+    }
+}
+
+TEST(GlReadback, AutomaticMeasuresBothModesAndPicksTheFaster) {
+    REQUIRE_GL();
+    ModeScope scope;
+    const ReadbackReport r = choose_readback(*world().renderer, ReadbackChoice::automatic);
+    ASSERT_TRUE(r.measured) << r.failure;
+    const ReadbackMeasurement& m = *r.measured;
+    EXPECT_EQ(m.width, kReadbackProbeWidth);
+    EXPECT_EQ(m.height, kReadbackProbeHeight);
+    EXPECT_GT(m.repetitions, 0);
+    EXPECT_GT(m.sync_ms, 0.0);
+    EXPECT_GT(m.pbo_ms, 0.0);
+    EXPECT_EQ(r.chosen, m.sync_ms <= m.pbo_ms ? Readback::sync : Readback::pbo);
+    EXPECT_EQ(world().renderer->readback(), r.chosen);
+    const std::string line = r.summary();
+    EXPECT_NE(line.find("sync "), std::string::npos) << line;
+    EXPECT_NE(line.find("pbo "), std::string::npos) << line;
+    EXPECT_NE(line.find("at 1024x768 -> " + std::string(to_string(r.chosen))), std::string::npos)
+        << line;
+    std::printf("readback: %s\n", line.c_str());
+}
+
+TEST(GlReadback, AnExplicitChoiceIsTakenWithoutMeasuring) {
+    REQUIRE_GL();
+    ModeScope scope;
+    for (auto [choice, mode] : {std::pair{ReadbackChoice::pbo, Readback::pbo},
+                                std::pair{ReadbackChoice::sync, Readback::sync}}) {
+        const ReadbackReport r = choose_readback(*world().renderer, choice);
+        EXPECT_EQ(r.chosen, mode);
+        EXPECT_FALSE(r.measured);
+        EXPECT_EQ(world().renderer->readback(), mode);
+        EXPECT_EQ(r.summary(), std::string(to_string(mode)) + " (requested)");
+    }
+}
+
+TEST(GlReadback, OptionValuesParse) {
+    EXPECT_EQ(readback_from_string("auto"), ReadbackChoice::automatic);
+    EXPECT_EQ(readback_from_string("sync"), ReadbackChoice::sync);
+    EXPECT_EQ(readback_from_string("pbo"), ReadbackChoice::pbo);
+    for (const char* bad : {"", "PBO", "automatic", "async", "sync "})
+        EXPECT_EQ(readback_from_string(bad), std::nullopt) << bad;
+    for (auto c : {ReadbackChoice::automatic, ReadbackChoice::sync, ReadbackChoice::pbo})
+        EXPECT_EQ(readback_from_string(to_string(c)), c);
 }
 
 }  // namespace
