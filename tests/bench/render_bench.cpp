@@ -1,10 +1,11 @@
 // Frame cost of the GPU ray caster on the default phantom: a 36-frame orbit at 512x512 and
 // 1024x768 (the sizes of the design notes' reference table), the server's default view, and
-// the encoders on a rendered frame, the tensor precision knob, and loading (time, CPU and GPU
-// bytes) of the real scan and a 256^3 phantom. Run: build/tests/render_bench  (add
-// --benchmark_repetitions=3 for spread).
+// the encoders on a rendered frame, the tensor precision knob, frame readback (synchronous vs
+// through pixel pack buffers), and loading (time, CPU and GPU bytes) of the real scan and a
+// 256^3 phantom. Run: build/tests/render_bench  (add --benchmark_repetitions=3 for spread).
 #include <benchmark/benchmark.h>
 
+#include <fmt/format.h>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -157,6 +158,50 @@ void BM_RenderDefaultViewPrecision(benchmark::State& state) {
 BENCHMARK(BM_RenderDefaultViewPrecision)
     ->Args({512, 32})
     ->Args({512, 16})
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
+
+// Frame readback alone, each mode in turn at each size (so the ratio shows in one run): a
+// framebuffer holding a pattern read into a new image, as a frame is (GpuOptions::readback
+// auto measures the same at 1024x768 when the backend starts). Arguments: width, height,
+// mode (0 sync, 1 pbo).
+void BM_Readback(benchmark::State& state) {
+    World* w = world();
+    if (!w->renderer) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    const int width = static_cast<int>(state.range(0)), height = static_cast<int>(state.range(1));
+    const auto mode = state.range(2) == 0 ? tc::gl::Readback::sync : tc::gl::Readback::pbo;
+    auto target = tc::gl::make_readback_target(width, height);
+    if (!target) {
+        state.SkipWithError(target.error().c_str());
+        return;
+    }
+    // Warm-up: the pixel pack buffer is made for this size by the first pbo read.
+    if (auto first = w->renderer->read_pixels(target->framebuffer.name(), width, height, mode);
+        !first) {
+        state.SkipWithError(first.error().c_str());
+        return;
+    }
+    for (auto _ : state) {
+        auto img = w->renderer->read_pixels(target->framebuffer.name(), width, height, mode);
+        if (!img) {
+            state.SkipWithError(img.error().c_str());
+            return;
+        }
+        benchmark::DoNotOptimize(img->rgba.data());
+    }
+    state.SetBytesProcessed(static_cast<std::int64_t>(state.iterations()) * width * height * 4);
+    state.SetLabel(fmt::format("{} {}x{}", tc::gl::to_string(mode), width, height));
+}
+BENCHMARK(BM_Readback)
+    ->Args({512, 512, 0})
+    ->Args({512, 512, 1})
+    ->Args({1024, 768, 0})
+    ->Args({1024, 768, 1})
+    ->Args({1920, 1080, 0})
+    ->Args({1920, 1080, 1})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 
