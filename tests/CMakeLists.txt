@@ -29,6 +29,7 @@ tc_add_test(unit_tests unit
         unit/nrrd_io_test.cpp
         unit/occupancy_test.cpp
         unit/gl_objects_test.cpp
+        unit/log_test.cpp
         unit/phantom_test.cpp
         unit/protocol_test.cpp
         unit/shader_source_test.cpp
