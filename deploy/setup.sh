@@ -13,12 +13,15 @@ build_packages=(
     libteem-dev                                 # NRRD volumes (Teem's nrrd library)
     zlib1g-dev libbz2-dev                       # checking NRRD gzip/bzip2 data before Teem
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
+    libssl-dev                                  # OpenSSL: token digests (SHA-256), RAND_bytes, TLS
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
     libegl-mesa0 libgl1-mesa-dri                # Mesa: llvmpipe when no GPU is present
     libnifti2-2                                 # nifticlib runtime
     libteem2                                    # Teem runtime (NRRD)
+    libssl3                                     # OpenSSL runtime (tokens, TLS)
+    openssl                                     # deploy/make-dev-cert.sh: development certificates
 )
 test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format

@@ -19,9 +19,16 @@ target_link_libraries(tensorcast_core
     PUBLIC tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
     PRIVATE PkgConfig::OpenImageIO tensorcast_nifti tensorcast_teem)
 
-# tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL).
-add_library(tensorcast_net STATIC net/render_service.cpp net/server.cpp)
-target_link_libraries(tensorcast_net PUBLIC tensorcast_core Boost::headers)
+# tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL), with
+# tokens and roles (auth).
+# OpenSSL: SHA-256, CRYPTO_memcmp and RAND_bytes for the tokens (Crypto); TLS for the front (SSL).
+find_package(OpenSSL REQUIRED)
+add_library(tensorcast_net STATIC
+    net/auth.cpp
+    net/render_service.cpp
+    net/server.cpp)
+target_link_libraries(tensorcast_net
+    PUBLIC tensorcast_core Boost::headers OpenSSL::SSL OpenSSL::Crypto)
 
 if(NOT TENSORCAST_SANITIZE)
     # tensorcast_gl: headless EGL, GL objects, programs, the GPU ray caster.
