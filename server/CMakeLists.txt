@@ -20,11 +20,12 @@ target_link_libraries(tensorcast_core
     PRIVATE PkgConfig::OpenImageIO tensorcast_nifti tensorcast_teem)
 
 # tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL), with
-# tokens and roles (auth).
+# tokens and roles (auth) and Prometheus metrics.
 # OpenSSL: SHA-256, CRYPTO_memcmp and RAND_bytes for the tokens (Crypto); TLS for the front (SSL).
 find_package(OpenSSL REQUIRED)
 add_library(tensorcast_net STATIC
     net/auth.cpp
+    net/metrics.cpp
     net/render_service.cpp
     net/server.cpp)
 target_link_libraries(tensorcast_net
