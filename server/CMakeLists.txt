@@ -20,12 +20,13 @@ target_link_libraries(tensorcast_core
     PRIVATE PkgConfig::OpenImageIO tensorcast_nifti tensorcast_teem)
 
 # tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL), with
-# tokens and roles (auth) and Prometheus metrics.
+# tokens and roles (auth), Prometheus metrics and rate limits.
 # OpenSSL: SHA-256, CRYPTO_memcmp and RAND_bytes for the tokens (Crypto); TLS for the front (SSL).
 find_package(OpenSSL REQUIRED)
 add_library(tensorcast_net STATIC
     net/auth.cpp
     net/metrics.cpp
+    net/rate_limit.cpp
     net/render_service.cpp
     net/server.cpp)
 target_link_libraries(tensorcast_net
