@@ -46,6 +46,13 @@ tc_add_test(net_unit_tests unit
         net/rate_limit_test.cpp
     LIBS tensorcast_net)
 
+# deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
+# it with openssl.
+add_test(NAME make_dev_cert
+         COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/make_dev_cert_test.sh"
+                 "${PROJECT_SOURCE_DIR}/deploy/make-dev-cert.sh")
+set_tests_properties(make_dev_cert PROPERTIES LABELS unit TIMEOUT 60)
+
 # Tensor numerics at the extremes (CPU float and double; the GPU probe joins later).
 tc_add_test(numerics_tests numerics
     SOURCES numerics/solver_test.cpp
