@@ -29,12 +29,29 @@ tc_add_test(unit_tests unit
         unit/nrrd_io_test.cpp
         unit/occupancy_test.cpp
         unit/gl_objects_test.cpp
+        unit/log_test.cpp
         unit/phantom_test.cpp
         unit/protocol_test.cpp
         unit/shader_source_test.cpp
         unit/tensor_math_test.cpp
         unit/volume_loader_test.cpp
     LIBS tensorcast_core OpenGL::OpenGL)
+
+# Unit tests of the server's network-side modules (tokens and roles, metrics, rate limits): no GL
+# context, no network. Built and run under ASan+UBSan too.
+tc_add_test(net_unit_tests unit
+    SOURCES
+        net/auth_test.cpp
+        net/metrics_test.cpp
+        net/rate_limit_test.cpp
+    LIBS tensorcast_net)
+
+# deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
+# it with openssl.
+add_test(NAME make_dev_cert
+         COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/make_dev_cert_test.sh"
+                 "${PROJECT_SOURCE_DIR}/deploy/make-dev-cert.sh")
+set_tests_properties(make_dev_cert PROPERTIES LABELS unit TIMEOUT 60)
 
 # Tensor numerics at the extremes (CPU float and double; the GPU probe joins later).
 tc_add_test(numerics_tests numerics
