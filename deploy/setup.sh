@@ -8,10 +8,12 @@ build_packages=(
     cmake ninja-build g++ pkg-config
     libboost-dev libboost-program-options-dev   # Beast/Asio (header-only), program_options
     nlohmann-json3-dev libfmt-dev libglm-dev    # JSON, formatting (libstdc++ 12 lacks <format>), math
-    libopenimageio-dev                          # PNG/JPEG encoding
+    libopenimageio-dev                          # image files, decoding, the OIIO encoder backend
+    libturbojpeg0-dev                           # JPEG frames (TurboJPEG API of libjpeg-turbo)
+    libdeflate-dev                              # PNG frames: deflate (one thread), CRC-32, Adler-32
     libnifti2-dev                               # NIfTI-1/2 volumes (nifticlib)
     libteem-dev                                 # NRRD volumes (Teem's nrrd library)
-    zlib1g-dev libbz2-dev                       # checking NRRD gzip/bzip2 data before Teem
+    zlib1g-dev libbz2-dev                       # NRRD gzip/bzip2 checks; zlib: parallel PNG deflate
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
 )
 runtime_packages=(
@@ -19,9 +21,11 @@ runtime_packages=(
     libegl-mesa0 libgl1-mesa-dri                # Mesa: llvmpipe when no GPU is present
     libnifti2-2                                 # nifticlib runtime
     libteem2                                    # Teem runtime (NRRD)
+    libturbojpeg0 libdeflate0                   # frame encoders (JPEG, PNG)
 )
 test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format
+    libpng-dev                                  # the encoder benchmark: libpng candidates, round trips
     mrtrix3                                     # reference tensor fit for the real-scan test
     mricron-data                                # the Colin27 T1 (ch2.nii.gz) the MRI tests load
     gnuplot-nox                                 # tests/bench/plot_pareto.gp: the quality benchmark's plot

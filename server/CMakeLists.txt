@@ -1,3 +1,8 @@
+# The frame encoders: TurboJPEG, libdeflate and zlib (GLOBAL: the encoder benchmark calls them
+# directly too).
+pkg_check_modules(TurboJPEG REQUIRED IMPORTED_TARGET GLOBAL libturbojpeg)
+pkg_check_modules(LibDeflate REQUIRED IMPORTED_TARGET GLOBAL libdeflate)
+
 # tensorcast_core: everything without GL or networking (tests link it under the sanitizers).
 add_library(tensorcast_core STATIC
     core/camera.cpp
@@ -5,19 +10,29 @@ add_library(tensorcast_core STATIC
     core/datasets.cpp
     core/dti_fit.cpp
     core/encoder.cpp
+    core/jpeg_turbo.cpp
     core/log.cpp
     core/nifti_io.cpp
     core/nrrd_io.cpp
     core/occupancy.cpp
     core/phantom.cpp
+    core/png_writer.cpp
     core/shader_source.cpp
     core/volume.cpp
     core/volume_file.cpp
     core/volume_loader.cpp)
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+    # GCC 12's -O2 vectorises only loops that need no runtime checks or epilogue; the PNG row
+    # filters and the opacity scan need its cost model (measured on a 1024x768 frame: the
+    # average filter's pass from about 3 ms down to the cost of a copy).
+    set_source_files_properties(core/png_writer.cpp PROPERTIES COMPILE_OPTIONS
+                                -fvect-cost-model=dynamic)
+endif()
 target_include_directories(tensorcast_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_core
     PUBLIC tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
-    PRIVATE PkgConfig::OpenImageIO tensorcast_nifti tensorcast_teem)
+    PRIVATE PkgConfig::OpenImageIO PkgConfig::TurboJPEG PkgConfig::LibDeflate ZLIB::ZLIB
+            tensorcast_nifti tensorcast_teem)
 
 # tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL).
 add_library(tensorcast_net STATIC net/render_service.cpp net/server.cpp)

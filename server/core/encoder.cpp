@@ -1,18 +1,23 @@
 #include "core/encoder.hpp"
+#include "core/jpeg_turbo.hpp"
 
 #include <fmt/format.h>
+
+#include <algorithm>
 
 #include <OpenImageIO/filesystem.h>
 #include <OpenImageIO/imageio.h>
 
 namespace tc {
 
-std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
-                                                                   const EncodeOptions& options) {
-    if (image.width <= 0 || image.height <= 0 ||
-        image.rgba.size() != static_cast<std::size_t>(image.width) * image.height * 4) {
-        return std::unexpected("encode: image is empty or its size is inconsistent");
-    }
+namespace {
+
+// Chosen by tests/bench/encode_bench (tests/bench/results/encode.txt).
+constexpr png::Filter kPngFilter = png::Filter::average;
+constexpr int kAutoPngThreads = 1;
+
+std::expected<std::vector<std::uint8_t>, std::string> encode_oiio(const Image& image,
+                                                                  const EncodeOptions& options) {
     const bool jpeg = options.encoding == protocol::Encoding::jpeg;
     const char* fake_name = jpeg ? "frame.jpg" : "frame.png";
     std::vector<unsigned char> bytes;
@@ -29,7 +34,10 @@ std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& 
     spec.attribute("oiio:UnassociatedAlpha", 1);
     if (jpeg) {
         spec.attribute("Compression", fmt::format("jpeg:{}", options.jpeg_quality));
-        spec.attribute("jpeg:subsampling", "4:4:4");
+        spec.attribute("jpeg:subsampling",
+                       options.subsampling == Subsampling::s420 ? "4:2:0" : "4:4:4");
+    } else {
+        spec.attribute("png:compressionLevel", options.png_level);
     }
     if (!out->open(fake_name, spec)) {
         return std::unexpected(fmt::format("encode: {}", out->geterror()));
@@ -43,6 +51,41 @@ std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& 
         return std::unexpected(fmt::format("encode: {}", out->geterror()));
     }
     return std::vector<std::uint8_t>(bytes.begin(), bytes.end());
+}
+
+}  // namespace
+
+png::Params png_params(const EncodeOptions& options) {
+    png::Params p;
+    const int threads = options.png_threads == 0 ? kAutoPngThreads : options.png_threads;
+    p.strips = std::max(threads, 1);  // encode_image rejects negative counts
+    p.deflater = p.strips > 1 ? png::Deflater::zlib : png::Deflater::libdeflate;
+    p.level = options.png_level;
+    p.filter = kPngFilter;
+    return p;
+}
+
+std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
+                                                                   const EncodeOptions& options) {
+    if (image.width <= 0 || image.height <= 0 ||
+        image.rgba.size() != static_cast<std::size_t>(image.width) * image.height * 4) {
+        return std::unexpected("encode: image is empty or its size is inconsistent");
+    }
+    const bool jpeg = options.encoding == protocol::Encoding::jpeg;
+    if (jpeg && (options.jpeg_quality < 1 || options.jpeg_quality > 100))
+        return std::unexpected(
+            fmt::format("encode: JPEG quality {} is outside [1, 100]", options.jpeg_quality));
+    if (!jpeg && (options.png_level < 0 || options.png_level > 9))
+        return std::unexpected(
+            fmt::format("encode: PNG level {} is outside [0, 9]", options.png_level));
+    if (!jpeg && options.png_threads < 0)
+        return std::unexpected(
+            fmt::format("encode: PNG threads {} is negative", options.png_threads));
+    if (options.backend == EncoderBackend::oiio)
+        return encode_oiio(image, options);
+    if (jpeg)
+        return turbo::encode_jpeg(image, options.jpeg_quality, options.subsampling);
+    return png::encode(image, png_params(options));
 }
 
 std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes) {

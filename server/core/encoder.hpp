@@ -1,5 +1,7 @@
 #pragma once
-// In-memory image encoding through OpenImageIO.
+// In-memory frame encoding: JPEG through libjpeg-turbo (TurboJPEG) and PNG through the project's
+// own PNG writer (core/png_writer.hpp) by default, OpenImageIO on request (EncoderBackend::oiio)
+// for comparison. Files are written through OpenImageIO. Every function is thread-safe.
 
 #include <cstdint>
 #include <expected>
@@ -8,17 +10,43 @@
 #include <vector>
 
 #include "core/image.hpp"
+#include "core/png_writer.hpp"
 #include "tensorcast/protocol/messages.hpp"
 
 namespace tc {
 
+/// JPEG chroma subsampling. Colour encodes fibre direction, so the default keeps full chroma
+/// (4:4:4); 4:2:0 (chroma at half resolution both ways) is an explicit, lossy-in-colour choice.
+enum class Subsampling { s444, s420 };
+
+/// fast: TurboJPEG for JPEG, core/png_writer for PNG. oiio: OpenImageIO (libjpeg / libpng).
+enum class EncoderBackend { fast, oiio };
+
 struct EncodeOptions {
     protocol::Encoding encoding = protocol::Encoding::png;
-    int jpeg_quality = 90;  // 1..100; 4:4:4 (no chroma subsampling: colour is fibre direction)
+    int jpeg_quality = 90;  // 1..100
+    Subsampling subsampling = Subsampling::s444;
+    EncoderBackend backend = EncoderBackend::fast;
+    /// PNG deflate level, 0 (stored) .. 9. The fast backend deflates with libdeflate at this
+    /// level after the `average` row filter (zlib when png_threads > 1). Level 1, by
+    /// tests/bench/encode_bench (results/encode.txt): on rendered 512x512 and 1024x768 frames it
+    /// costs 2-4x the TurboJPEG q95 4:4:4 time (the aim: at most 4x), OpenImageIO's PNG 11-34x;
+    /// levels 2..6 cost up to twice as much for 2-11 % fewer bytes.
+    int png_level = 1;
+    /// Threads of one PNG encode: 0 = auto (1), n > 1 = n horizontal strips deflated at once by
+    /// zlib (libdeflate's streams cannot be concatenated), a few % larger and slower per frame
+    /// than libdeflate on one thread. Auto is 1: the encoder pool's threads already share the
+    /// cores, and with them busy the strips only add work (encode.txt, busy pool).
+    int png_threads = 0;
 };
 
+/// Encodes an RGBA frame. JPEG drops alpha (frames are opaque). PNG is lossless: RGB when every
+/// alpha is 255 (decoders give alpha 255 back), RGBA with straight alpha otherwise.
 std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
                                                                    const EncodeOptions& options);
+
+/// The PNG writer's parameters that encode_image uses for `options` (fast backend).
+png::Params png_params(const EncodeOptions& options);
 
 /// Decodes PNG or JPEG bytes into RGBA (alpha 255 when the file has none).
 std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes);
