@@ -30,8 +30,9 @@ struct EncodeOptions {
     /// PNG deflate level, 0 (stored) .. 9. The fast backend deflates with libdeflate at this
     /// level after the `average` row filter (zlib when png_threads > 1). Level 1, by
     /// tests/bench/encode_bench (results/encode.txt): on rendered 512x512 and 1024x768 frames it
-    /// costs 2-4x the TurboJPEG q95 4:4:4 time (the aim: at most 4x), OpenImageIO's PNG 11-34x;
-    /// levels 2..6 cost up to twice as much for 2-11 % fewer bytes.
+    /// costs 2.6-3.3x the TurboJPEG q95 4:4:4 time (the aim: at most 4x; OpenImageIO's PNG
+    /// 13-28x) for files no larger than OpenImageIO's; levels 2..6 cost up to 2.8x as much for
+    /// at most 11 % fewer bytes (none on the real scan).
     int png_level = 1;
     /// Threads of one PNG encode: 0 = auto (1), n > 1 = n horizontal strips deflated at once by
     /// zlib (libdeflate's streams cannot be concatenated), a few % larger and slower per frame
