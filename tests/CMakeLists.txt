@@ -97,5 +97,17 @@ if(NOT TENSORCAST_SANITIZE)
         add_test(NAME quality_bench_smoke
                  COMMAND quality_bench --smoke --out "${CMAKE_CURRENT_BINARY_DIR}/quality_bench_smoke")
         set_tests_properties(quality_bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
+
+        # The frame encoders on rendered frames: TurboJPEG against OpenImageIO, encode_image
+        # against tjCompress2, the PNG candidates (tests/bench/results/encode.txt).
+        find_package(PNG REQUIRED)
+        add_executable(encode_bench bench/encode_bench.cpp)
+        target_link_libraries(encode_bench PRIVATE tensorcast_gl benchmark::benchmark PNG::PNG
+                                                   PkgConfig::TurboJPEG PkgConfig::OpenImageIO)
+        target_compile_definitions(encode_bench PRIVATE
+            TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
+        add_test(NAME encode_bench_smoke COMMAND encode_bench --benchmark_min_time=0.01
+                 --frames=phantom_512x512 --rounds=1)
+        set_tests_properties(encode_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
     endif()
 endif()
