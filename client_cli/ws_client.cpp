@@ -187,6 +187,10 @@ std::expected<nlohmann::json, std::string> WsClient::read_json(std::chrono::mill
     return j;
 }
 
+int WsClient::close_code() const {
+    return impl_->ws ? static_cast<int>(impl_->ws->reason().code) : 0;
+}
+
 void WsClient::close() {
     auto& m = *impl_;
     if (!m.ws || !beast::get_lowest_layer(*m.ws).socket().is_open())

@@ -48,6 +48,8 @@ class WsClient {
     /// Next message, which must be a JSON text message.
     std::expected<nlohmann::json, std::string> read_json(std::chrono::milliseconds timeout);
     void close();
+    /// The close code the server sent, once a read has failed because it closed (else 0).
+    int close_code() const;
 
   private:
     std::expected<void, std::string> write(bool text, const void* data, std::size_t size,

@@ -17,7 +17,9 @@
 
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/signal_set.hpp>
+#include <boost/asio/ssl/context.hpp>
 #include <boost/program_options.hpp>
+#include <nlohmann/json.hpp>
 
 #include "core/datasets.hpp"
 #include "core/dti_fit.hpp"
@@ -27,6 +29,8 @@
 #include "core/volume_file.hpp"
 #include "core/volume_loader.hpp"
 #include "gl/gl_backend.hpp"
+#include "net/auth.hpp"
+#include "net/metrics.hpp"
 #include "net/render_service.hpp"
 #include "net/server.hpp"
 
@@ -41,15 +45,18 @@ constexpr int kExitNetwork = 4;
 constexpr int kExitData = 5;
 
 void print_usage(const po::options_description& serve) {
-    std::cout << "Usage: tensorcast-server serve [options]\n"
-                 "       tensorcast-server --help | --version\n\n"
-                 "Runs the headless DTI render server. Clients connect over WebSocket at\n"
-                 "ws://HOST:PORT/v1 (protocol/PROTOCOL.md). The built-in dataset \"phantom\" is\n"
-                 "always offered.\n\n"
-              << serve
-              << "\nExit codes: 0 clean shutdown, 2 bad command line, 3 no OpenGL 4.3 context,\n"
-                 "            4 cannot listen, 5 bad catalogue or dataset.\n"
-                 "Environment: TENSORCAST_EGL=device|surfaceless forces one EGL path.\n";
+    std::cout
+        << "Usage: tensorcast-server serve (--tokens FILE | --open) [options]\n"
+           "       tensorcast-server --help | --version\n\n"
+           "Runs the headless DTI render server. Clients connect over WebSocket at\n"
+           "ws://HOST:PORT/v1 (wss:// with --tls-cert/--tls-key; protocol/PROTOCOL.md);\n"
+           "GET /healthz and GET /metrics are served on the same port. The built-in dataset\n"
+           "\"phantom\" is always offered. Clients need a token from --tokens FILE, unless the\n"
+           "server is started --open, which only a loopback --listen address allows.\n\n"
+        << serve
+        << "\nExit codes: 0 clean shutdown, 2 bad command line, 3 no OpenGL 4.3 context,\n"
+           "            4 cannot listen, 5 bad catalogue or dataset.\n"
+           "Environment: TENSORCAST_EGL=device|surfaceless forces one EGL path.\n";
 }
 
 /// The client binary next to this build, for the hint printed at start.
@@ -73,6 +80,13 @@ int serve(int argc, char** argv) {
     unsigned threads = 2;
     double cpu_budget_mb = 16384, keep_unused_s = 0, gpu_budget_mb = 4096;
     std::string tensor_precision = "fp16", mri_format = "unorm16";
+    std::string tokens_file, tls_cert, tls_key, log_format = "text", audit_file;
+    std::string interactive_preset = "interactive", interactive_subsampling = "420";
+    std::string readback = "auto";
+    tc::ServerConfig cfg;
+    int settle_ms = static_cast<int>(cfg.settle.count());
+    double hello_timeout_s = 10, idle_timeout_s = 300, shutdown_grace_s = 5;
+    unsigned encoder_threads = 0;
     po::options_description opts("serve options");
     opts.add_options()("help,h", "show this help")(
         "listen", po::value(&listen)->default_value(listen),
@@ -91,7 +105,47 @@ int serve(int argc, char** argv) {
                       "whose quality.precision names the other gets it on first use")(
         "mri-format", po::value(&mri_format)->default_value(mri_format),
         "MRI textures: unorm8 (1 byte/voxel), unorm16 (2) or float32 (4)")(
-        "log-level", po::value(&log_level)->default_value(log_level), "debug, info, warn or error");
+        "log-level", po::value(&log_level)->default_value(log_level), "debug, info, warn or error")(
+        "log-format", po::value(&log_format)->default_value(log_format),
+        "text or json (one object per line)")(
+        "audit-log", po::value(&audit_file),
+        "also append the audit lines (who opened which dataset, when) to this file")(
+        "tokens", po::value(&tokens_file),
+        "JSON file of tokens and roles: {\"tokens\":[{\"name\",\"role\",\"token\" or "
+        "\"sha256\"}]}")(
+        "open", "serve without tokens (every client is admin); only on a loopback address")(
+        "tls-cert", po::value(&tls_cert), "PEM certificate chain: serve wss:// (needs --tls-key)")(
+        "tls-key", po::value(&tls_key), "PEM private key of --tls-cert")(
+        "settle-ms", po::value(&settle_ms)->default_value(settle_ms),
+        "stream: this long without an update, the next frame is full quality")(
+        "interactive-preset", po::value(&interactive_preset)->default_value(interactive_preset),
+        "stream: the quality preset while updates arrive")(
+        "interactive-jpeg-quality",
+        po::value(&cfg.interactive_jpeg_quality)->default_value(cfg.interactive_jpeg_quality),
+        "stream: JPEG quality while updates arrive (1..100)")(
+        "interactive-subsampling",
+        po::value(&interactive_subsampling)->default_value(interactive_subsampling),
+        "stream: JPEG chroma while updates arrive: 420 or 444 (labelled in every frame)")(
+        "full-jpeg-quality",
+        po::value(&cfg.full_jpeg_quality)->default_value(cfg.full_jpeg_quality),
+        "the full-quality frame's JPEG quality (4:4:4)")(
+        "max-frames-in-flight",
+        po::value(&cfg.max_frames_in_flight)->default_value(cfg.max_frames_in_flight),
+        "stream frames a client may leave unacknowledged (1..16)")(
+        "rate-limit", po::value(&cfg.rate_per_s)->default_value(cfg.rate_per_s),
+        "messages per second per connection, sustained")(
+        "rate-burst", po::value(&cfg.rate_burst)->default_value(cfg.rate_burst),
+        "messages a connection may send at once beyond the rate")(
+        "hello-timeout-s", po::value(&hello_timeout_s)->default_value(hello_timeout_s),
+        "close a connection that has not said hello after this long")(
+        "idle-timeout-s", po::value(&idle_timeout_s)->default_value(idle_timeout_s),
+        "close a connection that has sent nothing for this long")(
+        "shutdown-grace-s", po::value(&shutdown_grace_s)->default_value(shutdown_grace_s),
+        "on SIGTERM/SIGINT: time for the frames in flight before connections are cut")(
+        "encoder-threads", po::value(&encoder_threads)->default_value(encoder_threads),
+        "frame encoders (0: one per core beyond the render thread, at least 1)")(
+        "readback", po::value(&readback)->default_value(readback),
+        "frame readback: auto (measured at start), sync (glReadPixels) or pbo");
     po::variables_map vm;
     try {
         po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
@@ -115,6 +169,18 @@ int serve(int argc, char** argv) {
         std::cerr << "tensorcast-server serve: --log-level must be debug, info, warn or error\n";
         return kExitUsage;
     }
+    if (log_format == "json") {
+        tc::set_log_format(tc::LogFormat::json);
+    } else if (log_format != "text") {
+        std::cerr << "tensorcast-server serve: --log-format must be text or json\n";
+        return kExitUsage;
+    }
+    if (!audit_file.empty()) {
+        if (auto a = tc::set_audit_file(audit_file); !a) {
+            std::cerr << "tensorcast-server serve: --audit-log: " << a.error() << "\n";
+            return kExitUsage;
+        }
+    }
     if (threads < 1 || threads > 64) {
         std::cerr << "tensorcast-server serve: --threads must be in 1..64\n";
         return kExitUsage;
@@ -124,6 +190,101 @@ int serve(int argc, char** argv) {
         std::cerr << "tensorcast-server serve: --listen " << address.error() << "\n";
         return kExitUsage;
     }
+    const bool open = vm.count("open") > 0;
+    if (open && !tokens_file.empty()) {
+        std::cerr << "tensorcast-server serve: give --tokens FILE or --open, not both\n";
+        return kExitUsage;
+    }
+    if (!open && tokens_file.empty()) {
+        std::cerr << "tensorcast-server serve: clients need tokens: give --tokens FILE (make one "
+                     "with `tensorcast-server token NAME ROLE`), or --open to serve without "
+                     "authentication on a loopback address\n";
+        return kExitUsage;
+    }
+    if (open && !tc::is_loopback_address(address->first)) {
+        std::cerr << "tensorcast-server serve: --open is allowed only on a loopback address (such "
+                     "as 127.0.0.1 or [::1]), not "
+                  << address->first << "; give --tokens FILE\n";
+        return kExitUsage;
+    }
+    if (!tokens_file.empty()) {
+        auto t = tc::TokenStore::load_file(tokens_file);
+        if (!t) {
+            std::cerr << "tensorcast-server serve: --tokens: " << t.error() << "\n";
+            return kExitUsage;
+        }
+        cfg.tokens = std::make_shared<const tc::TokenStore>(std::move(*t));
+    }
+    if (tls_cert.empty() != tls_key.empty()) {
+        std::cerr << "tensorcast-server serve: --tls-cert and --tls-key go together\n";
+        return kExitUsage;
+    }
+    if (!tls_cert.empty()) {
+        auto ctx =
+            std::make_shared<boost::asio::ssl::context>(boost::asio::ssl::context::tls_server);
+        ctx->set_options(boost::asio::ssl::context::default_workarounds |
+                         boost::asio::ssl::context::no_sslv2 | boost::asio::ssl::context::no_sslv3 |
+                         boost::asio::ssl::context::no_tlsv1 |
+                         boost::asio::ssl::context::no_tlsv1_1);
+        boost::system::error_code ec;
+        ctx->use_certificate_chain_file(tls_cert, ec);
+        if (ec) {
+            std::cerr << "tensorcast-server serve: --tls-cert " << tls_cert << ": " << ec.message()
+                      << "\n";
+            return kExitUsage;
+        }
+        ctx->use_private_key_file(tls_key, boost::asio::ssl::context::pem, ec);
+        if (ec) {
+            std::cerr << "tensorcast-server serve: --tls-key " << tls_key << ": " << ec.message()
+                      << "\n";
+            return kExitUsage;
+        }
+        cfg.tls = std::move(ctx);
+    }
+    if (settle_ms < 0 || settle_ms > 60000) {
+        std::cerr << "tensorcast-server serve: --settle-ms must be in 0..60000\n";
+        return kExitUsage;
+    }
+    cfg.settle = std::chrono::milliseconds(settle_ms);
+    if (auto p = tc::protocol::parse_preset(interactive_preset)) {
+        cfg.interactive_preset = *p;
+    } else {
+        std::cerr << "tensorcast-server serve: --interactive-preset must be interactive, balanced, "
+                     "refined or reference\n";
+        return kExitUsage;
+    }
+    if (interactive_subsampling != "420" && interactive_subsampling != "444") {
+        std::cerr << "tensorcast-server serve: --interactive-subsampling must be 420 or 444\n";
+        return kExitUsage;
+    }
+    cfg.interactive_subsampled = interactive_subsampling == "420";
+    if (cfg.interactive_jpeg_quality < 1 || cfg.interactive_jpeg_quality > 100 ||
+        cfg.full_jpeg_quality < 1 || cfg.full_jpeg_quality > 100) {
+        std::cerr << "tensorcast-server serve: JPEG qualities must be in 1..100\n";
+        return kExitUsage;
+    }
+    if (cfg.max_frames_in_flight < 1 || cfg.max_frames_in_flight > 16) {
+        std::cerr << "tensorcast-server serve: --max-frames-in-flight must be in 1..16\n";
+        return kExitUsage;
+    }
+    if (!(cfg.rate_per_s >= 1) || !(cfg.rate_burst >= 1)) {
+        std::cerr << "tensorcast-server serve: --rate-limit and --rate-burst must be >= 1\n";
+        return kExitUsage;
+    }
+    if (!(hello_timeout_s > 0) || !(idle_timeout_s > 0) || !(shutdown_grace_s >= 0)) {
+        std::cerr << "tensorcast-server serve: timeouts must be positive\n";
+        return kExitUsage;
+    }
+    const auto to_ms = [](double s) {
+        return std::chrono::milliseconds(static_cast<long long>(s * 1000.0));
+    };
+    cfg.hello_timeout = to_ms(hello_timeout_s);
+    cfg.idle_timeout = to_ms(idle_timeout_s);
+    if (encoder_threads > 64) {
+        std::cerr << "tensorcast-server serve: --encoder-threads must be in 0..64\n";
+        return kExitUsage;
+    }
+    cfg.metrics = std::make_shared<tc::ServerMetrics>();
     std::vector<tc::DatasetEntry> extra;
     if (!catalog.empty()) {
         auto entries = tc::read_catalog(catalog);
@@ -152,13 +313,19 @@ int serve(int argc, char** argv) {
         std::cerr << "tensorcast-server serve: --mri-format must be unorm8, unorm16 or float32\n";
         return kExitUsage;
     }
+    if (auto r = tc::gl::readback_from_string(readback)) {
+        gpu.readback = *r;
+    } else {
+        std::cerr << "tensorcast-server serve: --readback must be auto, sync or pbo\n";
+        return kExitUsage;
+    }
     tc::StoreOptions store_options;
     store_options.cpu_budget_bytes = static_cast<std::uint64_t>(cpu_budget_mb * 1048576.0);
     store_options.keep_unused_s = keep_unused_s;
     tc::DatasetStore store(std::move(extra), store_options);
 
     boost::asio::io_context io;
-    tc::WsServer server(io);
+    tc::WsServer server(io, cfg);
     auto port = server.listen(address->first, address->second);
     if (!port) {
         std::cerr << "tensorcast-server: " << port.error() << "\n";
@@ -166,13 +333,13 @@ int serve(int argc, char** argv) {
     }
     const std::string host =
         address->first.find(':') != std::string::npos ? "[" + address->first + "]" : address->first;
-    const std::string url = fmt::format("ws://{}:{}", host, *port);
+    const std::string url = fmt::format("{}://{}:{}", cfg.tls ? "wss" : "ws", host, *port);
     // The first line of output: scripts read the port from it.
     std::cout << "tensorcast-server listening on " << url << "/v1" << std::endl;
 
     auto options = tc::gl::EglPlatform::options_from_environment();
     auto renderer = tc::RenderService::start(
-        [options, gpu]() { return tc::gl::make_gl_backend(options, gpu); }, store);
+        [options, gpu]() { return tc::gl::make_gl_backend(options, gpu); }, store, encoder_threads);
     if (!renderer) {
         std::cerr << "tensorcast-server: cannot render: " << renderer.error() << "\n";
         return kExitNoGl;
@@ -187,16 +354,34 @@ int serve(int argc, char** argv) {
         return kExitData;
     }
     server.start(**renderer);
-    std::cout << "ready. Render a frame to a PNG with:\n  " << client_hint() << " render --server "
-              << url << " --dataset phantom --size 512x512 --out frame.png" << std::endl;
+    tc::log_info(
+        "{}; {} encoder thread(s); stream ladder: {} + JPEG q{} {} while moving, full "
+        "quality + JPEG q{} 4:4:4 after {} ms",
+        cfg.tokens ? fmt::format("{} token(s)", cfg.tokens->size())
+                   : std::string("open (no tokens, loopback only)"),
+        encoder_threads == 0 ? std::string("auto") : std::to_string(encoder_threads),
+        interactive_preset, cfg.interactive_jpeg_quality,
+        cfg.interactive_subsampled ? "4:2:0" : "4:4:4", cfg.full_jpeg_quality, settle_ms);
+    if (cfg.tokens) {
+        std::cout << "ready. Clients need a token (hello.token); health: GET " << url << "/healthz"
+                  << std::endl;
+    } else {
+        std::cout << "ready. Render a frame to a PNG with:\n  " << client_hint()
+                  << " render --server " << url << " --dataset phantom --size 512x512 --out "
+                  << "frame.png" << std::endl;
+    }
 
     boost::asio::signal_set signals(io, SIGINT, SIGTERM);
     signals.async_wait([&](const boost::system::error_code& ec, int sig) {
         if (ec)
             return;
         tc::log_info("signal {}: shutting down", sig);
-        server.stop();
-        io.stop();
+        server.shutdown(to_ms(shutdown_grace_s), [&io] { io.stop(); });
+        // A second signal cuts the grace short.
+        signals.async_wait([&](const boost::system::error_code& e, int) {
+            if (!e)
+                io.stop();
+        });
     });
     std::vector<std::jthread> pool;
     for (unsigned i = 1; i < threads; ++i) {
@@ -470,6 +655,38 @@ int fit(int argc, char** argv) {
     return kExitOk;
 }
 
+/// `tensorcast-server token NAME ROLE`: a new random token and the entry for a tokens file.
+int token(int argc, char** argv) {
+    if (argc >= 2 && (std::string(argv[1]) == "--help" || std::string(argv[1]) == "-h")) {
+        std::cout << "Usage: tensorcast-server token NAME ROLE\n\n"
+                     "Prints a new random token (give it to the user) and, on the next line, the\n"
+                     "entry for the --tokens file, which holds only the token's SHA-256.\n"
+                     "ROLE is viewer, presenter or admin.\n";
+        return kExitOk;
+    }
+    if (argc != 3) {
+        std::cerr << "Usage: tensorcast-server token NAME ROLE (tensorcast-server token --help)\n";
+        return kExitUsage;
+    }
+    const std::string name = argv[1];
+    const auto role = tc::role_from_string(argv[2]);
+    if (name.empty() || !role) {
+        std::cerr << "tensorcast-server token: NAME must not be empty and ROLE must be viewer, "
+                     "presenter or admin\n";
+        return kExitUsage;
+    }
+    auto t = tc::generate_token();
+    if (!t) {
+        std::cerr << "tensorcast-server token: " << t.error() << "\n";
+        return kExitData;
+    }
+    const nlohmann::json entry{{"name", name},
+                               {"role", std::string(tc::to_string(*role))},
+                               {"sha256", tc::TokenStore::sha256_hex(*t)}};
+    std::cout << *t << "\n" << entry.dump() << "\n";
+    return kExitOk;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -484,6 +701,9 @@ int main(int argc, char** argv) {
     if (cmd == "info") {
         return info(argc - 1, argv + 1);
     }
+    if (cmd == "token") {
+        return token(argc - 1, argv + 1);
+    }
     if (cmd == "--version") {
         std::cout << "tensorcast-server " TENSORCAST_VERSION "\n";
         return kExitOk;
@@ -493,14 +713,15 @@ int main(int argc, char** argv) {
                      "Commands:\n"
                      "  serve    run the render server (tensorcast-server serve --help)\n"
                      "  fit      fit tensors to raw DWI (tensorcast-server fit --help)\n"
-                     "  info     describe volume files (tensorcast-server info --help)\n\n"
+                     "  info     describe volume files (tensorcast-server info --help)\n"
+                     "  token    make a client token (tensorcast-server token --help)\n\n"
                      "  --help     this text\n"
                      "  --version  print the version\n";
         return kExitOk;
     }
     std::cerr << (cmd.empty() ? std::string("tensorcast-server: a command is required")
                               : fmt::format("tensorcast-server: unknown command \"{}\"", cmd))
-              << "\nUsage: tensorcast-server serve [--listen HOST:PORT] [--catalog FILE]\n"
+              << "\nUsage: tensorcast-server serve (--tokens FILE | --open) [--listen HOST:PORT]\n"
                  "       tensorcast-server --help\n";
     return kExitUsage;
 }

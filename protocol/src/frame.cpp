@@ -54,25 +54,35 @@ std::vector<std::uint8_t> encode_frame(const FrameHeader& h,
                                        std::span<const std::uint8_t> payload) {
     std::vector<std::uint8_t> out(kFrameHeaderSize + payload.size(), 0);
     Writer w(std::span<std::uint8_t>(out.data(), kFrameHeaderSize));
-    w.put(kFrameMagic);                                    // 0
-    w.put(kFrameHeaderSize);                               // 4
-    w.put(kFrameVersion);                                  // 6
-    w.put(h.frame_number);                                 // 8
-    w.put(h.state_seq);                                    // 16
-    w.put(h.width);                                        // 24
-    w.put(h.height);                                       // 28
-    w.put(static_cast<std::uint8_t>(h.encoding));          // 32
-    w.put(static_cast<std::uint8_t>(h.lossless ? 1 : 0));  // 33 flags, bit 0 = lossless
-    w.put(std::uint16_t{0});                               // 34 reserved
-    w.put(static_cast<std::uint32_t>(payload.size()));     // 36
-    w.put(h.render_ms);                                    // 40
-    w.put(h.readback_ms);                                  // 44
-    w.put(h.encode_ms);                                    // 48
-    w.put(h.request_seq);                                  // 52; 60..63 reserved, zero
+    w.put(kFrameMagic);                            // 0
+    w.put(kFrameHeaderSize);                       // 4
+    w.put(kFrameVersion);                          // 6
+    w.put(h.frame_number);                         // 8
+    w.put(h.state_seq);                            // 16
+    w.put(h.width);                                // 24
+    w.put(h.height);                               // 28
+    w.put(static_cast<std::uint8_t>(h.encoding));  // 32
+    w.put(static_cast<std::uint8_t>((h.lossless ? 1u : 0u) | (h.subsampled ? 2u : 0u) |
+                                    (h.streamed ? 4u : 0u)));  // 33 flags
+    w.put(static_cast<std::uint8_t>(h.level));                 // 34
+    w.put(std::uint8_t{0});                                    // 35 reserved
+    w.put(static_cast<std::uint32_t>(payload.size()));         // 36
+    w.put(h.render_ms);                                        // 40
+    w.put(h.readback_ms);                                      // 44
+    w.put(h.encode_ms);                                        // 48
+    w.put(h.request_seq);                                      // 52
+    w.put(h.server_ms);                                        // 60
     if (!payload.empty()) {
         std::memcpy(out.data() + kFrameHeaderSize, payload.data(), payload.size());
     }
     return out;
+}
+
+void set_frame_number(std::span<std::uint8_t> message, std::uint64_t frame_number) {
+    if (message.size() < 16)
+        return;
+    Writer w(message.subspan(8, 8));
+    w.put(frame_number);
 }
 
 std::expected<DecodedFrame, std::string> decode_frame(std::span<const std::uint8_t> message) {
@@ -105,13 +115,21 @@ std::expected<DecodedFrame, std::string> decode_frame(std::span<const std::uint8
         return std::unexpected(fmt::format("unknown frame encoding {}", enc));
     }
     h.encoding = static_cast<Encoding>(enc);
-    h.lossless = (r.get<std::uint8_t>() & 1u) != 0;
-    (void)r.get<std::uint16_t>();
+    const auto flags = r.get<std::uint8_t>();
+    h.lossless = (flags & 1u) != 0;
+    h.subsampled = (flags & 2u) != 0;
+    h.streamed = (flags & 4u) != 0;
+    const auto level = r.get<std::uint8_t>();
+    if (level < 1 || level > 3)
+        return std::unexpected(fmt::format("unknown frame quality level {}", level));
+    h.level = static_cast<Level>(level);
+    (void)r.get<std::uint8_t>();
     h.payload_size = r.get<std::uint32_t>();
     h.render_ms = r.get<float>();
     h.readback_ms = r.get<float>();
     h.encode_ms = r.get<float>();
     h.request_seq = r.get<std::uint64_t>();
+    h.server_ms = r.get<float>();
     if (static_cast<std::size_t>(header_size) + h.payload_size != message.size()) {
         return std::unexpected(
             fmt::format("frame payload size {} does not match message of {} bytes", h.payload_size,

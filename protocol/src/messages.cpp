@@ -55,7 +55,26 @@ std::expected<std::optional<std::uint64_t>, ProtocolError> seq_field(const json&
     return seq;
 }
 
+/// Unknown members are errors naming the member: they are usually typos.
+std::expected<void, ProtocolError> known_members(const json& j, std::string_view type,
+                                                 std::initializer_list<std::string_view> known) {
+    for (auto it = j.begin(); it != j.end(); ++it) {
+        const std::string& key = it.key();
+        if (key == "type" || std::find(known.begin(), known.end(), key) != known.end())
+            continue;
+        std::string list;
+        for (auto k : known)
+            list += fmt::format("{}{}", list.empty() ? "" : ", ", k);
+        return fail(ErrorCode::bad_field,
+                    fmt::format("{}: unknown field \"{}\" (known: {})", type, key, list),
+                    optional_seq(j), key);
+    }
+    return {};
+}
+
 std::expected<ClientMessage, ProtocolError> decode_hello(const json& j) {
+    if (auto k = known_members(j, "hello", {"protocol", "client", "token", "accept"}); !k)
+        return std::unexpected(k.error());
     Hello h;
     auto p = j.find("protocol");
     if (p == j.end() || !p->is_number_integer()) {
@@ -79,10 +98,26 @@ std::expected<ClientMessage, ProtocolError> decode_hello(const json& j) {
         }
         h.token = t->get<std::string>();
     }
+    if (auto a = j.find("accept"); a != j.end()) {
+        const char* what = "hello.accept must be a non-empty array of \"png\" and \"jpeg\"";
+        if (!a->is_array() || a->empty() || a->size() > 8)
+            return fail(ErrorCode::bad_field, what, std::nullopt, "accept");
+        std::vector<Encoding> encodings;
+        for (const auto& e : *a) {
+            auto enc = e.is_string() ? encoding_from_string(e.get<std::string>()) : std::nullopt;
+            if (!enc)
+                return fail(ErrorCode::bad_field, what, std::nullopt, "accept");
+            if (std::find(encodings.begin(), encodings.end(), *enc) == encodings.end())
+                encodings.push_back(*enc);
+        }
+        h.accept = std::move(encodings);
+    }
     return h;
 }
 
 std::expected<ClientMessage, ProtocolError> decode_load(const json& j) {
+    if (auto k = known_members(j, "load", {"dataset", "seq", "progress"}); !k)
+        return std::unexpected(k.error());
     auto seq = seq_field(j, false);
     if (!seq)
         return std::unexpected(seq.error());
@@ -103,6 +138,8 @@ std::expected<ClientMessage, ProtocolError> decode_load(const json& j) {
 }
 
 std::expected<ClientMessage, ProtocolError> decode_update(const json& j) {
+    if (auto k = known_members(j, "update", {"seq", "scene"}); !k)
+        return std::unexpected(k.error());
     auto seq = seq_field(j, true);
     if (!seq)
         return std::unexpected(seq.error());
@@ -121,11 +158,22 @@ std::expected<ClientMessage, ProtocolError> decode_update(const json& j) {
 }
 
 std::expected<ClientMessage, ProtocolError> decode_render(const json& j) {
+    if (auto k = known_members(j, "render", {"seq", "level", "encoding", "quality"}); !k)
+        return std::unexpected(k.error());
     auto seq = seq_field(j, false);
     if (!seq)
         return std::unexpected(seq.error());
     Render r;
     r.seq = *seq;
+    if (auto l = j.find("level"); l != j.end()) {
+        auto level = l->is_string() ? level_from_string(l->get<std::string>()) : std::nullopt;
+        if (!level) {
+            return fail(ErrorCode::bad_field,
+                        "render.level must be \"interactive\", \"full\" or \"lossless\"", r.seq,
+                        "level");
+        }
+        r.level = *level;
+    }
     if (auto e = j.find("encoding"); e != j.end()) {
         auto enc = e->is_string() ? encoding_from_string(e->get<std::string>()) : std::nullopt;
         if (!enc) {
@@ -142,6 +190,40 @@ std::expected<ClientMessage, ProtocolError> decode_render(const json& j) {
         r.quality = q->get<int>();
     }
     return r;
+}
+
+std::expected<ClientMessage, ProtocolError> decode_stream(const json& j) {
+    if (auto k = known_members(j, "stream", {"seq", "enabled", "lossless"}); !k)
+        return std::unexpected(k.error());
+    auto seq = seq_field(j, false);
+    if (!seq)
+        return std::unexpected(seq.error());
+    Stream st;
+    st.seq = *seq;
+    auto e = j.find("enabled");
+    if (e == j.end() || !e->is_boolean())
+        return fail(ErrorCode::bad_field, "stream.enabled must be a boolean", st.seq, "enabled");
+    st.enabled = e->get<bool>();
+    if (auto l = j.find("lossless"); l != j.end()) {
+        if (!l->is_boolean())
+            return fail(ErrorCode::bad_field, "stream.lossless must be a boolean", st.seq,
+                        "lossless");
+        st.lossless = l->get<bool>();
+    }
+    return st;
+}
+
+std::expected<ClientMessage, ProtocolError> decode_ack(const json& j) {
+    if (auto k = known_members(j, "ack", {"frame"}); !k)
+        return std::unexpected(k.error());
+    auto f = j.find("frame");
+    if (f == j.end() ||
+        !(f->is_number_unsigned() || (f->is_number_integer() && f->get<std::int64_t>() >= 1)) ||
+        f->get<std::uint64_t>() == 0) {
+        return fail(ErrorCode::bad_field, "ack.frame must be a frame number (an integer >= 1)",
+                    std::nullopt, "frame");
+    }
+    return Ack{f->get<std::uint64_t>()};
 }
 
 json vec(const glm::vec3& v) {
@@ -174,6 +256,63 @@ std::string_view to_string(ErrorCode code) {
 #undef TC_X
     }
     return "internal";
+}
+
+std::optional<ErrorCode> error_code_from_string(std::string_view s) {
+#define TC_X(name, fatal, text) \
+    if (s == #name)             \
+        return ErrorCode::name;
+    TC_PROTOCOL_ERRORS(TC_X)
+#undef TC_X
+    return std::nullopt;
+}
+
+bool is_fatal(ErrorCode code) {
+    switch (code) {
+#define TC_X(name, fatal, text) \
+    case ErrorCode::name:       \
+        return fatal;
+        TC_PROTOCOL_ERRORS(TC_X)
+#undef TC_X
+    }
+    return false;
+}
+
+std::uint16_t close_code_for(ErrorCode code) {
+    switch (code) {
+        case ErrorCode::unauthorized:
+            return close_code::unauthorized;
+        case ErrorCode::timeout:
+            return close_code::timeout;
+        case ErrorCode::flood:
+            return close_code::policy;
+        case ErrorCode::not_reading:
+            return close_code::not_reading;
+        default:
+            return close_code::internal;
+    }
+}
+
+std::string_view to_string(Level l) {
+    switch (l) {
+        case Level::interactive:
+            return "interactive";
+        case Level::full:
+            return "full";
+        case Level::lossless:
+            return "lossless";
+    }
+    return "full";
+}
+
+std::optional<Level> level_from_string(std::string_view s) {
+    if (s == "interactive")
+        return Level::interactive;
+    if (s == "full")
+        return Level::full;
+    if (s == "lossless")
+        return Level::lossless;
+    return std::nullopt;
 }
 
 std::string_view to_string(Encoding e) {
@@ -248,6 +387,11 @@ json to_json(const ClientMessage& message) {
                 json j{{"type", "hello"}, {"protocol", m.protocol}, {"client", m.client}};
                 if (m.token)
                     j["token"] = *m.token;
+                if (m.accept) {
+                    j["accept"] = json::array();
+                    for (auto e : *m.accept)
+                        j["accept"].push_back(to_string(e));
+                }
                 return j;
             } else if constexpr (std::is_same_v<T, Load>) {
                 json j{{"type", "load"}, {"dataset", m.dataset}};
@@ -259,12 +403,23 @@ json to_json(const ClientMessage& message) {
             } else if constexpr (std::is_same_v<T, Update>) {
                 return json{{"type", "update"}, {"seq", m.seq}, {"scene", m.scene}};
             } else if constexpr (std::is_same_v<T, Render>) {
-                json j{{"type", "render"},
-                       {"encoding", to_string(m.encoding)},
-                       {"quality", m.quality}};
+                json j{{"type", "render"}};
+                if (m.level)
+                    j["level"] = to_string(*m.level);
+                if (m.encoding)
+                    j["encoding"] = to_string(*m.encoding);
+                if (m.quality)
+                    j["quality"] = *m.quality;
                 if (m.seq)
                     j["seq"] = *m.seq;
                 return j;
+            } else if constexpr (std::is_same_v<T, Stream>) {
+                json j{{"type", "stream"}, {"enabled", m.enabled}, {"lossless", m.lossless}};
+                if (m.seq)
+                    j["seq"] = *m.seq;
+                return j;
+            } else if constexpr (std::is_same_v<T, Ack>) {
+                return json{{"type", "ack"}, {"frame", m.frame}};
             } else {
                 return json::object();
             }
@@ -277,8 +432,39 @@ json to_json(const Welcome& w) {
     for (const auto& d : w.datasets) {
         ds.push_back({{"id", d.id}, {"title", d.title}});
     }
-    return json{{"type", "welcome"},      {"protocol", w.protocol},     {"server", w.server},
-                {"renderer", w.renderer}, {"gl_version", w.gl_version}, {"datasets", ds}};
+    const Capabilities& c = w.capabilities;
+    json encodings = json::array();
+    for (auto e : c.encodings)
+        encodings.push_back(to_string(e));
+    json caps{{"encodings", encodings},
+              {"max_viewport", {c.max_viewport, c.max_viewport}},
+              {"features", c.features},
+              {"limits",
+               {{"max_message_bytes", c.max_message_bytes},
+                {"max_frames_in_flight", c.max_frames_in_flight},
+                {"max_renders_in_flight", c.max_renders_in_flight},
+                {"rate_per_s", c.rate_per_s},
+                {"rate_burst", c.rate_burst},
+                {"idle_timeout_s", c.idle_timeout_s}}},
+              {"ladder",
+               {{"settle_ms", c.settle_ms},
+                {"interactive_preset", c.interactive_preset},
+                {"interactive_jpeg_quality", c.interactive_jpeg_quality},
+                {"interactive_subsampling", c.interactive_subsampled ? "4:2:0" : "4:4:4"},
+                {"full_jpeg_quality", c.full_jpeg_quality}}}};
+    return json{{"type", "welcome"},
+                {"protocol", w.protocol},
+                {"server", w.server},
+                {"renderer", w.renderer},
+                {"gl_version", w.gl_version},
+                {"datasets", ds},
+                {"user", w.user},
+                {"role", w.role},
+                {"capabilities", caps}};
+}
+
+json to_json(const Shutdown& s) {
+    return json{{"type", "shutdown"}, {"reason", s.reason}, {"close_in_ms", s.close_in_ms}};
 }
 
 json to_json(const Loaded& l) {
@@ -309,7 +495,10 @@ json to_json(const Progress& p) {
 }
 
 json to_json(const ProtocolError& e) {
-    json j{{"type", "error"}, {"code", to_string(e.code)}, {"message", e.message}};
+    json j{{"type", "error"},
+           {"code", to_string(e.code)},
+           {"message", e.message},
+           {"fatal", e.fatal()}};
     if (e.seq)
         j["seq"] = *e.seq;
     if (!e.field.empty())
@@ -327,6 +516,40 @@ std::expected<Welcome, std::string> welcome_from_json_unchecked(const json& j) {
     w.server = j.value("server", "");
     w.renderer = j.value("renderer", "");
     w.gl_version = j.value("gl_version", "");
+    w.user = j.value("user", "");
+    w.role = j.value("role", "");
+    if (auto c = j.find("capabilities"); c != j.end() && c->is_object()) {
+        Capabilities& caps = w.capabilities;
+        caps.encodings.clear();
+        if (auto e = c->find("encodings"); e != c->end() && e->is_array()) {
+            for (const auto& x : *e) {
+                if (auto enc =
+                        x.is_string() ? encoding_from_string(x.get<std::string>()) : std::nullopt)
+                    caps.encodings.push_back(*enc);
+            }
+        }
+        if (auto m = c->find("max_viewport"); m != c->end() && m->is_array() && !m->empty())
+            caps.max_viewport = (*m)[0].get<int>();
+        if (auto f = c->find("features"); f != c->end() && f->is_array())
+            caps.features = f->get<std::vector<std::string>>();
+        if (auto l = c->find("limits"); l != c->end() && l->is_object()) {
+            caps.max_message_bytes = l->value("max_message_bytes", caps.max_message_bytes);
+            caps.max_frames_in_flight = l->value("max_frames_in_flight", caps.max_frames_in_flight);
+            caps.max_renders_in_flight =
+                l->value("max_renders_in_flight", caps.max_renders_in_flight);
+            caps.rate_per_s = l->value("rate_per_s", caps.rate_per_s);
+            caps.rate_burst = l->value("rate_burst", caps.rate_burst);
+            caps.idle_timeout_s = l->value("idle_timeout_s", caps.idle_timeout_s);
+        }
+        if (auto l = c->find("ladder"); l != c->end() && l->is_object()) {
+            caps.settle_ms = l->value("settle_ms", caps.settle_ms);
+            caps.interactive_preset = l->value("interactive_preset", caps.interactive_preset);
+            caps.interactive_jpeg_quality =
+                l->value("interactive_jpeg_quality", caps.interactive_jpeg_quality);
+            caps.interactive_subsampled = l->value("interactive_subsampling", "") == "4:2:0";
+            caps.full_jpeg_quality = l->value("full_jpeg_quality", caps.full_jpeg_quality);
+        }
+    }
     if (auto d = j.find("datasets"); d != j.end() && d->is_array()) {
         for (const auto& e : *d) {
             if (e.is_object())
@@ -424,12 +647,7 @@ std::expected<ProtocolError, std::string> error_from_json_unchecked(const json& 
         return std::unexpected("not an error message");
     }
     ProtocolError e;
-    const std::string code = j.value("code", "internal");
-#define TC_X(name, fatal, text) \
-    if (code == #name)          \
-        e.code = ErrorCode::name;
-    TC_PROTOCOL_ERRORS(TC_X)
-#undef TC_X
+    e.code = error_code_from_string(j.value("code", "internal")).value_or(ErrorCode::internal);
     e.message = j.value("message", "");
     e.seq = optional_seq(j);
     e.field = j.value("field", "");

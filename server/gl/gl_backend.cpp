@@ -19,7 +19,8 @@ class GlBackend final : public RenderBackend {
           readback_(std::move(readback)) {}
     const ReadbackReport& readback() const { return readback_; }
     BackendInfo info() const override {
-        return {platform_.renderer(), platform_.gl_version(), platform_.description()};
+        return {platform_.renderer(), platform_.gl_version(), platform_.description(),
+                readback_.summary()};
     }
 
     std::expected<std::uint64_t, std::string> prepare(const DatasetLease& dataset) override {

@@ -459,6 +459,13 @@ ServerMetrics::ServerMetrics()
       cpu_bytes(must(registry.gauge("tensorcast_cpu_bytes", "CPU memory held by datasets."))),
       loads_total(must(registry.counter_family("tensorcast_loads_total",
                                                "Dataset loads, by result.", "result"))),
-      process_start_time_seconds(start_time(registry)) {}
+      process_start_time_seconds(start_time(registry)),
+      frames_replaced_total(must(registry.counter(
+          "tensorcast_frames_replaced_total",
+          "Stream frames dropped from a send queue because a newer frame replaced them."))),
+      render_queue(
+          must(registry.gauge("tensorcast_render_queue", "Jobs waiting for the render thread."))),
+      encode_queue(
+          must(registry.gauge("tensorcast_encode_queue", "Frames waiting for an encoder."))) {}
 
 }  // namespace tc

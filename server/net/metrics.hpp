@@ -211,6 +211,9 @@ struct ServerMetrics {
     Gauge& cpu_bytes;                   // tensorcast_cpu_bytes
     CounterFamily& loads_total;         // tensorcast_loads_total{result}
     Gauge& process_start_time_seconds;  // process_start_time_seconds (Unix time, set here)
+    Counter& frames_replaced_total;     // stream frames replaced in a queue by a newer one
+    Gauge& render_queue;                // jobs waiting for the render thread
+    Gauge& encode_queue;                // frames waiting for an encoder
 
     std::string render() const { return registry.render(); }
 };

@@ -13,7 +13,7 @@ namespace {
 class CpuReferenceBackend final : public RenderBackend {
   public:
     BackendInfo info() const override {
-        return {"tensorcast CPU reference ray caster (double precision)", "", "cpu"};
+        return {"tensorcast CPU reference ray caster (double precision)", "", "cpu", "none (CPU)"};
     }
     std::expected<std::uint64_t, std::string> prepare(const DatasetLease&) override { return 0; }
     std::expected<Image, std::string> render(const DatasetLease& dataset,
@@ -45,8 +45,14 @@ std::unique_ptr<RenderBackend> make_cpu_reference_backend() {
 }
 
 std::expected<std::unique_ptr<RenderService>, std::string> RenderService::start(
-    BackendFactory factory, DatasetStore& store) {
+    BackendFactory factory, DatasetStore& store, unsigned encoder_threads) {
     std::unique_ptr<RenderService> svc(new RenderService(store));
+    if (encoder_threads == 0) {
+        const unsigned cores = std::max(1u, std::thread::hardware_concurrency());
+        encoder_threads = std::max(1u, cores - 1);
+    }
+    for (unsigned i = 0; i < encoder_threads; ++i)
+        svc->encoders_.emplace_back([self = svc.get()] { self->encode_loop(); });
     std::promise<std::string> ready;
     auto started = ready.get_future();
     RenderService* self = svc.get();
@@ -55,6 +61,7 @@ std::expected<std::unique_ptr<RenderService>, std::string> RenderService::start(
     std::string failure = started.get();
     if (!failure.empty()) {
         svc->thread_.join();
+        svc->stop();
         return std::unexpected(failure);
     }
     return svc;
@@ -98,6 +105,7 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
         }
         try {
             job(*backend);
+            gpu_bytes_ = backend->resident_bytes();
         } catch (const std::exception& e) {
             log_error("render thread: a job failed: {}", e.what());
         } catch (...) {
@@ -160,52 +168,174 @@ void RenderService::load(std::string dataset_id, LoadProgress progress, LoadDone
         });
 }
 
+void RenderService::post_encode(std::function<void()> job) {
+    {
+        std::lock_guard lock(encode_mutex_);
+        if (encode_stopping_)
+            return;
+        encode_jobs_.push_back(std::move(job));
+    }
+    encode_cv_.notify_one();
+}
+
+void RenderService::encode_loop() {
+    for (;;) {
+        std::function<void()> job;
+        {
+            std::unique_lock lock(encode_mutex_);
+            encode_cv_.wait(lock, [&] { return encode_stopping_ || !encode_jobs_.empty(); });
+            if (encode_stopping_)
+                return;
+            job = std::move(encode_jobs_.front());
+            encode_jobs_.pop_front();
+        }
+        try {
+            job();
+        } catch (const std::exception& e) {
+            log_error("encoder thread: a job failed: {}", e.what());
+        } catch (...) {
+            log_error("encoder thread: a job failed with an unknown exception");
+        }
+    }
+}
+
+std::size_t RenderService::queued_renders() const {
+    std::lock_guard lock(mutex_);
+    return jobs_.size();
+}
+
+std::size_t RenderService::queued_encodes() const {
+    std::lock_guard lock(encode_mutex_);
+    return encode_jobs_.size();
+}
+
 namespace {
 
-std::expected<std::vector<std::uint8_t>, protocol::ProtocolError> render_frame(
-    RenderBackend& backend, const RenderService::FrameRequest& req) {
-    const auto& sc = req.scene;
-    const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
-    const protocol::Camera camera =
-        sc.camera ? *sc.camera
-                  : frame_box(req.dataset->content_lo, req.dataset->content_hi, aspect);
-    BackendTimings t;
-    auto img = backend.render(req.dataset, sc, camera, t);
-    if (!img)
-        return std::unexpected(error(protocol::ErrorCode::render_failed, img.error()));
+/// Encodes `image` into a complete frame message; runs on an encoder thread.
+std::expected<RenderService::FrameResult, protocol::ProtocolError> encode_frame_job(
+    std::shared_ptr<const Image> image, protocol::FrameHeader h,
+    const RenderService::FrameSpec& spec, RenderService::Clock::time_point arrival,
+    bool keep_image) {
     const auto t0 = std::chrono::steady_clock::now();
-    auto bytes = encode_image(*img, req.encode);
+    auto bytes = encode_image(*image, spec.encode);
     const double encode_ms = ms_since(t0);
     if (!bytes)
         return std::unexpected(error(protocol::ErrorCode::render_failed, bytes.error()));
-    protocol::FrameHeader h;
-    h.frame_number = req.frame_number;
-    h.state_seq = req.state_seq;
-    h.request_seq = req.request_seq;
-    h.width = static_cast<std::uint32_t>(img->width);
-    h.height = static_cast<std::uint32_t>(img->height);
-    h.encoding = req.encode.encoding;
-    h.lossless = req.encode.encoding == protocol::Encoding::png;
-    h.render_ms = static_cast<float>(t.render_ms);
-    h.readback_ms = static_cast<float>(t.readback_ms);
+    h.encoding = spec.encode.encoding;
+    h.lossless = spec.encode.encoding == protocol::Encoding::png;
+    h.subsampled = !h.lossless && spec.encode.subsampling == Subsampling::s420;
+    h.streamed = spec.streamed;
+    h.level = spec.level;
+    h.request_seq = spec.request_seq;
     h.encode_ms = static_cast<float>(encode_ms);
-    return protocol::encode_frame(h, *bytes);
+    h.server_ms = static_cast<float>(ms_since(arrival));
+    RenderService::FrameResult r;
+    r.message = protocol::encode_frame(h, *bytes);
+    h.payload_size = static_cast<std::uint32_t>(bytes->size());
+    r.header = h;
+    if (keep_image)
+        r.image = std::move(image);
+    return r;
 }
 
 }  // namespace
 
+void RenderService::render_now(RenderBackend& backend, const Snapshot& state, const FrameSpec& spec,
+                               bool keep_image, std::weak_ptr<const void> owner, FrameDone done) {
+    const double queue_ms =
+        std::chrono::duration<double, std::milli>(Clock::now() - state.arrival).count();
+    protocol::Scene sc = state.scene;
+    if (spec.preset)
+        sc.quality = protocol::preset_quality(*spec.preset);
+    const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
+    const protocol::Camera camera =
+        sc.camera ? *sc.camera
+                  : frame_box(state.dataset->content_lo, state.dataset->content_hi, aspect);
+    BackendTimings t;
+    auto img = [&]() -> std::expected<Image, std::string> {
+        try {
+            return backend.render(state.dataset, sc, camera, t);
+        } catch (const std::exception& e) {
+            return std::unexpected(std::string(e.what()));
+        }
+    }();
+    if (!img) {
+        done(std::unexpected(error(protocol::ErrorCode::render_failed, img.error())));
+        return;
+    }
+    protocol::FrameHeader h;
+    h.state_seq = state.state_seq;
+    h.width = static_cast<std::uint32_t>(img->width);
+    h.height = static_cast<std::uint32_t>(img->height);
+    h.render_ms = static_cast<float>(t.render_ms);
+    h.readback_ms = static_cast<float>(t.readback_ms);
+    auto image = std::make_shared<const Image>(std::move(*img));
+    post_encode([image = std::move(image), h, spec, arrival = state.arrival, keep_image, queue_ms,
+                 version = state.version, owner = std::move(owner),
+                 done = std::move(done)]() mutable {
+        if (owner.expired())
+            return;
+        auto r = encode_frame_job(std::move(image), h, spec, arrival, keep_image);
+        if (r) {
+            r->queue_ms = queue_ms;
+            r->version = version;
+        }
+        done(std::move(r));
+    });
+}
+
 void RenderService::render(FrameRequest req, FrameDone done) {
-    post([req = std::move(req), done = std::move(done)](RenderBackend& backend) {
+    post([this, req = std::move(req), done = std::move(done)](RenderBackend& backend) mutable {
         if (req.owner.expired())
             return;  // nobody is waiting for this frame any more
-        auto result = [&]() -> std::expected<std::vector<std::uint8_t>, protocol::ProtocolError> {
-            try {
-                return render_frame(backend, req);
-            } catch (const std::exception& e) {
-                return std::unexpected(error(protocol::ErrorCode::render_failed, e.what()));
-            }
-        }();
-        done(std::move(result));
+        render_now(backend, req.state, req.spec, req.keep_image, std::move(req.owner),
+                   std::move(done));
+    });
+}
+
+void RenderService::Latest::set(Snapshot s, std::optional<Clock::time_point> motion) {
+    std::lock_guard lock(mutex_);
+    state_ = std::move(s);
+    if (motion)
+        last_motion_ = *motion;
+}
+
+RenderService::Latest::Taken RenderService::Latest::take() const {
+    std::lock_guard lock(mutex_);
+    return {state_, last_motion_};
+}
+
+void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLevels levels,
+                                  std::weak_ptr<const void> owner, FrameDone done) {
+    post([this, latest = std::move(latest), levels = std::move(levels), owner = std::move(owner),
+          done = std::move(done)](RenderBackend& backend) mutable {
+        if (owner.expired())
+            return;
+        auto taken = latest->take();
+        if (!taken.state.dataset) {
+            done(std::unexpected(error(protocol::ErrorCode::no_dataset, "no dataset loaded")));
+            return;
+        }
+        const bool moving = Clock::now() - taken.last_motion < levels.settle;
+        const FrameSpec& spec = moving ? levels.interactive : levels.full;
+        render_now(backend, taken.state, spec, /*keep_image=*/!moving, std::move(owner),
+                   std::move(done));
+    });
+}
+
+void RenderService::encode(std::shared_ptr<const Image> image, protocol::FrameHeader header,
+                           FrameSpec spec, Clock::time_point arrival, std::uint64_t version,
+                           std::weak_ptr<const void> owner, FrameDone done) {
+    post_encode([image = std::move(image), header, spec = std::move(spec), arrival, version,
+                 owner = std::move(owner), done = std::move(done)]() mutable {
+        if (owner.expired())
+            return;
+        header.render_ms = 0.0f;  // nothing was rendered for this frame
+        header.readback_ms = 0.0f;
+        auto r = encode_frame_job(std::move(image), header, spec, arrival, false);
+        if (r)
+            r->version = version;
+        done(std::move(r));
     });
 }
 
@@ -223,6 +353,17 @@ void RenderService::stop() {
     cv_.notify_all();
     if (thread_.joinable() && thread_.get_id() != std::this_thread::get_id()) {
         thread_.join();
+    }
+    std::deque<std::function<void()>> dropped_encodes;
+    {
+        std::lock_guard lock(encode_mutex_);
+        encode_stopping_ = true;
+        dropped_encodes.swap(encode_jobs_);
+    }
+    encode_cv_.notify_all();
+    for (auto& t : encoders_) {
+        if (t.joinable() && t.get_id() != std::this_thread::get_id())
+            t.join();
     }
 }
 

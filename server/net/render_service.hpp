@@ -1,8 +1,12 @@
 #pragma once
-// One render thread that owns the rendering backend (and so the GL context): loads and renders
-// are queued to it and complete through callbacks invoked on that thread. Nothing thrown by a
-// job leaves the thread; it becomes an error result.
+// One render thread that owns the rendering backend (and so the GL context), and a pool of
+// encoder threads: loads and renders are queued to the render thread, which hands each image
+// to the pool and goes on with the next render, so rendering frame N+1 overlaps encoding
+// frame N. Callbacks run on the render thread (loads) or an encoder thread (frames). Nothing
+// thrown by a job leaves its thread; it becomes an error result.
 
+#include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <cstdint>
 #include <deque>
@@ -11,6 +15,7 @@
 #include <future>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -28,6 +33,7 @@ struct BackendInfo {
     std::string renderer;    // GL_RENDERER, or a description of a non-GL backend
     std::string gl_version;  // GL_VERSION, or empty
     std::string platform;    // how the context was obtained
+    std::string readback;    // how frames are read back, and why (measured)
 };
 
 struct BackendTimings {
@@ -61,8 +67,9 @@ std::unique_ptr<RenderBackend> make_cpu_reference_backend();
 class RenderService {
   public:
     /// Starts the thread and creates the backend on it; fails if the backend cannot be made.
-    static std::expected<std::unique_ptr<RenderService>, std::string> start(BackendFactory factory,
-                                                                            DatasetStore& store);
+    /// `encoder_threads` encode frames (0: one per core beyond the render thread, at least 1).
+    static std::expected<std::unique_ptr<RenderService>, std::string> start(
+        BackendFactory factory, DatasetStore& store, unsigned encoder_threads = 0);
     ~RenderService();
     RenderService(const RenderService&) = delete;
     RenderService& operator=(const RenderService&) = delete;
@@ -80,23 +87,95 @@ class RenderService {
     /// empty), then the render thread makes it resident ("upload") and calls `done`.
     void load(std::string dataset_id, LoadProgress progress, LoadDone done);
 
-    struct FrameRequest {
+    using Clock = std::chrono::steady_clock;
+
+    /// The state a frame shows.
+    struct Snapshot {
         std::shared_ptr<const Dataset> dataset;
         protocol::Scene scene;
         std::uint64_t state_seq = 0;
-        std::uint64_t request_seq = 0;
-        std::uint64_t frame_number = 0;
+        /// When the newest input this state contains arrived (for server_ms).
+        Clock::time_point arrival{};
+        /// The connection's own count of changes to what it shows (updates, loads, stream
+        /// starts): tells a stream which state a finished frame shows.
+        std::uint64_t version = 0;
+    };
+
+    /// How a frame is made: the ladder step, the quality preset it forces (if any) and the
+    /// encoding.
+    struct FrameSpec {
+        protocol::Level level = protocol::Level::full;
+        std::optional<protocol::Preset> preset;  // replaces the scene's quality knobs
         EncodeOptions encode;
+        bool streamed = false;
+        std::uint64_t request_seq = 0;
+    };
+
+    struct FrameResult {
+        /// Header + encoded image, ready to send; the frame number is set when it is sent.
+        std::vector<std::uint8_t> message;
+        protocol::FrameHeader header;
+        double queue_ms = 0.0;      // from arrival to the start of rendering
+        std::uint64_t version = 0;  // Snapshot::version of the state shown
+        /// The rendered pixels, kept when the request asked (to encode them again, lossless).
+        std::shared_ptr<const Image> image;
+    };
+    /// Every job calls `done` exactly once (on an encoder thread), unless its owner expired
+    /// first or the service stopped.
+    using FrameDone = std::function<void(std::expected<FrameResult, protocol::ProtocolError>)>;
+
+    struct FrameRequest {
+        Snapshot state;
+        FrameSpec spec;
+        bool keep_image = false;
         /// When this has expired (the requesting connection is gone) the job is skipped.
         std::weak_ptr<const void> owner;
     };
-    /// `done` receives the complete binary frame message (header + encoded image). Every job
-    /// calls `done` exactly once, unless its owner expired first or the service stopped.
-    using FrameDone =
-        std::function<void(std::expected<std::vector<std::uint8_t>, protocol::ProtocolError>)>;
+    /// Renders `state` as `spec` says.
     void render(FrameRequest request, FrameDone done);
 
-    /// Stops the thread; queued jobs are dropped (their callbacks are never called).
+    /// The newest state of a stream, written by its connection and read by the render thread
+    /// when a stream frame starts, so a frame that waited in the queue still shows the newest
+    /// state, and the level is chosen then: interactive while updates arrive, full once
+    /// `settle` has passed since the last one.
+    class Latest {
+      public:
+        void set(Snapshot s, std::optional<Clock::time_point> motion);
+        struct Taken {
+            Snapshot state;
+            Clock::time_point last_motion{};
+        };
+        Taken take() const;
+
+      private:
+        mutable std::mutex mutex_;
+        Snapshot state_;
+        Clock::time_point last_motion_{};
+    };
+    struct StreamLevels {
+        FrameSpec interactive;  // its preset and encoding
+        FrameSpec full;
+        std::chrono::milliseconds settle{150};
+    };
+    /// A stream frame: at its start, takes the newest state from `latest` and renders it at
+    /// `levels.interactive` when the last motion is more recent than `levels.settle`, else at
+    /// `levels.full` (keeping the image for a lossless encode).
+    void render_stream(std::shared_ptr<const Latest> latest, StreamLevels levels,
+                       std::weak_ptr<const void> owner, FrameDone done);
+
+    /// Encodes pixels already rendered (the lossless step of a still stream); `header` gives
+    /// what the frame shows.
+    void encode(std::shared_ptr<const Image> image, protocol::FrameHeader header, FrameSpec spec,
+                Clock::time_point arrival, std::uint64_t version, std::weak_ptr<const void> owner,
+                FrameDone done);
+
+    /// Device bytes the backend holds (updated after every job on the render thread).
+    std::uint64_t gpu_bytes() const { return gpu_bytes_.load(); }
+    /// Jobs waiting for the render thread and for the encoders.
+    std::size_t queued_renders() const;
+    std::size_t queued_encodes() const;
+
+    /// Stops the threads; queued jobs are dropped (their callbacks are never called).
     void stop();
 
   private:
@@ -110,14 +189,26 @@ class RenderService {
     };
     std::shared_ptr<Link> link_ = std::make_shared<Link>();
     void post(std::function<void(RenderBackend&)> job);
+    void post_encode(std::function<void()> job);
+    void encode_loop();
+    /// On the render thread: renders, then queues the encoding.
+    void render_now(RenderBackend& backend, const Snapshot& state, const FrameSpec& spec,
+                    bool keep_image, std::weak_ptr<const void> owner, FrameDone done);
 
     DatasetStore& store_;
     BackendInfo info_;
-    std::mutex mutex_;
+    mutable std::mutex mutex_;
     std::condition_variable cv_;
     std::deque<std::function<void(RenderBackend&)>> jobs_;
     bool stopping_ = false;
     std::thread thread_;
+    std::atomic<std::uint64_t> gpu_bytes_{0};
+
+    mutable std::mutex encode_mutex_;
+    std::condition_variable encode_cv_;
+    std::deque<std::function<void()>> encode_jobs_;
+    bool encode_stopping_ = false;
+    std::vector<std::thread> encoders_;
 };
 
 }  // namespace tc

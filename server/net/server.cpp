@@ -1,24 +1,33 @@
 #include "net/server.hpp"
 
 #include <fmt/format.h>
+#include <algorithm>
 #include <atomic>
 #include <charconv>
 #include <chrono>
 #include <deque>
+#include <mutex>
 #include <variant>
 
 #include <boost/asio/dispatch.hpp>
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/ip/tcp.hpp>
 #include <boost/asio/post.hpp>
+#include <boost/asio/ssl.hpp>
 #include <boost/asio/steady_timer.hpp>
 #include <boost/asio/strand.hpp>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
+#include <boost/beast/ssl.hpp>
 #include <boost/beast/websocket.hpp>
+#include <boost/beast/websocket/ssl.hpp>
 
 #include "core/log.hpp"
+#include "net/auth.hpp"
+#include "net/metrics.hpp"
+#include "net/rate_limit.hpp"
 #include "net/render_service.hpp"
+#include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 #include "tensorcast/protocol/scene.hpp"
 
@@ -28,42 +37,174 @@ namespace beast = boost::beast;
 namespace http = beast::http;
 namespace websocket = beast::websocket;
 namespace asio = boost::asio;
+namespace ssl = asio::ssl;
 using tcp = asio::ip::tcp;
 using nlohmann::json;
+using Clock = std::chrono::steady_clock;
 
 namespace {
 
-class Session : public std::enable_shared_from_this<Session> {
+/// What the server's registry of live connections needs from one.
+class Connection {
   public:
-    Session(tcp::socket&& socket, RenderService& renderer, const ServerConfig& config,
-            std::shared_ptr<std::atomic<std::size_t>> connections)
-        : connections_(std::move(connections)),
+    virtual ~Connection() = default;
+    /// Posted to the connection's strand.
+    virtual void begin_shutdown(std::chrono::milliseconds grace) = 0;
+};
+
+std::string_view message_type(const protocol::ClientMessage& m) {
+    static constexpr std::string_view names[] = {
+#define TC_X(name, type) #name,
+        TC_CLIENT_MESSAGES(TC_X)
+#undef TC_X
+            "none"};
+    return names[m.index()];
+}
+
+double ms_between(Clock::time_point a, Clock::time_point b) {
+    return std::chrono::duration<double, std::milli>(b - a).count();
+}
+
+}  // namespace
+
+/// Shared by the acceptor and every connection.
+struct ServerShared {
+    ServerConfig config;
+    RenderService* renderer = nullptr;
+    std::atomic<std::size_t> connections{0};
+    std::atomic<std::size_t> sessions{0};  // connections that said hello
+    Clock::time_point started = Clock::now();
+
+    std::mutex registry_mutex;
+    std::vector<std::weak_ptr<Connection>> registry;
+    void add(std::weak_ptr<Connection> c) {
+        std::lock_guard lock(registry_mutex);
+        std::erase_if(registry, [](const auto& w) { return w.expired(); });
+        registry.push_back(std::move(c));
+    }
+    std::vector<std::shared_ptr<Connection>> live() {
+        std::lock_guard lock(registry_mutex);
+        std::vector<std::shared_ptr<Connection>> out;
+        for (auto& w : registry) {
+            if (auto s = w.lock())
+                out.push_back(std::move(s));
+        }
+        return out;
+    }
+};
+
+namespace {
+
+/// The HTTP side of a connection, before (or instead of) the WebSocket: /healthz, /metrics.
+std::string health_json(ServerShared& shared) {
+    json j{{"status", "ok"},
+           {"uptime_s", ms_between(shared.started, Clock::now()) / 1000.0},
+           {"connections", shared.connections.load()},
+           {"sessions", shared.sessions.load()}};
+    return j.dump() + "\n";
+}
+
+void refresh_gauges(ServerShared& shared) {
+    auto& m = shared.config.metrics;
+    if (!m || !shared.renderer)
+        return;
+    m->connections.set(static_cast<double>(shared.connections.load()));
+    m->sessions.set(static_cast<double>(shared.sessions.load()));
+    m->gpu_bytes.set(static_cast<double>(shared.renderer->gpu_bytes()));
+    const auto usage = shared.renderer->store().usage();
+    m->cpu_bytes.set(static_cast<double>(usage.cpu_bytes));
+    m->datasets_resident.set(static_cast<double>(usage.resident));
+    m->render_queue.set(static_cast<double>(shared.renderer->queued_renders()));
+    m->encode_queue.set(static_cast<double>(shared.renderer->queued_encodes()));
+}
+
+/// One client connection. `Stream` is beast::tcp_stream (ws://) or
+/// beast::ssl_stream<beast::tcp_stream> (wss://).
+template <class Stream>
+class Session : public Connection, public std::enable_shared_from_this<Session<Stream>> {
+    static constexpr bool kTls = !std::is_same_v<Stream, beast::tcp_stream>;
+
+  public:
+    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared) requires(!kTls)
+        : shared_(std::move(shared)),
+          config_(shared_->config),
+          renderer_(*shared_->renderer),
           ws_(std::move(socket)),
-          renderer_(renderer),
-          config_(config),
+          deadline_(ws_.get_executor()),
+          settle_timer_(ws_.get_executor()),
+          bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
           doc_(protocol::default_scene_json()) {
-        beast::error_code ec;
-        auto ep = ws_.next_layer().socket().remote_endpoint(ec);
-        peer_ = ec ? std::string("?") : fmt::format("{}:{}", ep.address().to_string(), ep.port());
+        init_peer();
+    }
+    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared,
+            ssl::context& tls) requires(kTls)
+        : shared_(std::move(shared)),
+          config_(shared_->config),
+          renderer_(*shared_->renderer),
+          ws_(std::move(socket), tls),
+          deadline_(ws_.get_executor()),
+          settle_timer_(ws_.get_executor()),
+          bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
+          doc_(protocol::default_scene_json()) {
+        init_peer();
+    }
+    ~Session() override {
+        --shared_->connections;
+        if (hello_)
+            --shared_->sessions;
     }
 
     void run() {
+        ++shared_->connections;
         asio::dispatch(ws_.get_executor(),
-                       beast::bind_front_handler(&Session::read_http, shared_from_this()));
+                       beast::bind_front_handler(&Session::start, this->shared_from_this()));
+    }
+
+    void begin_shutdown(std::chrono::milliseconds grace) override {
+        asio::post(ws_.get_executor(),
+                   [self = this->shared_from_this(), grace] { self->on_shutdown(grace); });
     }
 
   private:
+    enum class Kind { control, reply_frame, stream_frame };
     struct Outgoing {
-        bool text;
-        bool frame;  // counts against renders_in_flight_ until written
-        std::shared_ptr<const std::vector<std::uint8_t>> bytes;
+        Kind kind;
+        std::shared_ptr<std::vector<std::uint8_t>> bytes;
     };
 
+    void init_peer() {
+        beast::error_code ec;
+        auto ep = beast::get_lowest_layer(ws_).socket().remote_endpoint(ec);
+        peer_ = ec ? std::string("?") : fmt::format("{}:{}", ep.address().to_string(), ep.port());
+    }
+
+    // ---- HTTP and the upgrade ------------------------------------------------------------
+
+    void start() {
+        beast::get_lowest_layer(ws_).expires_after(config_.http_timeout);
+        if constexpr (kTls) {
+            ws_.next_layer().async_handshake(
+                ssl::stream_base::server,
+                beast::bind_front_handler(&Session::on_tls, this->shared_from_this()));
+        } else {
+            read_http();
+        }
+    }
+
+    void on_tls(beast::error_code ec) {
+        if (ec) {
+            log_debug("{}: TLS handshake: {}", peer_, ec.message());
+            return;
+        }
+        read_http();
+    }
+
     void read_http() {
-        beast::get_lowest_layer(ws_).expires_after(std::chrono::seconds(30));
-        request_.body_limit(8 * 1024);
-        http::async_read(ws_.next_layer(), buffer_, request_,
-                         beast::bind_front_handler(&Session::on_http, shared_from_this()));
+        parser_.emplace();
+        parser_->body_limit(8 * 1024);
+        parser_->header_limit(16 * 1024);
+        http::async_read(ws_.next_layer(), buffer_, *parser_,
+                         beast::bind_front_handler(&Session::on_http, this->shared_from_this()));
     }
 
     void on_http(beast::error_code ec, std::size_t) {
@@ -71,12 +212,28 @@ class Session : public std::enable_shared_from_this<Session> {
             log_debug("{}: HTTP read: {}", peer_, ec.message());
             return;
         }
-        const auto& req = request_.get();
-        const std::string_view target(req.target().data(), req.target().size());
-        if (!websocket::is_upgrade(req) || target != protocol::kWebSocketPath) {
-            reject(target != protocol::kWebSocketPath ? http::status::not_found
-                                                      : http::status::upgrade_required,
-                   fmt::format("tensorcast speaks WebSocket at {}\n", protocol::kWebSocketPath));
+        const auto& req = parser_->get();
+        std::string_view target(req.target().data(), req.target().size());
+        if (auto q = target.find('?'); q != std::string_view::npos)
+            target = target.substr(0, q);
+        if (target == "/healthz" && !websocket::is_upgrade(req)) {
+            respond(http::status::ok, "application/json", health_json(*shared_));
+            return;
+        }
+        if (target == "/metrics" && !websocket::is_upgrade(req)) {
+            serve_metrics(req);
+            return;
+        }
+        if (target != protocol::kWebSocketPath) {
+            respond(http::status::not_found, "text/plain",
+                    fmt::format("tensorcast speaks WebSocket at {}, and serves /healthz and "
+                                "/metrics\n",
+                                protocol::kWebSocketPath));
+            return;
+        }
+        if (!websocket::is_upgrade(req)) {
+            respond(http::status::upgrade_required, "text/plain",
+                    fmt::format("tensorcast speaks WebSocket at {}\n", protocol::kWebSocketPath));
             return;
         }
         beast::get_lowest_layer(ws_).expires_never();
@@ -86,21 +243,56 @@ class Session : public std::enable_shared_from_this<Session> {
                 res.set(http::field::server, name);
             }));
         ws_.read_message_max(protocol::kMaxMessageBytes);
-        ws_.async_accept(req, beast::bind_front_handler(&Session::on_accept, shared_from_this()));
+        ws_.async_accept(req,
+                         beast::bind_front_handler(&Session::on_accept, this->shared_from_this()));
     }
 
-    void reject(http::status status, std::string body) {
+    void serve_metrics(const http::request<http::string_body>& req) {
+        if (!config_.metrics) {
+            respond(http::status::not_found, "text/plain", "metrics are off\n");
+            return;
+        }
+        if (config_.tokens) {
+            // Scrapers send "Authorization: Bearer <token>"; only an admin token may read.
+            const auto field = req[http::field::authorization];
+            const std::string_view auth(field.data(), field.size());
+            constexpr std::string_view bearer = "Bearer ";
+            std::optional<Identity> who;
+            if (auth.size() > bearer.size() && auth.substr(0, bearer.size()) == bearer) {
+                who = config_.tokens->authenticate(
+                    std::string_view(auth.data() + bearer.size(), auth.size() - bearer.size()));
+            }
+            if (!who) {
+                respond(http::status::unauthorized, "text/plain",
+                        "GET /metrics needs \"Authorization: Bearer <admin token>\"\n");
+                return;
+            }
+            if (!role_allows(who->role, Role::admin)) {
+                respond(http::status::forbidden, "text/plain",
+                        fmt::format("{} is a {}; GET /metrics needs an admin token\n", who->name,
+                                    to_string(who->role)));
+                return;
+            }
+        }
+        refresh_gauges(*shared_);
+        respond(http::status::ok, "text/plain; version=0.0.4; charset=utf-8",
+                config_.metrics->render());
+    }
+
+    void respond(http::status status, std::string_view type, std::string body) {
         auto res = std::make_shared<http::response<http::string_body>>(status, 11);
         res->set(http::field::server, config_.server_name);
-        res->set(http::field::content_type, "text/plain");
+        res->set(http::field::content_type, std::string(type));
+        if (status == http::status::unauthorized)
+            res->set(http::field::www_authenticate, "Bearer");
         res->body() = std::move(body);
         res->prepare_payload();
         res->keep_alive(false);
         http::async_write(ws_.next_layer(), *res,
-                          [self = shared_from_this(), res](beast::error_code, std::size_t) {
+                          [self = this->shared_from_this(), res](beast::error_code, std::size_t) {
                               beast::error_code ignored;
-                              self->ws_.next_layer().socket().shutdown(tcp::socket::shutdown_send,
-                                                                       ignored);
+                              beast::get_lowest_layer(self->ws_).socket().shutdown(
+                                  tcp::socket::shutdown_send, ignored);
                           });
     }
 
@@ -109,50 +301,138 @@ class Session : public std::enable_shared_from_this<Session> {
             log_debug("{}: WebSocket handshake: {}", peer_, ec.message());
             return;
         }
-        log_info("{}: connected", peer_);
+        log_info("{}: connected{}", peer_, kTls ? " (TLS)" : "");
         buffer_.consume(buffer_.size());
+        parser_.reset();
+        last_rx_ = Clock::now();
+        arm_deadline(config_.hello_timeout);
         do_read();
     }
 
+    // ---- timeouts --------------------------------------------------------------------------
+
+    void arm_deadline(std::chrono::milliseconds after) {
+        deadline_.expires_after(after);
+        deadline_.async_wait(
+            beast::bind_front_handler(&Session::on_deadline, this->shared_from_this()));
+    }
+
+    void on_deadline(beast::error_code ec) {
+        if (ec || closing_)
+            return;
+        const auto now = Clock::now();
+        if (!hello_) {
+            fatal(
+                {protocol::ErrorCode::timeout,
+                 fmt::format("no hello within {} ms of connecting", config_.hello_timeout.count()),
+                 std::nullopt,
+                 {}});
+            return;
+        }
+        const auto idle = now - last_rx_;
+        if (idle >= config_.idle_timeout) {
+            fatal({protocol::ErrorCode::timeout,
+                   fmt::format("no message for {} s; the connection was idle too long",
+                               config_.idle_timeout.count() / 1000),
+                   std::nullopt,
+                   {}});
+            return;
+        }
+        arm_deadline(
+            std::chrono::duration_cast<std::chrono::milliseconds>(config_.idle_timeout - idle) +
+            std::chrono::milliseconds(1));
+    }
+
+    // ---- reading ---------------------------------------------------------------------------
+
     void do_read() {
-        ws_.async_read(buffer_, beast::bind_front_handler(&Session::on_read, shared_from_this()));
+        ws_.async_read(buffer_,
+                       beast::bind_front_handler(&Session::on_read, this->shared_from_this()));
     }
 
     void on_read(beast::error_code ec, std::size_t) {
         if (ec) {
             if (ec == websocket::error::message_too_big) {
-                log_warn("{}: message over {} bytes, connection closed", peer_,
+                log_warn("{}: message over {} bytes, connection closed (1009)", peer_,
                          protocol::kMaxMessageBytes);
             } else if (ec != websocket::error::closed) {
                 log_debug("{}: read: {}", peer_, ec.message());
             }
             log_info("{}: disconnected", peer_);
+            closing_ = true;
+            beast::error_code ignored;
+            deadline_.cancel();
+            settle_timer_.cancel();
             return;
         }
         const bool text = ws_.got_text();
-        const std::string message = beast::buffers_to_string(buffer_.data());
+        std::string message = beast::buffers_to_string(buffer_.data());
         buffer_.consume(buffer_.size());
-        if (!text) {
-            send_error({protocol::ErrorCode::bad_message,
-                        "binary messages are not accepted from clients; send JSON text",
-                        std::nullopt,
-                        {}});
-        } else {
-            try {
-                handle(message);
-            } catch (const std::exception& e) {
-                log_error("{}: while handling a message: {}", peer_, e.what());
-                send_error({protocol::ErrorCode::internal, e.what(), std::nullopt, {}});
+        const auto now = Clock::now();
+        last_rx_ = now;
+        if (!closing_ && !closing_after_flush_) {
+            if (admit(now)) {
+                if (!text) {
+                    send_error({protocol::ErrorCode::bad_message,
+                                "binary messages are not accepted from clients; send JSON text",
+                                std::nullopt,
+                                {}});
+                } else {
+                    try {
+                        handle(std::move(message));
+                    } catch (const std::exception& e) {
+                        log_error("{}: while handling a message: {}", peer_, e.what());
+                        send_error({protocol::ErrorCode::internal, e.what(), std::nullopt, {}});
+                    }
+                }
             }
         }
         if (!closing_)
             do_read();
     }
 
-    void handle(const std::string& text) {
+    /// The rate limit: a message over it is dropped with `rate_limited` (at most 4 such
+    /// replies a second); a connection over it for `flood_after` is closed.
+    bool admit(Clock::time_point now) {
+        if (bucket_.try_take(now))
+            return true;
+        if (config_.metrics)
+            config_.metrics->rate_limited_total.inc();
+        // An episode of dropping lasts while drops come less than a second apart.
+        if (!over_since_ || now - last_drop_ > std::chrono::seconds(1))
+            over_since_ = now;
+        last_drop_ = now;
+        if (now - *over_since_ >= config_.flood_after) {
+            fatal({protocol::ErrorCode::flood,
+                   fmt::format("over the rate limit ({} messages/s, burst {}) for {} s",
+                               config_.rate_per_s, config_.rate_burst,
+                               config_.flood_after.count() / 1000.0),
+                   std::nullopt,
+                   {}});
+            return false;
+        }
+        if (now - last_rate_error_ >= std::chrono::milliseconds(250)) {
+            last_rate_error_ = now;
+            send_error({protocol::ErrorCode::rate_limited,
+                        fmt::format("over the rate limit of {} messages/s (burst {}): messages "
+                                    "are dropped until the rate falls",
+                                    config_.rate_per_s, config_.rate_burst),
+                        std::nullopt,
+                        {}});
+        }
+        return false;
+    }
+
+    void handle(std::string text) {
         // While a load is in flight, later messages wait for it, so replies keep the order of
         // the requests (a render after a load renders the new dataset, a second load wins).
+        // Acknowledgements never wait: they only release frames.
         if (load_pending_) {
+            auto parsed = protocol::parse_client_message(text);
+            if (parsed && std::holds_alternative<protocol::Ack>(*parsed)) {
+                on_message(std::get<protocol::Ack>(*parsed));
+                return;
+            }
             if (held_.size() >= kMaxHeldMessages) {
                 send_error({protocol::ErrorCode::busy,
                             fmt::format("a load is in progress and {} messages already wait for it",
@@ -161,7 +441,7 @@ class Session : public std::enable_shared_from_this<Session> {
                             {}});
                 return;
             }
-            held_.push_back(text);
+            held_.push_back(std::move(text));
             return;
         }
         dispatch(text);
@@ -169,7 +449,7 @@ class Session : public std::enable_shared_from_this<Session> {
 
     void load_finished() {
         load_pending_ = false;
-        while (!load_pending_ && !held_.empty() && !closing_) {
+        while (!load_pending_ && !held_.empty() && !closing_ && !closing_after_flush_) {
             const std::string text = std::move(held_.front());
             held_.pop_front();
             try {
@@ -187,10 +467,14 @@ class Session : public std::enable_shared_from_this<Session> {
             send_error(parsed.error());
             return;
         }
+        if (config_.metrics)
+            config_.metrics->messages_in_total.with(std::string(message_type(*parsed))).inc();
         std::visit([this](auto& m) { on_message(m); }, *parsed);
     }
 
     void on_message(std::monostate&) {}
+
+    // ---- hello: version, token, capabilities -------------------------------------------------
 
     void on_message(protocol::Hello& h) {
         if (h.protocol != protocol::kProtocolVersion) {
@@ -200,14 +484,66 @@ class Session : public std::enable_shared_from_this<Session> {
                         std::nullopt, "protocol"});
             return;
         }
-        hello_ = true;
+        if (!hello_) {
+            if (config_.tokens) {
+                std::optional<Identity> who;
+                if (h.token)
+                    who = config_.tokens->authenticate(*h.token);
+                if (!who) {
+                    log_warn("{}: hello with {} token; closing (4001)", peer_,
+                             h.token ? "an unknown" : "no");
+                    fatal({protocol::ErrorCode::unauthorized,
+                           h.token ? "the token is not valid"
+                                   : "this server needs a token: send hello.token",
+                           std::nullopt, "token"});
+                    return;
+                }
+                user_ = who->name;
+                role_ = who->role;
+            } else {
+                user_ = "anonymous";
+                role_ = Role::admin;  // an open server (loopback only)
+            }
+            client_ = h.client;
+            hello_ = true;
+            ++shared_->sessions;
+            arm_deadline(config_.idle_timeout);
+        }
+        if (h.accept) {
+            accept_png_ = std::ranges::find(*h.accept, protocol::Encoding::png) != h.accept->end();
+            accept_jpeg_ =
+                std::ranges::find(*h.accept, protocol::Encoding::jpeg) != h.accept->end();
+        }
         protocol::Welcome w;
         w.server = config_.server_name;
         w.renderer = renderer_.info().renderer;
         w.gl_version = renderer_.info().gl_version;
         w.datasets = renderer_.store().list();
+        w.user = user_;
+        w.role = std::string(to_string(role_));
+        auto& c = w.capabilities;
+        if (accept_jpeg_)
+            c.encodings.push_back(protocol::Encoding::jpeg);
+        if (accept_png_)
+            c.encodings.push_back(protocol::Encoding::png);
+        c.features = {"merge_patch", "render", "stream", "ack", "ladder", "progress"};
+        if (accept_png_)
+            c.features.push_back("lossless");
+        if (kTls)
+            c.features.push_back("tls");
+        c.max_message_bytes = protocol::kMaxMessageBytes;
+        c.max_frames_in_flight = static_cast<int>(config_.max_frames_in_flight);
+        c.max_renders_in_flight = static_cast<int>(config_.max_renders_in_flight);
+        c.rate_per_s = config_.rate_per_s;
+        c.rate_burst = config_.rate_burst;
+        c.idle_timeout_s = static_cast<double>(config_.idle_timeout.count()) / 1000.0;
+        c.settle_ms = static_cast<int>(config_.settle.count());
+        c.interactive_preset = std::string(protocol::to_string(config_.interactive_preset));
+        c.interactive_jpeg_quality = config_.interactive_jpeg_quality;
+        c.interactive_subsampled = config_.interactive_subsampled;
+        c.full_jpeg_quality = config_.full_jpeg_quality;
         send_json(protocol::to_json(w));
-        log_info("{}: hello from \"{}\"", peer_, h.client);
+        log_info("{}: hello from \"{}\" as {} ({})", peer_, h.client, user_, to_string(role_));
     }
 
     bool require_hello(std::optional<std::uint64_t> seq) {
@@ -220,9 +556,16 @@ class Session : public std::enable_shared_from_this<Session> {
         return false;
     }
 
+    // ---- load --------------------------------------------------------------------------------
+
     void on_message(protocol::Load& l) {
         if (!require_hello(l.seq))
             return;
+        if (shutting_down_) {
+            send_error(
+                {protocol::ErrorCode::shutting_down, "the server is shutting down", l.seq, {}});
+            return;
+        }
         if (!renderer_.store().contains(l.dataset)) {
             send_error({protocol::ErrorCode::unknown_dataset,
                         fmt::format("no dataset \"{}\"", l.dataset), l.seq, "dataset"});
@@ -230,7 +573,7 @@ class Session : public std::enable_shared_from_this<Session> {
         }
         RenderService::LoadProgress progress;
         if (l.progress) {
-            progress = [weak = weak_from_this(), seq = l.seq, id = l.dataset](
+            progress = [weak = this->weak_from_this(), seq = l.seq, id = l.dataset](
                            std::string_view stage, double fraction) {
                 auto self = weak.lock();
                 if (!self)
@@ -242,19 +585,21 @@ class Session : public std::enable_shared_from_this<Session> {
         }
         load_pending_ = true;
         renderer_.load(l.dataset, std::move(progress),
-                       [weak = weak_from_this(), seq = l.seq](auto result) {
+                       [weak = this->weak_from_this(), seq = l.seq, id = l.dataset](auto result) {
                            auto self = weak.lock();
                            if (!self)
                                return;  // the connection is gone
                            asio::post(self->ws_.get_executor(),
-                                      [self, seq, result = std::move(result)]() mutable {
-                                          self->on_loaded(std::move(result), seq);
+                                      [self, seq, id, result = std::move(result)]() mutable {
+                                          self->on_loaded(std::move(result), seq, id);
                                       });
                        });
     }
 
     void on_loaded(std::expected<RenderService::LoadResult, protocol::ProtocolError> result,
-                   std::optional<std::uint64_t> seq) {
+                   std::optional<std::uint64_t> seq, const std::string& id) {
+        if (config_.metrics)
+            config_.metrics->loads_total.with(result ? "ok" : "failed").inc();
         if (!result) {
             result.error().seq = seq;
             send_error(result.error());
@@ -264,9 +609,17 @@ class Session : public std::enable_shared_from_this<Session> {
             info.gpu_bytes = result->gpu_bytes;
             info.seq = seq;
             send_json(protocol::to_json(info));
+            log_audit("dataset_open", {{"who", user_},
+                                       {"role", std::string(to_string(role_))},
+                                       {"peer", peer_},
+                                       {"client", client_},
+                                       {"dataset", id}});
+            changed(std::nullopt);
         }
         load_finished();
     }
+
+    // ---- update --------------------------------------------------------------------------------
 
     void on_message(protocol::Update& u) {
         if (!require_hello(u.seq))
@@ -288,16 +641,86 @@ class Session : public std::enable_shared_from_this<Session> {
         doc_ = std::move(patched->doc);
         scene_ = patched->scene;
         state_seq_ = u.seq;
+        changed(Clock::now());
+    }
+
+    /// What the connection shows has changed (`motion`: by an update, at that time).
+    void changed(std::optional<Clock::time_point> motion) {
+        const auto now = Clock::now();
+        arrival_ = now;
+        ++version_;
+        if (motion)
+            last_motion_ = *motion;
+        if (dataset_)
+            latest_->set(snapshot(), motion);
+        pump();
+    }
+
+    RenderService::Snapshot snapshot() const {
+        return {dataset_, scene_, state_seq_, arrival_, version_};
+    }
+
+    // ---- render on demand ----------------------------------------------------------------------
+
+    RenderService::FrameSpec level_spec(protocol::Level level) const {
+        RenderService::FrameSpec spec;
+        spec.level = level;
+        if (level == protocol::Level::interactive)
+            spec.preset = config_.interactive_preset;
+        if (level == protocol::Level::lossless || !accept_jpeg_) {
+            spec.encode.encoding = protocol::Encoding::png;
+        } else {
+            spec.encode.encoding = protocol::Encoding::jpeg;
+            const bool moving = level == protocol::Level::interactive;
+            spec.encode.jpeg_quality =
+                moving ? config_.interactive_jpeg_quality : config_.full_jpeg_quality;
+            spec.encode.subsampling =
+                moving && config_.interactive_subsampled ? Subsampling::s420 : Subsampling::s444;
+        }
+        return spec;
     }
 
     void on_message(protocol::Render& r) {
         if (!require_hello(r.seq))
             return;
+        if (shutting_down_) {
+            send_error(
+                {protocol::ErrorCode::shutting_down, "the server is shutting down", r.seq, {}});
+            return;
+        }
         if (!dataset_) {
             send_error({protocol::ErrorCode::no_dataset,
                         "load a dataset (and wait for \"loaded\") before render",
                         r.seq,
                         {}});
+            return;
+        }
+        RenderService::FrameSpec spec;
+        if (r.level) {
+            spec = level_spec(*r.level);
+        } else {
+            spec.encode.encoding = protocol::Encoding::png;
+            spec.level = protocol::Level::lossless;
+        }
+        if (r.encoding) {
+            spec.encode.encoding = *r.encoding;
+            spec.encode.subsampling = spec.level == protocol::Level::interactive
+                                          ? spec.encode.subsampling
+                                          : Subsampling::s444;
+            if (!r.level)
+                spec.level = *r.encoding == protocol::Encoding::png ? protocol::Level::lossless
+                                                                    : protocol::Level::full;
+        }
+        if (r.quality)
+            spec.encode.jpeg_quality = *r.quality;
+        else if (!r.level)
+            spec.encode.jpeg_quality = 90;
+        const bool png = spec.encode.encoding == protocol::Encoding::png;
+        if ((png && !accept_png_) || (!png && !accept_jpeg_)) {
+            send_error({protocol::ErrorCode::bad_field,
+                        fmt::format("this connection's hello.accept does not include {}",
+                                    protocol::to_string(spec.encode.encoding)),
+                        r.seq, r.encoding ? "encoding" : "level"});
             return;
         }
         if (renders_in_flight_ >= config_.max_renders_in_flight) {
@@ -309,16 +732,13 @@ class Session : public std::enable_shared_from_this<Session> {
             return;
         }
         ++renders_in_flight_;
+        spec.request_seq = r.seq.value_or(0);
         RenderService::FrameRequest req;
-        req.dataset = dataset_;
-        req.scene = scene_;
-        req.state_seq = state_seq_;
-        req.request_seq = r.seq.value_or(0);
-        req.frame_number = ++frame_number_;
-        req.encode.encoding = r.encoding;
-        req.encode.jpeg_quality = r.quality;
-        req.owner = weak_from_this();
-        renderer_.render(std::move(req), [weak = weak_from_this(), seq = r.seq](auto result) {
+        req.state = snapshot();
+        req.state.arrival = Clock::now();  // the render request is the input it answers
+        req.spec = spec;
+        req.owner = this->weak_from_this();
+        renderer_.render(std::move(req), [weak = this->weak_from_this(), seq = r.seq](auto result) {
             auto self = weak.lock();
             if (!self)
                 return;  // the connection is gone
@@ -327,91 +747,363 @@ class Session : public std::enable_shared_from_this<Session> {
                     --self->renders_in_flight_;
                     result.error().seq = seq;
                     self->send_error(result.error());
+                    self->maybe_finish_shutdown();
                     return;
                 }
+                self->count_frame(*result, "on_demand");
                 // Still in flight until written: a client that does not read cannot make the
                 // server hold more than max_renders_in_flight frames for it.
-                self->send(false,
-                           std::make_shared<const std::vector<std::uint8_t>>(std::move(*result)),
-                           true);
+                self->send_frame(std::move(result->message), Kind::reply_frame);
             });
         });
     }
 
+    // ---- the stream: quality ladder and flow control --------------------------------------------
+
+    void on_message(protocol::Stream& st) {
+        if (!require_hello(st.seq))
+            return;
+        if (st.lossless && !accept_png_) {
+            send_error({protocol::ErrorCode::bad_field, "stream.lossless needs png in hello.accept",
+                        st.seq, "lossless"});
+            return;
+        }
+        stream_on_ = st.enabled;
+        lossless_ = st.lossless;
+        if (!stream_on_) {
+            settle_timer_.cancel();
+            return;
+        }
+        changed(std::nullopt);  // a stream starts with a frame of the current state
+    }
+
+    void on_message(protocol::Ack& a) {
+        if (!require_hello(std::nullopt))
+            return;
+        if (a.frame > frames_sent_) {
+            send_error({protocol::ErrorCode::bad_field,
+                        fmt::format("ack.frame {} has not been sent (the last frame sent is {})",
+                                    a.frame, frames_sent_),
+                        std::nullopt, "frame"});
+            return;
+        }
+        while (!unacked_.empty() && unacked_.front() <= a.frame)
+            unacked_.pop_front();
+        pump();
+    }
+
+    std::size_t stream_in_flight() const {
+        std::size_t queued = 0;
+        for (const auto& o : queue_)
+            queued += o.kind == Kind::stream_frame ? 1 : 0;
+        return (stream_job_ ? 1 : 0) + queued + unacked_.size();
+    }
+
+    /// Starts the next stream frame when one is due and the flow control allows it.
+    void pump() {
+        if (!stream_on_ || !dataset_ || closing_ || closing_after_flush_ || shutting_down_ ||
+            stream_job_)
+            return;
+        if (stream_in_flight() >= config_.max_frames_in_flight)
+            return;  // an ack will call again
+        const auto now = Clock::now();
+        const bool settled = now - last_motion_ >= config_.settle;
+        if (version_ != shown_version_ ||
+            (shown_level_ == protocol::Level::interactive && settled)) {
+            start_stream_frame();
+            return;
+        }
+        if (shown_level_ == protocol::Level::interactive) {
+            settle_timer_.expires_at(last_motion_ + config_.settle);
+            settle_timer_.async_wait([self = this->shared_from_this()](beast::error_code ec) {
+                if (!ec)
+                    self->pump();
+            });
+            return;
+        }
+        if (shown_level_ == protocol::Level::full && lossless_ && shown_image_ &&
+            shown_header_.encoding != protocol::Encoding::png) {
+            // The still scene's pixels again, lossless: an encode, no render.
+            stream_job_ = true;
+            auto spec = level_spec(protocol::Level::lossless);
+            spec.streamed = true;
+            renderer_.encode(shown_image_, shown_header_, spec, arrival_, shown_version_,
+                             this->weak_from_this(), stream_done_callback());
+            shown_image_.reset();
+        }
+    }
+
+    void start_stream_frame() {
+        stream_job_ = true;
+        RenderService::StreamLevels levels;
+        levels.interactive = level_spec(protocol::Level::interactive);
+        levels.full = level_spec(protocol::Level::full);
+        levels.interactive.streamed = levels.full.streamed = true;
+        levels.settle = config_.settle;
+        renderer_.render_stream(latest_, std::move(levels), this->weak_from_this(),
+                                stream_done_callback());
+    }
+
+    RenderService::FrameDone stream_done_callback() {
+        return [weak = this->weak_from_this()](auto result) {
+            auto self = weak.lock();
+            if (!self)
+                return;
+            asio::post(self->ws_.get_executor(), [self, result = std::move(result)]() mutable {
+                self->on_stream_frame(std::move(result));
+            });
+        };
+    }
+
+    void on_stream_frame(std::expected<RenderService::FrameResult, protocol::ProtocolError> r) {
+        stream_job_ = false;
+        if (!r) {
+            // Do not retry the same state in a loop: the next change tries again.
+            shown_version_ = version_;
+            shown_level_ = protocol::Level::lossless;
+            send_error(r.error());
+            maybe_finish_shutdown();
+            return;
+        }
+        const bool lossless_step = r->header.level == protocol::Level::lossless;
+        if (lossless_step && r->version != version_) {
+            pump();  // stale: the scene changed while it was encoded
+            maybe_finish_shutdown();
+            return;
+        }
+        shown_version_ = r->version;
+        shown_level_ = r->header.level;
+        if (r->header.level == protocol::Level::full) {
+            shown_image_ = std::move(r->image);
+            shown_header_ = r->header;
+        }
+        count_frame(*r, std::string(protocol::to_string(r->header.level)));
+        if (!shutting_down_)
+            send_frame(std::move(r->message), Kind::stream_frame);
+        pump();
+        maybe_finish_shutdown();
+    }
+
+    void count_frame(const RenderService::FrameResult& r, const std::string& level) {
+        auto& m = config_.metrics;
+        if (!m)
+            return;
+        m->frames_total.with(level).inc();
+        m->render_seconds.observe(r.header.render_ms / 1000.0);
+        m->readback_seconds.observe(r.header.readback_ms / 1000.0);
+        m->encode_seconds.observe(r.header.encode_ms / 1000.0);
+        m->queue_seconds.observe(r.queue_ms / 1000.0);
+        m->server_seconds.observe(r.header.server_ms / 1000.0);
+    }
+
+    // ---- shutdown ----------------------------------------------------------------------------
+
+    void on_shutdown(std::chrono::milliseconds grace) {
+        if (closing_ || shutting_down_)
+            return;
+        shutting_down_ = true;
+        settle_timer_.cancel();
+        if (hello_) {
+            send_json(protocol::to_json(protocol::Shutdown{"the server is shutting down",
+                                                           static_cast<int>(grace.count())}));
+        }
+        maybe_finish_shutdown();
+    }
+
+    /// Once shutting down with no frame left to make, closes with 1001 after the queue.
+    void maybe_finish_shutdown() {
+        if (!shutting_down_ || closing_ || closing_after_flush_)
+            return;
+        if (renders_in_flight_ > 0 || stream_job_ || load_pending_)
+            return;
+        close_after_flush(protocol::close_code::going_away, "server shutting down");
+    }
+
+    // ---- writing
+    // ---------------------------------------------------------------------------------
+
     void send_error(const protocol::ProtocolError& e) {
         log_debug("{}: error {}: {}", peer_, protocol::to_string(e.code), e.message);
+        if (config_.metrics)
+            config_.metrics->errors_total.with(std::string(protocol::to_string(e.code))).inc();
         send_json(protocol::to_json(e));
+    }
+
+    /// Sends a fatal error, then closes with its close code.
+    void fatal(const protocol::ProtocolError& e) {
+        if (closing_ || closing_after_flush_)
+            return;
+        send_error(e);
+        close_after_flush(protocol::close_code_for(e.code),
+                          std::string(protocol::to_string(e.code)));
     }
 
     void send_json(const json& j) {
         const std::string s = j.dump();
-        send(true, std::make_shared<const std::vector<std::uint8_t>>(s.begin(), s.end()));
+        send(Kind::control, std::make_shared<std::vector<std::uint8_t>>(s.begin(), s.end()));
     }
 
-    void send(bool text, std::shared_ptr<const std::vector<std::uint8_t>> bytes,
-              bool frame = false) {
-        if (closing_)
+    void send_frame(std::vector<std::uint8_t> message, Kind kind) {
+        auto bytes = std::make_shared<std::vector<std::uint8_t>>(std::move(message));
+        if (kind == Kind::stream_frame) {
+            // Newest wins: a stream frame still waiting in the queue is replaced, in place.
+            for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i) {
+                if (queue_[i].kind == Kind::stream_frame) {
+                    queue_[i].bytes = std::move(bytes);
+                    if (config_.metrics)
+                        config_.metrics->frames_replaced_total.inc();
+                    return;
+                }
+            }
+        }
+        send(kind, std::move(bytes));
+    }
+
+    void send(Kind kind, std::shared_ptr<std::vector<std::uint8_t>> bytes) {
+        if (closing_ || closing_after_flush_)
             return;
         if (queue_.size() >= config_.max_queued_messages) {
+            // It does not read: a close frame would wait behind the queue too, so cut it.
             log_warn("{}: client is not reading ({} messages queued); closing", peer_,
                      queue_.size());
-            closing_ = true;
-            beast::get_lowest_layer(ws_).close();
+            if (config_.metrics)
+                config_.metrics->errors_total.with("not_reading").inc();
+            hard_close();
             return;
         }
-        queue_.push_back({text, frame, std::move(bytes)});
-        if (queue_.size() == 1)
+        queue_.push_back({kind, std::move(bytes)});
+        if (!writing_)
             do_write();
     }
 
     void do_write() {
-        const Outgoing& o = queue_.front();
-        ws_.text(o.text);
+        Outgoing& o = queue_.front();
+        writing_ = true;
+        if (o.kind != Kind::control) {
+            ++frames_sent_;
+            protocol::set_frame_number(*o.bytes, frames_sent_);
+            if (o.kind == Kind::stream_frame)
+                unacked_.push_back(frames_sent_);
+        }
+        ws_.text(o.kind == Kind::control);
         ws_.async_write(asio::buffer(*o.bytes),
-                        beast::bind_front_handler(&Session::on_write, shared_from_this()));
+                        beast::bind_front_handler(&Session::on_write, this->shared_from_this()));
     }
 
-    void on_write(beast::error_code ec, std::size_t) {
+    void on_write(beast::error_code ec, std::size_t bytes) {
+        writing_ = false;
         if (ec) {
             log_debug("{}: write: {}", peer_, ec.message());
             closing_ = true;
             queue_.clear();
             return;
         }
-        if (queue_.front().frame)
+        if (config_.metrics)
+            config_.metrics->bytes_out_total.inc(bytes);
+        if (queue_.front().kind == Kind::reply_frame)
             --renders_in_flight_;
         queue_.pop_front();
-        if (!queue_.empty())
+        if (!queue_.empty()) {
             do_write();
+            return;
+        }
+        if (closing_after_flush_) {
+            do_close();
+            return;
+        }
+        maybe_finish_shutdown();
     }
 
-    std::shared_ptr<std::atomic<std::size_t>> connections_;  // counts live sessions
-    struct Counted {
-        explicit Counted(std::atomic<std::size_t>& c) : count(c) { ++count; }
-        ~Counted() { --count; }
-        Counted(const Counted&) = delete;
-        Counted& operator=(const Counted&) = delete;
-        std::atomic<std::size_t>& count;
-    } counted_{*connections_};
-    websocket::stream<beast::tcp_stream> ws_;
-    beast::flat_buffer buffer_;
-    http::request_parser<http::string_body> request_;
+    void close_after_flush(std::uint16_t code, std::string reason) {
+        closing_after_flush_ = true;
+        close_code_ = code;
+        close_reason_ = std::move(reason);
+        stream_on_ = false;
+        settle_timer_.cancel();
+        // A peer that never reads would keep the queue full: cut it after a while.
+        deadline_.expires_after(std::chrono::seconds(2));
+        deadline_.async_wait([self = this->shared_from_this()](beast::error_code ec) {
+            if (!ec)
+                self->hard_close();
+        });
+        if (!writing_)
+            do_close();
+    }
+
+    void do_close() {
+        if (closing_)
+            return;
+        closing_ = true;
+        ws_.async_close(
+            websocket::close_reason(static_cast<websocket::close_code>(close_code_), close_reason_),
+            [self = this->shared_from_this()](beast::error_code) { self->deadline_.cancel(); });
+    }
+
+    void hard_close() {
+        closing_ = true;
+        queue_.clear();
+        deadline_.cancel();
+        settle_timer_.cancel();
+        beast::error_code ignored;
+        beast::get_lowest_layer(ws_).socket().shutdown(tcp::socket::shutdown_both, ignored);
+        beast::get_lowest_layer(ws_).close();
+    }
+
+    std::shared_ptr<ServerShared> shared_;
+    const ServerConfig& config_;
     RenderService& renderer_;
-    const ServerConfig config_;
+    websocket::stream<Stream> ws_;
+    beast::flat_buffer buffer_;
+    std::optional<http::request_parser<http::string_body>> parser_;
     std::string peer_;
+    asio::steady_timer deadline_;      // hello and idle timeouts, the close's last resort
+    asio::steady_timer settle_timer_;  // the ladder's step to full quality
+    Clock::time_point last_rx_{};
+
+    TokenBucket bucket_;
+    std::optional<Clock::time_point> over_since_;
+    Clock::time_point last_drop_{};
+    Clock::time_point last_rate_error_{};
+
     std::deque<Outgoing> queue_;
-    bool closing_ = false;
+    bool writing_ = false;
+    bool closing_ = false;  // closed or closing: nothing more is sent
+    bool closing_after_flush_ = false;
+    std::uint16_t close_code_ = protocol::close_code::normal;
+    std::string close_reason_;
+    bool shutting_down_ = false;
 
     static constexpr std::size_t kMaxHeldMessages = 256;
     bool load_pending_ = false;
     std::deque<std::string> held_;  // messages that arrived during the pending load
+
     bool hello_ = false;
+    std::string user_;
+    Role role_ = Role::viewer;
+    std::string client_;
+    bool accept_png_ = true;
+    bool accept_jpeg_ = true;
+
     std::shared_ptr<const Dataset> dataset_;
     json doc_;
     protocol::Scene scene_;
     std::uint64_t state_seq_ = 0;
-    std::uint64_t frame_number_ = 0;
+    std::uint64_t version_ = 0;
+    Clock::time_point arrival_ = Clock::now();
+    Clock::time_point last_motion_{};
     std::size_t renders_in_flight_ = 0;
+    std::uint64_t frames_sent_ = 0;
+
+    // The stream.
+    std::shared_ptr<RenderService::Latest> latest_ = std::make_shared<RenderService::Latest>();
+    bool stream_on_ = false;
+    bool lossless_ = false;
+    bool stream_job_ = false;  // a stream frame is being rendered or encoded
+    std::deque<std::uint64_t> unacked_;
+    std::uint64_t shown_version_ = 0;
+    protocol::Level shown_level_ = protocol::Level::lossless;
+    std::shared_ptr<const Image> shown_image_;  // the last full frame's pixels
+    protocol::FrameHeader shown_header_;
 };
 
 }  // namespace
@@ -421,12 +1113,14 @@ struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
         : io(io_),
           acceptor(asio::make_strand(io_)),
           retry(acceptor.get_executor()),
-          config(std::move(c)) {}
+          shared(std::make_shared<ServerShared>()) {
+        shared->config = std::move(c);
+    }
 
     void accept() {
         acceptor.async_accept(asio::make_strand(io), [self = shared_from_this()](
                                                          beast::error_code ec, tcp::socket s) {
-            if (ec == asio::error::operation_aborted)
+            if (ec == asio::error::operation_aborted || self->stopped)
                 return;  // stopped
             if (ec) {
                 // E.g. out of file descriptors: retry shortly instead of spinning.
@@ -438,26 +1132,42 @@ struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
                 });
                 return;
             }
-            if (self->connections->load() >= self->config.max_connections) {
-                log_warn("refusing a connection: {} open (the limit)", self->connections->load());
+            if (self->shared->connections.load() >= self->shared->config.max_connections) {
+                log_warn("refusing a connection: {} open (the limit)",
+                         self->shared->connections.load());
                 beast::error_code ignored;
                 s.close(ignored);
+            } else if (self->shared->config.tls) {
+                auto c = std::make_shared<Session<beast::ssl_stream<beast::tcp_stream>>>(
+                    std::move(s), self->shared, *self->shared->config.tls);
+                self->shared->add(c);
+                c->run();
             } else {
-                std::make_shared<Session>(std::move(s), *self->renderer, self->config,
-                                          self->connections)
-                    ->run();
+                auto c = std::make_shared<Session<beast::tcp_stream>>(std::move(s), self->shared);
+                self->shared->add(c);
+                c->run();
             }
             self->accept();
+        });
+    }
+
+    void wait_for_sessions(Clock::time_point deadline, std::function<void()> done) {
+        if (shared->live().empty() || Clock::now() >= deadline) {
+            done();
+            return;
+        }
+        retry.expires_after(std::chrono::milliseconds(20));
+        retry.async_wait([self = shared_from_this(), deadline,
+                          done = std::move(done)](beast::error_code) mutable {
+            self->wait_for_sessions(deadline, std::move(done));
         });
     }
 
     asio::io_context& io;
     tcp::acceptor acceptor;
     asio::steady_timer retry;
-    RenderService* renderer = nullptr;
-    ServerConfig config;
-    std::shared_ptr<std::atomic<std::size_t>> connections =
-        std::make_shared<std::atomic<std::size_t>>(0);
+    std::shared_ptr<ServerShared> shared;
+    bool stopped = false;
 };
 
 WsServer::WsServer(asio::io_context& io, ServerConfig config)
@@ -490,15 +1200,40 @@ std::expected<std::uint16_t, std::string> WsServer::listen(const std::string& ho
 }
 
 void WsServer::start(RenderService& renderer) {
-    impl_->renderer = &renderer;
+    impl_->shared->renderer = &renderer;
     asio::post(impl_->acceptor.get_executor(), [impl = impl_]() { impl->accept(); });
 }
 
 void WsServer::stop() {
     asio::post(impl_->acceptor.get_executor(), [impl = impl_]() {
+        impl->stopped = true;
         beast::error_code ec;
         impl->acceptor.close(ec);
     });
+}
+
+void WsServer::shutdown(std::chrono::milliseconds grace, std::function<void()> done) {
+    asio::post(impl_->acceptor.get_executor(), [impl = impl_, grace, done = std::move(done)]() {
+        impl->stopped = true;
+        beast::error_code ec;
+        impl->acceptor.close(ec);
+        const auto live = impl->shared->live();
+        log_info("shutting down: {} connection(s), up to {} ms for the frames in flight",
+                 live.size(), grace.count());
+        for (const auto& c : live)
+            c->begin_shutdown(grace);
+        impl->wait_for_sessions(Clock::now() + grace, done);
+    });
+}
+
+std::size_t WsServer::connections() const {
+    return impl_->shared->connections.load();
+}
+
+bool is_loopback_address(const std::string& host) {
+    beast::error_code ec;
+    const auto a = asio::ip::make_address(host, ec);
+    return !ec && a.is_loopback();
 }
 
 std::expected<std::pair<std::string, std::uint16_t>, std::string> parse_listen_address(

@@ -1,26 +1,60 @@
 #pragma once
 // The WebSocket front (Boost.Beast): one strand per connection, one write in flight with a
 // bounded queue, size limits before allocation, errors as error_code, never thrown into the
-// io_context. Protocol: protocol/PROTOCOL.md.
+// io_context. Plain ws:// or TLS (wss://), token authentication, per-connection rate limits,
+// hello and idle timeouts, the stream with its quality ladder and flow control, GET /healthz
+// and GET /metrics on the same port, and a graceful shutdown. Protocol: protocol/PROTOCOL.md.
 
+#include <chrono>
 #include <cstdint>
 #include <expected>
+#include <functional>
 #include <memory>
 #include <string>
 
+#include "tensorcast/protocol/scene.hpp"
+
 namespace boost::asio {
 class io_context;
+namespace ssl {
+class context;
 }
+}  // namespace boost::asio
 
 namespace tc {
 
 class RenderService;
+class TokenStore;
+struct ServerMetrics;
 
 struct ServerConfig {
     std::string server_name = "tensorcast-server/" TENSORCAST_VERSION;
-    std::size_t max_renders_in_flight = 4;  // per connection; more get `busy`
+    std::size_t max_renders_in_flight = 4;  // on-demand renders per connection; more get `busy`
+    std::size_t max_frames_in_flight = 2;   // unacknowledged stream frames per connection
     std::size_t max_queued_messages = 64;   // per connection; beyond this it is closed
     std::size_t max_connections = 256;      // beyond this, new connections are closed at once
+
+    /// Tokens and their roles; null: the server is open (every client is admin), which the
+    /// command line allows only on a loopback address.
+    std::shared_ptr<const TokenStore> tokens;
+    /// TLS (wss://) when set: every connection must speak TLS.
+    std::shared_ptr<boost::asio::ssl::context> tls;
+    /// Counters for GET /metrics; null: none kept (GET /metrics answers 404).
+    std::shared_ptr<ServerMetrics> metrics;
+
+    std::chrono::milliseconds http_timeout{30000};   // request line to WebSocket upgrade
+    std::chrono::milliseconds hello_timeout{10000};  // upgrade to hello
+    std::chrono::milliseconds idle_timeout{300000};  // no message from the client
+    double rate_per_s = 240.0;                       // messages per second, sustained
+    double rate_burst = 480.0;
+    std::chrono::milliseconds flood_after{5000};  // over the limit this long: closed (1008)
+
+    // The quality ladder of the stream.
+    std::chrono::milliseconds settle{150};  // no update for this long: full quality
+    protocol::Preset interactive_preset = protocol::Preset::interactive;
+    int interactive_jpeg_quality = 80;
+    bool interactive_subsampled = true;  // 4:2:0 while moving (labelled in the frame flags)
+    int full_jpeg_quality = 95;          // always 4:4:4
 };
 
 class WsServer {
@@ -36,6 +70,12 @@ class WsServer {
     void start(RenderService& renderer);
     /// Stops accepting; existing connections end when the io_context stops.
     void stop();
+    /// Graceful shutdown: stops accepting, sends every client `shutdown`, lets the frames in
+    /// flight finish and closes each connection with 1001, then calls `done` (on an io thread)
+    /// once every connection has gone or `grace` has passed (the rest are then cut).
+    void shutdown(std::chrono::milliseconds grace, std::function<void()> done);
+    /// Open connections now.
+    std::size_t connections() const;
 
   private:
     struct Impl;
@@ -45,5 +85,8 @@ class WsServer {
 /// Parses "HOST:PORT" ("[::1]:8700" for IPv6).
 std::expected<std::pair<std::string, std::uint16_t>, std::string> parse_listen_address(
     const std::string& text);
+
+/// Whether `host` (an IP address) is a loopback address.
+bool is_loopback_address(const std::string& host);
 
 }  // namespace tc

@@ -57,7 +57,11 @@ class Server {
         int out[2];
         if (::pipe(out) != 0)
             return;
+        // Open (no tokens) on loopback, unless the test gives --tokens.
+        const bool tokens = std::ranges::find(extra, "--tokens") != extra.end();
         std::vector<std::string> args{TENSORCAST_SERVER_BIN, "serve", "--listen", "127.0.0.1:0"};
+        if (!tokens)
+            args.push_back("--open");
         args.insert(args.end(), extra.begin(), extra.end());
         std::vector<char*> argv;
         for (auto& a : args)
@@ -235,13 +239,90 @@ TEST(EndToEnd, ServerCommandLine) {
     EXPECT_EQ(bad.status, 2) << bad.output;
     const std::string cat = temp_path("catalog.json");
     std::ofstream(cat) << R"({"datasets":[{"id":"x","kind":"bogus"}]})";
-    const CommandResult bad_cat =
-        run(fmt::format("{} serve --listen 127.0.0.1:0 --catalog {}", TENSORCAST_SERVER_BIN, cat));
+    const CommandResult bad_cat = run(fmt::format(
+        "{} serve --open --listen 127.0.0.1:0 --catalog {}", TENSORCAST_SERVER_BIN, cat));
     EXPECT_EQ(bad_cat.status, 5) << bad_cat.output;
     EXPECT_NE(bad_cat.output.find(cat), std::string::npos) << bad_cat.output;
     std::filesystem::remove(cat);
     const CommandResult none = run(TENSORCAST_SERVER_BIN);
     EXPECT_EQ(none.status, 2);
+}
+
+TEST(EndToEnd, TokensFromTheCommandLineAndGracefulShutdown) {
+    // Neither tokens nor --open: refused, with what to do.
+    const CommandResult none =
+        run(fmt::format("{} serve --listen 127.0.0.1:0", TENSORCAST_SERVER_BIN));
+    EXPECT_EQ(none.status, 2) << none.output;
+    EXPECT_NE(none.output.find("--tokens"), std::string::npos) << none.output;
+    // --open only on loopback.
+    const CommandResult wide =
+        run(fmt::format("{} serve --open --listen 0.0.0.0:0", TENSORCAST_SERVER_BIN));
+    EXPECT_EQ(wide.status, 2) << wide.output;
+    EXPECT_NE(wide.output.find("loopback"), std::string::npos) << wide.output;
+    const CommandResult bad_role = run(fmt::format("{} token x superuser", TENSORCAST_SERVER_BIN));
+    EXPECT_EQ(bad_role.status, 2);
+
+    // `token` makes a token and the file entry that holds only its digest.
+    const CommandResult made = run(fmt::format("{} token dr-lee viewer", TENSORCAST_SERVER_BIN));
+    ASSERT_EQ(made.status, 0) << made.output;
+    const auto newline = made.output.find('\n');
+    ASSERT_NE(newline, std::string::npos);
+    const std::string token = made.output.substr(0, newline);
+    const auto entry = nlohmann::json::parse(made.output.substr(newline + 1));
+    EXPECT_GE(token.size(), 32u);
+    EXPECT_EQ(entry["name"], "dr-lee");
+    EXPECT_EQ(entry["role"], "viewer");
+    EXPECT_EQ(entry["sha256"].get<std::string>().size(), 64u);
+    EXPECT_EQ(entry.dump().find(token), std::string::npos) << "the file must not hold the token";
+    const std::string file = temp_path("tokens.json");
+    std::ofstream(file) << nlohmann::json{{"tokens", {entry}}}.dump();
+    const CommandResult broken_file =
+        run(fmt::format("{} serve --tokens /nonexistent/tokens.json", TENSORCAST_SERVER_BIN));
+    EXPECT_EQ(broken_file.status, 2) << broken_file.output;
+
+    Server server({"--tokens", file});
+    ASSERT_TRUE(server.ready()) << (server.lines().empty() ? "" : server.lines()[0]);
+    tc::client::WsClient anonymous;
+    ASSERT_TRUE(anonymous.connect({"127.0.0.1", std::to_string(server.port()), "/v1"}, 5s));
+    ASSERT_TRUE(anonymous.send_text(R"({"type":"hello","protocol":1})", 5s));
+    auto refused = anonymous.read_json(10s);
+    ASSERT_TRUE(refused) << refused.error();
+    EXPECT_EQ((*refused)["code"], "unauthorized");
+    EXPECT_FALSE(anonymous.read(5s));
+    EXPECT_EQ(anonymous.close_code(), 4001);
+
+    tc::client::WsClient c;
+    ASSERT_TRUE(c.connect({"127.0.0.1", std::to_string(server.port()), "/v1"}, 5s));
+    ASSERT_TRUE(c.send_json({{"type", "hello"}, {"protocol", 1}, {"token", token}}, 5s));
+    auto w = c.read_json(10s);
+    ASSERT_TRUE(w) << w.error();
+    EXPECT_EQ((*w)["user"], "dr-lee");
+    EXPECT_EQ((*w)["role"], "viewer");
+    ASSERT_TRUE(c.send_text(R"({"type":"load","dataset":"phantom"})", 5s));
+    auto l = c.read_json(30s);
+    ASSERT_TRUE(l) << l.error();
+    ASSERT_EQ((*l)["type"], "loaded");
+    ASSERT_TRUE(c.send_text(
+        R"({"type":"update","seq":1,"scene":{"viewport":{"width":64,"height":64}}})", 5s));
+    ASSERT_TRUE(c.send_text(R"({"type":"render","seq":2,"level":"full"})", 5s));
+    // SIGTERM: the client hears `shutdown`, gets its frame, and the connection closes (1001).
+    std::this_thread::sleep_for(300ms);
+    const int status = server.stop();
+    bool shutdown_seen = false, frame_seen = false;
+    std::string texts;
+    while (auto m = c.read(20s)) {
+        if (m->binary) {
+            frame_seen = true;
+            continue;
+        }
+        texts += m->text() + "\n";
+        shutdown_seen = shutdown_seen || nlohmann::json::parse(m->text())["type"] == "shutdown";
+    }
+    EXPECT_TRUE(shutdown_seen) << texts;
+    EXPECT_TRUE(frame_seen) << "the frame in flight is finished before closing; got " << texts;
+    EXPECT_EQ(c.close_code(), 1001);
+    EXPECT_EQ(status, 0);
+    std::filesystem::remove(file);
 }
 
 TEST(EndToEnd, CatalogueDatasetsAreOffered) {
@@ -519,8 +600,8 @@ TEST(EndToEnd, CatalogueThatEscapesItsRootIsRefusedAtStart) {
     std::filesystem::create_directories(root);
     const std::string cat = root + "/catalog.json";
     std::ofstream(cat) << R"({"datasets":[{"id":"x","kind":"files","tensor":"../../etc/passwd"}]})";
-    const CommandResult r =
-        run(fmt::format("{} serve --listen 127.0.0.1:0 --catalog {}", TENSORCAST_SERVER_BIN, cat));
+    const CommandResult r = run(fmt::format("{} serve --open --listen 127.0.0.1:0 --catalog {}",
+                                            TENSORCAST_SERVER_BIN, cat));
     EXPECT_EQ(r.status, 5) << r.output;
     EXPECT_NE(r.output.find(cat), std::string::npos) << r.output;
     EXPECT_NE(r.output.find("\"..\""), std::string::npos) << r.output;

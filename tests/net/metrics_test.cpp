@@ -487,7 +487,10 @@ TEST(ServerMetrics, RendersEveryFamilyParseably) {
         {"tensorcast_gpu_bytes", "gauge"},
         {"tensorcast_cpu_bytes", "gauge"},
         {"tensorcast_loads_total", "counter"},
-        {"process_start_time_seconds", "gauge"}};
+        {"process_start_time_seconds", "gauge"},
+        {"tensorcast_frames_replaced_total", "counter"},
+        {"tensorcast_render_queue", "gauge"},
+        {"tensorcast_encode_queue", "gauge"}};
     EXPECT_EQ(fams->size(), want.size());
     for (const auto& [name, type] : want) {
         const ParsedFamily* f = find_family(*fams, name);

@@ -27,6 +27,10 @@ FrameHeader sample_header() {
     h.readback_ms = 0.25f;
     h.encode_ms = 3.0f;
     h.request_seq = 77;
+    h.level = Level::interactive;
+    h.subsampled = true;
+    h.streamed = true;
+    h.server_ms = 31.5f;
     return h;
 }
 
@@ -42,14 +46,16 @@ TEST(Frame, LayoutMatchesTheSpec) {
     EXPECT_EQ(read_le<std::uint64_t>(bytes, 16), 42u);
     EXPECT_EQ(read_le<std::uint32_t>(bytes, 24), 640u);
     EXPECT_EQ(read_le<std::uint32_t>(bytes, 28), 480u);
-    EXPECT_EQ(bytes[32], 2);  // jpeg
-    EXPECT_EQ(bytes[33], 0);  // lossy
+    EXPECT_EQ(bytes[32], 2);      // jpeg
+    EXPECT_EQ(bytes[33], 2 | 4);  // lossy, 4:2:0, a stream frame
+    EXPECT_EQ(bytes[34], 1);      // interactive
+    EXPECT_EQ(bytes[35], 0);
     EXPECT_EQ(read_le<std::uint32_t>(bytes, 36), 5u);
     EXPECT_FLOAT_EQ(read_le<float>(bytes, 40), 12.5f);
     EXPECT_FLOAT_EQ(read_le<float>(bytes, 44), 0.25f);
     EXPECT_FLOAT_EQ(read_le<float>(bytes, 48), 3.0f);
     EXPECT_EQ(read_le<std::uint64_t>(bytes, 52), 77u);
-    EXPECT_EQ(read_le<std::uint32_t>(bytes, 60), 0u);
+    EXPECT_FLOAT_EQ(read_le<float>(bytes, 60), 31.5f);
     EXPECT_EQ(bytes[64], 1);
 }
 
@@ -63,6 +69,10 @@ TEST(Frame, RoundTrip) {
     EXPECT_EQ(f->header.request_seq, 77u);
     EXPECT_EQ(f->header.encoding, Encoding::jpeg);
     EXPECT_FALSE(f->header.lossless);
+    EXPECT_TRUE(f->header.subsampled);
+    EXPECT_TRUE(f->header.streamed);
+    EXPECT_EQ(f->header.level, Level::interactive);
+    EXPECT_FLOAT_EQ(f->header.server_ms, 31.5f);
     EXPECT_EQ(f->payload.size(), 1000u);
     EXPECT_EQ(f->payload[999], 0xAB);
 }
@@ -83,6 +93,17 @@ TEST(Frame, RejectsDamagedMessages) {
     auto bad_version = good;
     bad_version[6] = 2;
     EXPECT_FALSE(decode_frame(bad_version));
+    auto bad_level = good;
+    bad_level[34] = 0;
+    EXPECT_FALSE(decode_frame(bad_level));
+    bad_level[34] = 4;
+    EXPECT_FALSE(decode_frame(bad_level));
+    auto renumbered = good;
+    set_frame_number(renumbered, 99);
+    auto rn = decode_frame(renumbered);
+    ASSERT_TRUE(rn);
+    EXPECT_EQ(rn->header.frame_number, 99u);
+    EXPECT_EQ(rn->header.state_seq, 42u);
     auto header_only = std::vector<std::uint8_t>(good.begin(), good.begin() + 40);
     EXPECT_FALSE(decode_frame(header_only));
 }

@@ -42,12 +42,37 @@ TEST(Messages, DecodesEachClientMessage) {
     EXPECT_EQ(std::get<Render>(*r).encoding, Encoding::jpeg);
     EXPECT_EQ(std::get<Render>(*r).quality, 70);
     EXPECT_EQ(std::get<Render>(*r).seq, 10u);
+    EXPECT_FALSE(std::get<Render>(*r).level);
+
+    auto rl = parse_client_message(R"({"type":"render","level":"interactive"})");
+    ASSERT_TRUE(rl && std::holds_alternative<Render>(*rl));
+    EXPECT_EQ(std::get<Render>(*rl).level, Level::interactive);
+    EXPECT_FALSE(std::get<Render>(*rl).encoding);
+
+    auto st = parse_client_message(R"({"type":"stream","enabled":true,"lossless":true,"seq":3})");
+    ASSERT_TRUE(st && std::holds_alternative<Stream>(*st));
+    EXPECT_TRUE(std::get<Stream>(*st).enabled);
+    EXPECT_TRUE(std::get<Stream>(*st).lossless);
+    EXPECT_EQ(std::get<Stream>(*st).seq, 3u);
+
+    auto a = parse_client_message(R"({"type":"ack","frame":17})");
+    ASSERT_TRUE(a && std::holds_alternative<Ack>(*a));
+    EXPECT_EQ(std::get<Ack>(*a).frame, 17u);
+
+    auto acc = parse_client_message(R"({"type":"hello","protocol":1,"accept":["png","png"]})");
+    ASSERT_TRUE(acc);
+    EXPECT_EQ(std::get<Hello>(*acc).accept, std::vector<Encoding>{Encoding::png});
 }
 
 TEST(Messages, EncodeDecodeRoundTrip) {
     const std::vector<ClientMessage> messages{
-        Hello{1, "cli", std::string("tok")}, Load{"phantom", 2},
-        Update{3, json{{"dti", {{"weight", 0.5}}}}}, Render{7, Encoding::jpeg, 55}};
+        Hello{1, "cli", std::string("tok"), std::vector<Encoding>{Encoding::jpeg}},
+        Load{"phantom", 2},
+        Update{3, json{{"dti", {{"weight", 0.5}}}}},
+        Render{7, std::nullopt, Encoding::jpeg, 55},
+        Render{8, Level::interactive, std::nullopt, std::nullopt},
+        Stream{4, true, true},
+        Ack{12}};
     for (const auto& m : messages) {
         auto back = parse_client_message(to_json(m).dump());
         ASSERT_TRUE(back) << to_json(m).dump();
@@ -77,6 +102,54 @@ TEST(Messages, MalformedInputGetsSpecificErrors) {
     EXPECT_EQ(parse_error(R"({"type":"render","encoding":"gif"})").field, "encoding");
     EXPECT_EQ(parse_error(R"({"type":"render","quality":0})").field, "quality");
     EXPECT_EQ(parse_error(R"({"type":"render","seq":"x"})").field, "seq");
+    EXPECT_EQ(parse_error(R"({"type":"render","level":"best"})").field, "level");
+    EXPECT_EQ(parse_error(R"({"type":"stream"})").field, "enabled");
+    EXPECT_EQ(parse_error(R"({"type":"stream","enabled":1})").field, "enabled");
+    EXPECT_EQ(parse_error(R"({"type":"stream","enabled":true,"lossless":"y"})").field, "lossless");
+    EXPECT_EQ(parse_error(R"({"type":"ack"})").field, "frame");
+    EXPECT_EQ(parse_error(R"({"type":"ack","frame":0})").field, "frame");
+    EXPECT_EQ(parse_error(R"({"type":"ack","frame":-3})").field, "frame");
+    EXPECT_EQ(parse_error(R"({"type":"ack","frame":1.5})").field, "frame");
+    EXPECT_EQ(parse_error(R"({"type":"hello","protocol":1,"accept":[]})").field, "accept");
+    EXPECT_EQ(parse_error(R"({"type":"hello","protocol":1,"accept":["gif"]})").field, "accept");
+}
+
+TEST(Messages, UnknownMembersAreErrorsNamingThem) {
+    // A typo must not be silently ignored: every message type checks its members.
+    const std::pair<const char*, const char*> cases[] = {
+        {R"({"type":"hello","protocol":1,"tokn":"x"})", "tokn"},
+        {R"({"type":"load","dataset":"a","progres":true})", "progres"},
+        {R"({"type":"update","seq":2,"scene":{},"sceen":{}})", "sceen"},
+        {R"({"type":"render","seq":3,"encodng":"png"})", "encodng"},
+        {R"({"type":"stream","enabled":true,"losless":true})", "losless"},
+        {R"({"type":"ack","frame":1,"frames":2})", "frames"},
+    };
+    for (const auto& [text, field] : cases) {
+        const auto e = parse_error(text);
+        EXPECT_EQ(e.code, ErrorCode::bad_field) << text;
+        EXPECT_EQ(e.field, field) << text;
+        EXPECT_NE(e.message.find(field), std::string::npos) << e.message;
+    }
+    EXPECT_EQ(parse_error(R"({"type":"render","seq":3,"x":1})").seq, 3u);
+}
+
+TEST(Messages, FatalErrorsAndCloseCodes) {
+    for (auto c :
+         {ErrorCode::unauthorized, ErrorCode::timeout, ErrorCode::flood, ErrorCode::not_reading}) {
+        EXPECT_TRUE(is_fatal(c)) << to_string(c);
+        EXPECT_GE(close_code_for(c), 1000) << to_string(c);
+    }
+    EXPECT_EQ(close_code_for(ErrorCode::unauthorized), 4001);
+    EXPECT_EQ(close_code_for(ErrorCode::timeout), 4008);
+    EXPECT_EQ(close_code_for(ErrorCode::flood), 1008);
+    for (auto c : {ErrorCode::bad_json, ErrorCode::bad_field, ErrorCode::rate_limited,
+                   ErrorCode::busy, ErrorCode::shutting_down, ErrorCode::internal}) {
+        EXPECT_FALSE(is_fatal(c)) << to_string(c);
+    }
+    EXPECT_EQ(to_json(ProtocolError{ErrorCode::unauthorized, "x", {}, {}})["fatal"], true);
+    EXPECT_EQ(to_json(ProtocolError{ErrorCode::bad_field, "x", {}, {}})["fatal"], false);
+    EXPECT_EQ(error_code_from_string("flood"), ErrorCode::flood);
+    EXPECT_FALSE(error_code_from_string("nope"));
 }
 
 TEST(Messages, RefusesPathologicalInput) {

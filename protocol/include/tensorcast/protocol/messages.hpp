@@ -25,7 +25,8 @@ inline constexpr std::size_t kMaxMessageBytes = 64 * 1024;
 /// Deepest nesting of objects/arrays accepted in a message (bad_json beyond).
 inline constexpr int kMaxJsonDepth = 32;
 
-// X(code, fatal, description)
+// X(code, fatal, description). A fatal error is the last message before the server closes the
+// connection (with the close code in PROTOCOL.md); after any other the connection goes on.
 #define TC_PROTOCOL_ERRORS(X)                                                        \
     X(bad_json, false, "the message is not valid JSON")                              \
     X(bad_message, false, "the message is not a JSON object with a string \"type\"") \
@@ -39,6 +40,12 @@ inline constexpr int kMaxJsonDepth = 32;
     X(stale_seq, false, "an update's seq is not greater than the last one")          \
     X(busy, false, "too many renders in flight on this connection")                  \
     X(render_failed, false, "the renderer failed")                                   \
+    X(rate_limited, false, "the connection sends faster than its rate limit")        \
+    X(shutting_down, false, "the server is shutting down; no new work is accepted")  \
+    X(unauthorized, true, "the token is missing or not valid")                       \
+    X(timeout, true, "no hello in time, or the connection was idle too long")        \
+    X(flood, true, "the connection stayed over its rate limit")                      \
+    X(not_reading, true, "the client stopped reading what the server sends")         \
     X(internal, false, "an unexpected server error")
 
 enum class ErrorCode {
@@ -47,6 +54,28 @@ enum class ErrorCode {
 #undef TC_X
 };
 std::string_view to_string(ErrorCode code);
+std::optional<ErrorCode> error_code_from_string(std::string_view s);
+/// Whether the server closes the connection after sending this error.
+bool is_fatal(ErrorCode code);
+
+/// WebSocket close codes the server uses (RFC 6455 section 7.4 and the private range).
+namespace close_code {
+inline constexpr std::uint16_t normal = 1000;
+inline constexpr std::uint16_t going_away = 1001;  // the server shuts down
+inline constexpr std::uint16_t policy = 1008;      // flood: over the rate limit for too long
+inline constexpr std::uint16_t too_big = 1009;     // a message over kMaxMessageBytes
+inline constexpr std::uint16_t internal = 1011;
+inline constexpr std::uint16_t unauthorized = 4001;
+inline constexpr std::uint16_t timeout = 4008;
+inline constexpr std::uint16_t not_reading = 4009;
+}  // namespace close_code
+/// The close code that follows a fatal error.
+std::uint16_t close_code_for(ErrorCode code);
+
+/// Steps of the quality ladder; every frame carries one (frame header byte 34).
+enum class Level : std::uint8_t { interactive = 1, full = 2, lossless = 3 };
+std::string_view to_string(Level l);
+std::optional<Level> level_from_string(std::string_view s);
 
 enum class Encoding : std::uint8_t { png = 1, jpeg = 2 };
 std::string_view to_string(Encoding e);
@@ -56,6 +85,8 @@ struct Hello {
     int protocol = kProtocolVersion;
     std::string client;
     std::optional<std::string> token;
+    /// Encodings the client decodes (absent: both).
+    std::optional<std::vector<Encoding>> accept;
 };
 struct Load {
     std::string dataset;
@@ -69,9 +100,23 @@ struct Update {
 };
 struct Render {
     std::optional<std::uint64_t> seq;
-    Encoding encoding = Encoding::png;
-    /// JPEG quality 1..100 (ignored for PNG).
-    int quality = 90;
+    /// A ladder step: sets the quality preset and the encoding (see PROTOCOL.md).
+    std::optional<Level> level;
+    /// Explicit encoding (overrides the level's). Neither: PNG.
+    std::optional<Encoding> encoding;
+    /// JPEG quality 1..100 (ignored for PNG); absent: the level's, or 90.
+    std::optional<int> quality;
+};
+/// Turns the continuous stream of frames on or off.
+struct Stream {
+    std::optional<std::uint64_t> seq;
+    bool enabled = true;
+    /// After the full-quality frame of a still scene, also send a lossless PNG.
+    bool lossless = false;
+};
+/// Acknowledges every stream frame up to and including `frame` (cumulative).
+struct Ack {
+    std::uint64_t frame = 0;
 };
 
 // X(type name, struct)
@@ -79,7 +124,9 @@ struct Render {
     X(hello, Hello)           \
     X(load, Load)             \
     X(update, Update)         \
-    X(render, Render)
+    X(render, Render)         \
+    X(stream, Stream)         \
+    X(ack, Ack)
 
 using ClientMessage = std::variant<
 #define TC_X(name, type) type,
@@ -94,6 +141,8 @@ struct ProtocolError {
     std::string message;
     std::optional<std::uint64_t> seq;
     std::string field;
+    /// Set by the server from the code; in a reply, "fatal": true means the server closes.
+    bool fatal() const { return is_fatal(code); }
 };
 
 /// Deepest {}/[] nesting in a JSON text (brackets inside strings do not count).
@@ -112,12 +161,42 @@ struct DatasetInfo {
     std::string title;
 };
 
+/// What the server offers this connection (welcome.capabilities).
+struct Capabilities {
+    std::vector<Encoding> encodings;      // what both sides can use
+    int max_viewport = kMaxViewportSide;  // per side, pixels
+    std::vector<std::string> features;
+    // limits
+    std::size_t max_message_bytes = kMaxMessageBytes;
+    int max_frames_in_flight = 2;   // unacknowledged stream frames
+    int max_renders_in_flight = 4;  // on-demand renders
+    double rate_per_s = 0.0;        // messages per second, sustained
+    double rate_burst = 0.0;
+    double idle_timeout_s = 0.0;
+    // the quality ladder
+    int settle_ms = 150;
+    std::string interactive_preset = "interactive";
+    int interactive_jpeg_quality = 80;
+    bool interactive_subsampled = true;  // 4:2:0
+    int full_jpeg_quality = 95;
+};
+
 struct Welcome {
     int protocol = kProtocolVersion;
     std::string server;
     std::string renderer;    // GL_RENDERER
     std::string gl_version;  // GL_VERSION
     std::vector<DatasetInfo> datasets;
+    std::string user;  // the token's name ("anonymous" on an open server)
+    std::string role;  // viewer, presenter or admin
+    Capabilities capabilities;
+};
+
+/// Sent to every client when the server shuts down; the connection closes (1001) after the
+/// frames in flight, within `close_in_ms`.
+struct Shutdown {
+    std::string reason;
+    int close_in_ms = 0;
 };
 
 struct Loaded {
@@ -146,6 +225,7 @@ struct Progress {
 };
 
 nlohmann::json to_json(const Welcome& w);
+nlohmann::json to_json(const Shutdown& s);
 nlohmann::json to_json(const Loaded& l);
 nlohmann::json to_json(const Progress& p);
 nlohmann::json to_json(const ProtocolError& e);
