@@ -5,6 +5,7 @@
 #include <cerrno>
 #include <chrono>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -74,6 +75,7 @@ int render_command(int argc, char** argv) {
     float fov = 35.0f;
     int quality = 95;
     double timeout_s = 30.0;
+    std::string token_file;
     po::options_description opts("render options");
     opts.add_options()("help,h", "show this help")(
         "server", po::value(&server)->default_value(server), "server URL, ws://HOST:PORT[/v1]")(
@@ -102,7 +104,9 @@ int render_command(int argc, char** argv) {
         "preset's)")("scene", po::value(&scene_file),
                      "a JSON file with a merge patch (RFC 7396) of the scene document, applied "
                      "over what the other options set (see protocol/PROTOCOL.md)")(
-        "timeout", po::value(&timeout_s)->default_value(timeout_s), "seconds per network step");
+        "timeout", po::value(&timeout_s)->default_value(timeout_s), "seconds per network step")(
+        "token-file", po::value(&token_file),
+        "file holding the token for a server with tokens (else $TENSORCAST_TOKEN)");
     po::variables_map vm;
     try {
         po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
@@ -256,6 +260,18 @@ int render_command(int argc, char** argv) {
     };
     tc::protocol::Hello hello;
     hello.client = "tensorcast-cli/" TENSORCAST_VERSION;
+    // The token comes from a file or the environment, never from the command line (which
+    // other users of the machine can read).
+    if (!token_file.empty()) {
+        std::ifstream in(token_file);
+        std::string token;
+        if (!in || !std::getline(in, token) || token.empty()) {
+            return fail({kExitUsage, fmt::format("cannot read a token from {}", token_file)});
+        }
+        hello.token = token;
+    } else if (const char* t = std::getenv("TENSORCAST_TOKEN"); t && *t) {
+        hello.token = std::string(t);
+    }
     if (auto ok = ws.send_json(tc::protocol::to_json(hello), timeout); !ok) {
         return fail({kExitConnect, ok.error()});
     }

@@ -609,7 +609,13 @@ TEST_F(StreamProtocol, ShutdownTellsClientsAndFinishesFramesInFlight) {
     auto& s = server();
     auto& c = connect(s);
     start(c);
-    send(c, {{"type", "render"}, {"seq", 7}});
+    // A bigger frame, so it is still being made when the shutdown starts; the pause lets the
+    // server read the request first (one that arrives after the shutdown is not answered).
+    send(c, {{"type", "update"},
+             {"seq", 2},
+             {"scene", {{"viewport", {{"width", 160}, {"height", 160}}}}}});
+    send(c, {{"type", "render"}, {"seq", 7}, {"level", "full"}});
+    std::this_thread::sleep_for(50ms);
     std::atomic<bool> done{false};
     s.server.shutdown(5s, [&] { done = true; });
     std::vector<json> texts;
