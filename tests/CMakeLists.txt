@@ -128,3 +128,20 @@ if(NOT TENSORCAST_SANITIZE)
         set_tests_properties(encode_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
     endif()
 endif()
+
+# The published JSON Schemas (protocol/*.schema.json) against the C++ validators: scene_check
+# runs documents through scene_from_json and parse_client_message, schema_test.py through the
+# schemas (Debian's python3 with python3-jsonschema; skipped when jsonschema is missing).
+add_executable(scene_check protocol/scene_check.cpp)
+target_link_libraries(scene_check PRIVATE tensorcast_protocol)
+find_program(TC_SCHEMA_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(TC_SCHEMA_PYTHON)
+    add_test(NAME schema_agreement
+             COMMAND ${TC_SCHEMA_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/protocol/schema_test.py
+                     --scene-check $<TARGET_FILE:scene_check>
+                     --protocol-dir ${PROJECT_SOURCE_DIR}/protocol)
+    set_tests_properties(schema_agreement PROPERTIES LABELS protocol TIMEOUT 120
+                                                     SKIP_RETURN_CODE 77)
+else()
+    message(STATUS "schema_agreement: no /usr/bin/python3, the test is not registered")
+endif()
