@@ -93,6 +93,16 @@ if(NOT TENSORCAST_SANITIZE)
         TENSORCAST_CLIENT_BIN="$<TARGET_FILE:tensorcast>")
     add_dependencies(e2e_tests tensorcast-server tensorcast)
 
+    # The Python example client (protocol/examples/tensorcast_client.py) against the real server:
+    # wss:// with a dev certificate and a token, then ws:// --open. Skips without websockets.
+    add_test(NAME python_example_client
+             COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/examples/python_client_test.sh"
+                     "$<TARGET_FILE:tensorcast-server>"
+                     "${PROJECT_SOURCE_DIR}/protocol/examples/tensorcast_client.py"
+                     "${PROJECT_SOURCE_DIR}/deploy/make-dev-cert.sh")
+    set_tests_properties(python_example_client PROPERTIES LABELS e2e TIMEOUT 120
+                         SKIP_RETURN_CODE 77)
+
     if(TENSORCAST_BUILD_BENCHMARKS)
         find_package(benchmark REQUIRED)
         add_executable(render_bench bench/render_bench.cpp)
