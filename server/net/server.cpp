@@ -793,9 +793,10 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     }
 
     std::size_t stream_in_flight() const {
+        // The frame being written is already in unacked_ (it was numbered when its write began).
         std::size_t queued = 0;
-        for (const auto& o : queue_)
-            queued += o.kind == Kind::stream_frame ? 1 : 0;
+        for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i)
+            queued += queue_[i].kind == Kind::stream_frame ? 1 : 0;
         return (stream_job_ ? 1 : 0) + queued + unacked_.size();
     }
 
@@ -878,8 +879,7 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
             shown_header_ = r->header;
         }
         count_frame(*r, std::string(protocol::to_string(r->header.level)));
-        if (!shutting_down_)
-            send_frame(std::move(r->message), Kind::stream_frame);
+        send_frame(std::move(r->message), Kind::stream_frame);  // also while shutting down
         pump();
         maybe_finish_shutdown();
     }
@@ -889,8 +889,10 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
         if (!m)
             return;
         m->frames_total.with(level).inc();
-        m->render_seconds.observe(r.header.render_ms / 1000.0);
-        m->readback_seconds.observe(r.header.readback_ms / 1000.0);
+        if (r.header.render_ms > 0.0f) {  // not the lossless re-encode of a frame
+            m->render_seconds.observe(r.header.render_ms / 1000.0);
+            m->readback_seconds.observe(r.header.readback_ms / 1000.0);
+        }
         m->encode_seconds.observe(r.header.encode_ms / 1000.0);
         m->queue_seconds.observe(r.queue_ms / 1000.0);
         m->server_seconds.observe(r.header.server_ms / 1000.0);
@@ -1011,6 +1013,7 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
             do_close();
             return;
         }
+        pump();
         maybe_finish_shutdown();
     }
 

@@ -382,6 +382,25 @@ TEST_F(StreamProtocol, FlowControlHoldsAtTwoUnacknowledgedFrames) {
     EXPECT_TRUE(frames_before_reply(c).empty());
 }
 
+TEST_F(StreamProtocol, AStreamStartedWhileMovingSettlesWithoutAnAck) {
+    // One unacknowledged frame leaves room for the settled one (the limit is 2).
+    auto& s = server();
+    auto& c = connect(s);
+    ASSERT_EQ(roundtrip(c, {{"type", "hello"}, {"protocol", 1}})["type"], "welcome");
+    ASSERT_EQ(roundtrip(c, {{"type", "load"}, {"dataset", "small"}})["type"], "loaded");
+    send(c, {{"type", "update"},
+             {"seq", 1},
+             {"scene", {{"viewport", {{"width", 40}, {"height", 40}}}}}});
+    send(c, {{"type", "stream"}, {"enabled", true}});
+    auto first = next_frame(c, 20s);
+    ASSERT_TRUE(first);
+    EXPECT_EQ(first->header.level, Level::interactive);
+    auto second = next_frame(c, 20s);
+    ASSERT_TRUE(second);
+    EXPECT_EQ(second->header.level, Level::full);
+    EXPECT_EQ(second->header.state_seq, 1u);
+}
+
 TEST_F(StreamProtocol, TokensAreRequiredAndCarryRoles) {
     auto tokens = TokenStore::from_json(json{
         {"tokens",
@@ -447,9 +466,12 @@ TEST_F(StreamProtocol, MetricsCountFramesStagesAndBytes) {
     EXPECT_NE(body.find("tensorcast_frames_total{level=\"full\"} 1"), std::string::npos) << body;
     EXPECT_NE(body.find("tensorcast_frames_total{level=\"lossless\"} 1"), std::string::npos);
     EXPECT_NE(body.find("tensorcast_frames_total{level=\"on_demand\"} 1"), std::string::npos);
-    EXPECT_NE(body.find("tensorcast_frame_stage_seconds_count{stage=\"render\"} 3"),
+    // Two renders (the lossless frame re-encodes the full frame's pixels), three encodes.
+    EXPECT_NE(body.find("tensorcast_frame_stage_seconds_count{stage=\"render\"} 2"),
               std::string::npos)
         << body;
+    EXPECT_NE(body.find("tensorcast_frame_stage_seconds_count{stage=\"encode\"} 3"),
+              std::string::npos);
     EXPECT_NE(body.find("tensorcast_messages_in_total{type=\"update\"} 1"), std::string::npos);
     EXPECT_EQ(body.find("tensorcast_bytes_out_total 0\n"), std::string::npos);
 }
