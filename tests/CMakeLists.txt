@@ -126,5 +126,15 @@ if(NOT TENSORCAST_SANITIZE)
         add_test(NAME encode_bench_smoke COMMAND encode_bench --benchmark_min_time=0.01
                  --frames=phantom_512x512 --rounds=1)
         set_tests_properties(encode_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
+
+        # Motion-to-photon latency of protocol v1 over loopback: the real server in-process and
+        # an asynchronous client (tests/bench/results/latency.txt). The smoke run (~3 s) checks
+        # only that it works and frames arrive.
+        add_executable(latency_bench bench/latency_bench.cpp)
+        target_link_libraries(latency_bench PRIVATE tensorcast_gl PkgConfig::TurboJPEG)
+        target_compile_definitions(latency_bench PRIVATE
+            TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
+        add_test(NAME latency_bench_smoke COMMAND latency_bench --smoke)
+        set_tests_properties(latency_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
     endif()
 endif()
