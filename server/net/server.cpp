@@ -174,6 +174,9 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
 
     void init_peer() {
         beast::error_code ec;
+        // Frames are latency-bound: no Nagle (a frame's last segment would wait for the peer's
+        // delayed ACK, ~40 ms on Linux).
+        beast::get_lowest_layer(ws_).socket().set_option(tcp::no_delay(true), ec);
         auto ep = beast::get_lowest_layer(ws_).socket().remote_endpoint(ec);
         peer_ = ec ? std::string("?") : fmt::format("{}:{}", ep.address().to_string(), ep.port());
     }
@@ -243,6 +246,8 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
                 res.set(http::field::server, name);
             }));
         ws_.read_message_max(protocol::kMaxMessageBytes);
+        // One WebSocket frame per message: no 4 KiB fragments, fewer writes.
+        ws_.auto_fragment(false);
         ws_.async_accept(req,
                          beast::bind_front_handler(&Session::on_accept, this->shared_from_this()));
     }

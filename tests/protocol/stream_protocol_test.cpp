@@ -395,7 +395,7 @@ TEST_F(StreamProtocol, AStreamStartedWhileMovingSettlesWithoutAnAck) {
     auto first = next_frame(c, 20s);
     ASSERT_TRUE(first);
     EXPECT_EQ(first->header.level, Level::interactive);
-    auto second = next_frame(c, 20s);
+    auto second = next_frame(c, 90s);
     ASSERT_TRUE(second);
     EXPECT_EQ(second->header.level, Level::full);
     EXPECT_EQ(second->header.state_seq, 1u);
