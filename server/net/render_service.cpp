@@ -240,11 +240,11 @@ std::expected<RenderService::FrameResult, protocol::ProtocolError> encode_frame_
 
 }  // namespace
 
-void RenderService::render_now(RenderBackend& backend, const Snapshot& state, const FrameSpec& spec,
+void RenderService::render_now(RenderBackend& backend, Snapshot state, const FrameSpec& spec,
                                bool keep_image, std::weak_ptr<const void> owner, FrameDone done) {
     const double queue_ms =
         std::chrono::duration<double, std::milli>(Clock::now() - state.arrival).count();
-    protocol::Scene sc = state.scene;
+    protocol::Scene& sc = state.scene;  // our own copy: the preset may replace its quality
     if (spec.preset)
         sc.quality = protocol::preset_quality(*spec.preset);
     const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
@@ -288,7 +288,7 @@ void RenderService::render(FrameRequest req, FrameDone done) {
     post([this, req = std::move(req), done = std::move(done)](RenderBackend& backend) mutable {
         if (req.owner.expired())
             return;  // nobody is waiting for this frame any more
-        render_now(backend, req.state, req.spec, req.keep_image, std::move(req.owner),
+        render_now(backend, std::move(req.state), req.spec, req.keep_image, std::move(req.owner),
                    std::move(done));
     });
 }
@@ -318,7 +318,7 @@ void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLe
         }
         const bool moving = Clock::now() - taken.last_motion < levels.settle;
         const FrameSpec& spec = moving ? levels.interactive : levels.full;
-        render_now(backend, taken.state, spec, /*keep_image=*/!moving, std::move(owner),
+        render_now(backend, std::move(taken.state), spec, /*keep_image=*/!moving, std::move(owner),
                    std::move(done));
     });
 }

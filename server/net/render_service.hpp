@@ -192,8 +192,8 @@ class RenderService {
     void post_encode(std::function<void()> job);
     void encode_loop();
     /// On the render thread: renders, then queues the encoding.
-    void render_now(RenderBackend& backend, const Snapshot& state, const FrameSpec& spec,
-                    bool keep_image, std::weak_ptr<const void> owner, FrameDone done);
+    void render_now(RenderBackend& backend, Snapshot state, const FrameSpec& spec, bool keep_image,
+                    std::weak_ptr<const void> owner, FrameDone done);
 
     DatasetStore& store_;
     BackendInfo info_;

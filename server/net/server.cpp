@@ -125,23 +125,13 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     static constexpr bool kTls = !std::is_same_v<Stream, beast::tcp_stream>;
 
   public:
-    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared) requires(!kTls)
+    /// `tls` is the ssl::context for a TLS session, nothing for a plain one.
+    template <class... Tls>
+    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared, Tls&... tls)
         : shared_(std::move(shared)),
           config_(shared_->config),
           renderer_(*shared_->renderer),
-          ws_(std::move(socket)),
-          deadline_(ws_.get_executor()),
-          settle_timer_(ws_.get_executor()),
-          bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
-          doc_(protocol::default_scene_json()) {
-        init_peer();
-    }
-    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared,
-            ssl::context& tls) requires(kTls)
-        : shared_(std::move(shared)),
-          config_(shared_->config),
-          renderer_(*shared_->renderer),
-          ws_(std::move(socket), tls),
+          ws_(std::move(socket), tls...),
           deadline_(ws_.get_executor()),
           settle_timer_(ws_.get_executor()),
           bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
@@ -700,26 +690,21 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
                         {}});
             return;
         }
-        RenderService::FrameSpec spec;
-        if (r.level) {
-            spec = level_spec(*r.level);
-        } else {
-            spec.encode.encoding = protocol::Encoding::png;
-            spec.level = protocol::Level::lossless;
-        }
-        if (r.encoding) {
+        // Without a level: the scene's own quality, labelled by the encoding (PNG unless asked).
+        const protocol::Level level =
+            r.level.value_or(r.encoding == protocol::Encoding::jpeg ? protocol::Level::full
+                                                                    : protocol::Level::lossless);
+        RenderService::FrameSpec spec = level_spec(level);
+        if (!r.level)
+            spec.encode.jpeg_quality = 90;
+        if (r.encoding && *r.encoding != spec.encode.encoding) {
             spec.encode.encoding = *r.encoding;
-            spec.encode.subsampling = spec.level == protocol::Level::interactive
-                                          ? spec.encode.subsampling
-                                          : Subsampling::s444;
-            if (!r.level)
-                spec.level = *r.encoding == protocol::Encoding::png ? protocol::Level::lossless
-                                                                    : protocol::Level::full;
+            spec.encode.subsampling = Subsampling::s444;
+            if (*r.encoding == protocol::Encoding::jpeg && spec.level == protocol::Level::lossless)
+                spec.level = protocol::Level::full;  // a JPEG is never labelled lossless
         }
         if (r.quality)
             spec.encode.jpeg_quality = *r.quality;
-        else if (!r.level)
-            spec.encode.jpeg_quality = 90;
         const bool png = spec.encode.encoding == protocol::Encoding::png;
         if ((png && !accept_png_) || (!png && !accept_jpeg_)) {
             send_error({protocol::ErrorCode::bad_field,

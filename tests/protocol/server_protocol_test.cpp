@@ -20,6 +20,7 @@
 #include "core/encoder.hpp"
 #include "net/render_service.hpp"
 #include "net/server.hpp"
+#include "small_phantom.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "ws_client.hpp"
 
@@ -28,16 +29,6 @@ namespace {
 
 using nlohmann::json;
 using namespace std::chrono_literals;
-
-DatasetEntry small_phantom() {
-    DatasetEntry e;
-    e.id = "small";
-    e.title = "Small phantom";
-    e.phantom.dims = {20, 24, 18};
-    e.phantom.spacing_mm = 8.0;
-    e.phantom.mri_factor = 1;
-    return e;
-}
 
 class ServerProtocol : public ::testing::Test {
   protected:

@@ -23,6 +23,7 @@
 #include "net/metrics.hpp"
 #include "net/render_service.hpp"
 #include "net/server.hpp"
+#include "small_phantom.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "ws_client.hpp"
 
@@ -32,16 +33,6 @@ namespace {
 using nlohmann::json;
 using namespace std::chrono_literals;
 using protocol::Level;
-
-DatasetEntry small_phantom() {
-    DatasetEntry e;
-    e.id = "small";
-    e.title = "Small phantom";
-    e.phantom.dims = {20, 24, 18};
-    e.phantom.spacing_mm = 8.0;
-    e.phantom.mri_factor = 1;
-    return e;
-}
 
 constexpr const char* kViewerToken = "viewer-token-0123456789";
 constexpr const char* kAdminToken = "admin-token-0123456789ab";
@@ -542,6 +533,14 @@ TEST_F(StreamProtocol, BadInputGetsAnErrorAndTheSessionGoesOn) {
     ASSERT_TRUE(f);
     EXPECT_EQ(f->header.state_seq, 1u);
     EXPECT_EQ(f->header.width, 40u);
+    // An explicit encoding overrides the level's; a JPEG is never labelled lossless.
+    send(c, {{"type", "render"}, {"seq", 4}, {"level", "lossless"}, {"encoding", "jpeg"}});
+    auto j = next_frame(c, 20s);
+    ASSERT_TRUE(j);
+    EXPECT_EQ(j->header.encoding, protocol::Encoding::jpeg);
+    EXPECT_EQ(j->header.level, Level::full);
+    EXPECT_FALSE(j->header.lossless);
+    EXPECT_FALSE(j->header.subsampled);
 }
 
 TEST_F(StreamProtocol, FloodIsRateLimitedThenClosedAndOthersGoOn) {
