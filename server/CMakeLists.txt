@@ -43,6 +43,7 @@ add_library(tensorcast_net STATIC
     net/metrics.cpp
     net/rate_limit.cpp
     net/render_service.cpp
+    net/review.cpp
     net/server.cpp)
 target_link_libraries(tensorcast_net
     PUBLIC tensorcast_core Boost::headers OpenSSL::SSL OpenSSL::Crypto)

@@ -30,6 +30,7 @@
 #include "core/volume_loader.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/auth.hpp"
+#include "net/bookmarks.hpp"
 #include "net/metrics.hpp"
 #include "net/render_service.hpp"
 #include "net/server.hpp"
@@ -73,6 +74,17 @@ std::string client_hint() {
     return "tensorcast";
 }
 
+/// $XDG_STATE_HOME/tensorcast/bookmarks.db, else ~/.local/state/tensorcast/bookmarks.db, else
+/// ./tensorcast-bookmarks.db.
+std::string default_bookmarks_db() {
+    if (const char* x = std::getenv("XDG_STATE_HOME"); x && *x)
+        return (std::filesystem::path(x) / "tensorcast" / "bookmarks.db").string();
+    if (const char* h = std::getenv("HOME"); h && *h)
+        return (std::filesystem::path(h) / ".local" / "state" / "tensorcast" / "bookmarks.db")
+            .string();
+    return "tensorcast-bookmarks.db";
+}
+
 int serve(int argc, char** argv) {
     std::string listen = "127.0.0.1:8700";
     std::string catalog;
@@ -87,6 +99,8 @@ int serve(int argc, char** argv) {
     int settle_ms = static_cast<int>(cfg.settle.count());
     double hello_timeout_s = 10, idle_timeout_s = 300, shutdown_grace_s = 5;
     unsigned encoder_threads = 0;
+    std::string bookmarks_db = default_bookmarks_db();
+    double rejoin_grace_s = 30, stall_timeout_s = 15;
     po::options_description opts("serve options");
     opts.add_options()("help,h", "show this help")(
         "listen", po::value(&listen)->default_value(listen),
@@ -145,7 +159,25 @@ int serve(int argc, char** argv) {
         "encoder-threads", po::value(&encoder_threads)->default_value(encoder_threads),
         "frame encoders (0: one per core beyond the render thread, at least 1)")(
         "readback", po::value(&readback)->default_value(readback),
-        "frame readback: auto (measured at start), sync (glReadPixels) or pbo");
+        "frame readback: auto (measured at start), sync (glReadPixels) or pbo")(
+        "stall-timeout-s", po::value(&stall_timeout_s)->default_value(stall_timeout_s),
+        "close a client whose stream frame waits this long for its ack (not_reading)")(
+        "bookmarks-db", po::value(&bookmarks_db)->default_value(bookmarks_db),
+        "SQLite file keeping review-session bookmarks (:memory: keeps none past the process)")(
+        "max-sessions", po::value(&cfg.max_sessions)->default_value(cfg.max_sessions),
+        "review sessions open at once")(
+        "max-participants", po::value(&cfg.max_participants)->default_value(cfg.max_participants),
+        "participants per review session")(
+        "max-detached", po::value(&cfg.max_detached)->default_value(cfg.max_detached),
+        "review participants on a private camera at once (each renders on its own)")(
+        "rejoin-grace-s", po::value(&rejoin_grace_s)->default_value(rejoin_grace_s),
+        "a review participant whose connection dropped keeps its place this long")(
+        "low-tier-jpeg-quality",
+        po::value(&cfg.low_tier_jpeg_quality)->default_value(cfg.low_tier_jpeg_quality),
+        "review sessions: JPEG quality of the low tier (same size, 4:2:0)")(
+        "small-tier-jpeg-quality",
+        po::value(&cfg.small_tier_jpeg_quality)->default_value(cfg.small_tier_jpeg_quality),
+        "review sessions: JPEG quality of the small tier (half size, 4:2:0)");
     po::variables_map vm;
     try {
         po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
@@ -280,6 +312,33 @@ int serve(int argc, char** argv) {
     };
     cfg.hello_timeout = to_ms(hello_timeout_s);
     cfg.idle_timeout = to_ms(idle_timeout_s);
+    if (!(stall_timeout_s > 0) || !(rejoin_grace_s >= 0) || rejoin_grace_s > 86400) {
+        std::cerr << "tensorcast-server serve: --stall-timeout-s must be positive and "
+                     "--rejoin-grace-s in 0..86400\n";
+        return kExitUsage;
+    }
+    cfg.stall_timeout = to_ms(stall_timeout_s);
+    cfg.rejoin_grace = to_ms(rejoin_grace_s);
+    if (cfg.max_sessions < 1 || cfg.max_participants < 1 || cfg.max_participants > 1024 ||
+        cfg.max_detached > 64) {
+        std::cerr << "tensorcast-server serve: --max-sessions must be >= 1, --max-participants "
+                     "in 1..1024, --max-detached in 0..64\n";
+        return kExitUsage;
+    }
+    if (cfg.low_tier_jpeg_quality < 1 || cfg.low_tier_jpeg_quality > 100 ||
+        cfg.small_tier_jpeg_quality < 1 || cfg.small_tier_jpeg_quality > 100) {
+        std::cerr << "tensorcast-server serve: tier JPEG qualities must be in 1..100\n";
+        return kExitUsage;
+    }
+    {
+        auto db = tc::BookmarkStore::open(bookmarks_db);
+        if (!db) {
+            std::cerr << "tensorcast-server serve: --bookmarks-db: " << db.error() << "\n";
+            return kExitData;
+        }
+        cfg.bookmarks = std::move(*db);
+        tc::log_info("bookmarks: {}", bookmarks_db);
+    }
     if (encoder_threads > 64) {
         std::cerr << "tensorcast-server serve: --encoder-threads must be in 0..64\n";
         return kExitUsage;

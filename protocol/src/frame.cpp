@@ -63,15 +63,15 @@ std::vector<std::uint8_t> encode_frame(const FrameHeader& h,
     w.put(h.height);                               // 28
     w.put(static_cast<std::uint8_t>(h.encoding));  // 32
     w.put(static_cast<std::uint8_t>((h.lossless ? 1u : 0u) | (h.subsampled ? 2u : 0u) |
-                                    (h.streamed ? 4u : 0u)));  // 33 flags
-    w.put(static_cast<std::uint8_t>(h.level));                 // 34
-    w.put(std::uint8_t{0});                                    // 35 reserved
-    w.put(static_cast<std::uint32_t>(payload.size()));         // 36
-    w.put(h.render_ms);                                        // 40
-    w.put(h.readback_ms);                                      // 44
-    w.put(h.encode_ms);                                        // 48
-    w.put(h.request_seq);                                      // 52
-    w.put(h.server_ms);                                        // 60
+                                    (h.streamed ? 4u : 0u) | (h.shared ? 8u : 0u)));  // 33 flags
+    w.put(static_cast<std::uint8_t>(h.level));                                        // 34
+    w.put(static_cast<std::uint8_t>(h.tier));                                         // 35
+    w.put(static_cast<std::uint32_t>(payload.size()));                                // 36
+    w.put(h.render_ms);                                                               // 40
+    w.put(h.readback_ms);                                                             // 44
+    w.put(h.encode_ms);                                                               // 48
+    w.put(h.request_seq);                                                             // 52
+    w.put(h.server_ms);                                                               // 60
     if (!payload.empty()) {
         std::memcpy(out.data() + kFrameHeaderSize, payload.data(), payload.size());
     }
@@ -119,11 +119,15 @@ std::expected<DecodedFrame, std::string> decode_frame(std::span<const std::uint8
     h.lossless = (flags & 1u) != 0;
     h.subsampled = (flags & 2u) != 0;
     h.streamed = (flags & 4u) != 0;
+    h.shared = (flags & 8u) != 0;
     const auto level = r.get<std::uint8_t>();
     if (level < 1 || level > 3)
         return std::unexpected(fmt::format("unknown frame quality level {}", level));
     h.level = static_cast<Level>(level);
-    (void)r.get<std::uint8_t>();
+    const auto tier = r.get<std::uint8_t>();
+    if (tier > static_cast<std::uint8_t>(Tier::small))
+        return std::unexpected(fmt::format("unknown frame tier {}", tier));
+    h.tier = static_cast<Tier>(tier);
     h.payload_size = r.get<std::uint32_t>();
     h.render_ms = r.get<float>();
     h.readback_ms = r.get<float>();

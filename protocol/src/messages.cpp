@@ -1,6 +1,7 @@
 #include "tensorcast/protocol/messages.hpp"
 
 #include <algorithm>
+#include <cmath>
 
 #include <fmt/format.h>
 
@@ -226,6 +227,280 @@ std::expected<ClientMessage, ProtocolError> decode_ack(const json& j) {
     return Ack{f->get<std::uint64_t>()};
 }
 
+// ---- review sessions --------------------------------------------------------------------
+
+/// Reads an optional string member (absent: nullopt); present, it must be a string of
+/// min..max bytes.
+std::expected<std::optional<std::string>, ProtocolError> string_member(
+    const json& j, std::string_view type, const char* name, std::size_t min, std::size_t max,
+    std::optional<std::uint64_t> seq) {
+    auto it = j.find(name);
+    if (it == j.end())
+        return std::optional<std::string>{};
+    if (!it->is_string() || it->get_ref<const std::string&>().size() < min ||
+        it->get_ref<const std::string&>().size() > max) {
+        return fail(ErrorCode::bad_field,
+                    fmt::format("{}.{} must be a string of {} to {} bytes", type, name, min, max),
+                    seq, name);
+    }
+    return it->get<std::string>();
+}
+
+std::expected<std::optional<bool>, ProtocolError> bool_member(const json& j, std::string_view type,
+                                                              const char* name,
+                                                              std::optional<std::uint64_t> seq) {
+    auto it = j.find(name);
+    if (it == j.end())
+        return std::optional<bool>{};
+    if (!it->is_boolean())
+        return fail(ErrorCode::bad_field, fmt::format("{}.{} must be a boolean", type, name), seq,
+                    name);
+    return it->get<bool>();
+}
+
+/// An optional integer member >= 1.
+std::expected<std::optional<std::uint64_t>, ProtocolError> id_member(
+    const json& j, std::string_view type, const char* name, std::optional<std::uint64_t> seq) {
+    auto it = j.find(name);
+    if (it == j.end())
+        return std::optional<std::uint64_t>{};
+    const bool ok =
+        it->is_number_unsigned() || (it->is_number_integer() && it->get<std::int64_t>() >= 1);
+    if (!ok || it->get<std::uint64_t>() == 0 ||
+        it->get<std::uint64_t>() > static_cast<std::uint64_t>(INT64_MAX)) {
+        return fail(ErrorCode::bad_field, fmt::format("{}.{} must be an integer >= 1", type, name),
+                    seq, name);
+    }
+    return it->get<std::uint64_t>();
+}
+
+std::expected<std::optional<Tier>, ProtocolError> tier_member(const json& j, std::string_view type,
+                                                              std::optional<std::uint64_t> seq) {
+    auto it = j.find("tier");
+    if (it == j.end())
+        return std::optional<Tier>{};
+    auto t = it->is_string() ? tier_from_string(it->get<std::string>()) : std::nullopt;
+    if (!t) {
+        return fail(ErrorCode::bad_field,
+                    fmt::format("{}.tier must be \"full\", \"low\" or \"small\"", type), seq,
+                    "tier");
+    }
+    return t;
+}
+
+/// `screen` ([x, y] in [0, 1]) or `world` ([x, y, z] finite mm), at most one.
+std::expected<Place, ProtocolError> place_members(const json& j, std::string_view type,
+                                                  std::optional<std::uint64_t> seq) {
+    Place p;
+    if (auto it = j.find("screen"); it != j.end()) {
+        bool ok = it->is_array() && it->size() == 2;
+        std::array<double, 2> v{};
+        for (std::size_t i = 0; ok && i < 2; ++i) {
+            ok = (*it)[i].is_number();
+            if (ok)
+                v[i] = (*it)[i].get<double>();
+            ok = ok && v[i] >= 0.0 && v[i] <= 1.0;
+        }
+        if (!ok) {
+            return fail(ErrorCode::bad_field,
+                        fmt::format("{}.screen must be [x, y] with both in [0, 1] (fractions of "
+                                    "the viewport, origin top left)",
+                                    type),
+                        seq, "screen");
+        }
+        p.screen = v;
+    }
+    if (auto it = j.find("world"); it != j.end()) {
+        bool ok = it->is_array() && it->size() == 3;
+        std::array<double, 3> v{};
+        for (std::size_t i = 0; ok && i < 3; ++i) {
+            ok = (*it)[i].is_number();
+            if (ok)
+                v[i] = (*it)[i].get<double>();
+            ok = ok && std::isfinite(v[i]) && std::abs(v[i]) <= 1e5;
+        }
+        if (!ok) {
+            return fail(ErrorCode::bad_field,
+                        fmt::format("{}.world must be [x, y, z] in mm, each within +-100000", type),
+                        seq, "world");
+        }
+        p.world = v;
+    }
+    if (p.screen && p.world) {
+        return fail(ErrorCode::bad_field, fmt::format("{}: give screen or world, not both", type),
+                    seq, "world");
+    }
+    return p;
+}
+
+#define TC_TRY(var, expr) \
+    auto var = (expr);    \
+    if (!var)             \
+    return std::unexpected(std::move(var).error())
+
+constexpr std::size_t kMaxName = 200;
+
+std::expected<ClientMessage, ProtocolError> decode_session_create(const json& j) {
+    TC_TRY(k,
+           known_members(j, "session_create", {"seq", "dataset", "name", "from_bookmark", "tier"}));
+    TC_TRY(seq, seq_field(j, false));
+    SessionCreate m;
+    m.seq = *seq;
+    TC_TRY(d, string_member(j, "session_create", "dataset", 1, 256, m.seq));
+    TC_TRY(n, string_member(j, "session_create", "name", 0, kMaxName, m.seq));
+    TC_TRY(b, id_member(j, "session_create", "from_bookmark", m.seq));
+    TC_TRY(t, tier_member(j, "session_create", m.seq));
+    if (!*d && !*b) {
+        return fail(ErrorCode::bad_field,
+                    "session_create needs a dataset, or from_bookmark to fork a bookmark", m.seq,
+                    "dataset");
+    }
+    m.dataset = d->value_or("");
+    m.name = n->value_or("");
+    if (*b)
+        m.from_bookmark = static_cast<std::int64_t>(**b);
+    m.tier = t->value_or(Tier::full);
+    return m;
+}
+
+std::expected<ClientMessage, ProtocolError> decode_session_join(const json& j) {
+    TC_TRY(k, known_members(j, "session_join", {"seq", "id", "tier"}));
+    TC_TRY(seq, seq_field(j, false));
+    SessionJoin m;
+    m.seq = *seq;
+    TC_TRY(id, string_member(j, "session_join", "id", 1, 64, m.seq));
+    if (!*id)
+        return fail(ErrorCode::bad_field, "session_join.id is required", m.seq, "id");
+    TC_TRY(t, tier_member(j, "session_join", m.seq));
+    m.id = **id;
+    m.tier = t->value_or(Tier::full);
+    return m;
+}
+
+std::expected<ClientMessage, ProtocolError> decode_session_leave(const json& j) {
+    TC_TRY(k, known_members(j, "session_leave", {"seq"}));
+    TC_TRY(seq, seq_field(j, false));
+    return SessionLeave{*seq};
+}
+
+std::expected<ClientMessage, ProtocolError> decode_floor(const json& j) {
+    TC_TRY(k, known_members(j, "floor", {"seq", "action", "participant"}));
+    TC_TRY(seq, seq_field(j, false));
+    FloorRequest m;
+    m.seq = *seq;
+    static constexpr std::pair<std::string_view, FloorAction> actions[] = {
+        {"request", FloorAction::request}, {"cancel", FloorAction::cancel},
+        {"release", FloorAction::release}, {"grant", FloorAction::grant},
+        {"deny", FloorAction::deny},       {"take", FloorAction::take}};
+    auto a = j.find("action");
+    const auto* found = a != j.end() && a->is_string()
+                            ? std::find_if(std::begin(actions), std::end(actions),
+                                           [&](const auto& p) {
+                                               return p.first == a->get_ref<const std::string&>();
+                                           })
+                            : std::end(actions);
+    if (found == std::end(actions)) {
+        return fail(ErrorCode::bad_field,
+                    "floor.action must be request, cancel, release, grant, deny or take", m.seq,
+                    "action");
+    }
+    m.action = found->second;
+    TC_TRY(p, id_member(j, "floor", "participant", m.seq));
+    m.participant = *p;
+    const bool needs = m.action == FloorAction::grant || m.action == FloorAction::deny;
+    if (needs && !m.participant) {
+        return fail(ErrorCode::bad_field,
+                    fmt::format("floor.{} needs participant (an id from the participant list)",
+                                found->first),
+                    m.seq, "participant");
+    }
+    if (!needs && m.participant) {
+        return fail(ErrorCode::bad_field,
+                    fmt::format("floor.{} takes no participant", found->first), m.seq,
+                    "participant");
+    }
+    return m;
+}
+
+std::expected<ClientMessage, ProtocolError> decode_view(const json& j) {
+    TC_TRY(k, known_members(j, "view", {"seq", "follow", "tier", "lossless"}));
+    TC_TRY(seq, seq_field(j, false));
+    View m;
+    m.seq = *seq;
+    TC_TRY(f, bool_member(j, "view", "follow", m.seq));
+    TC_TRY(t, tier_member(j, "view", m.seq));
+    TC_TRY(l, bool_member(j, "view", "lossless", m.seq));
+    m.follow = *f;
+    m.tier = *t;
+    m.lossless = *l;
+    return m;
+}
+
+std::expected<ClientMessage, ProtocolError> decode_pointer(const json& j) {
+    TC_TRY(k, known_members(j, "pointer", {"screen", "world", "label"}));
+    TC_TRY(p, place_members(j, "pointer", std::nullopt));
+    TC_TRY(l, string_member(j, "pointer", "label", 0, kMaxName, std::nullopt));
+    return Pointer{*p, l->value_or("")};
+}
+
+std::expected<ClientMessage, ProtocolError> decode_annotate(const json& j) {
+    TC_TRY(k, known_members(j, "annotate", {"seq", "screen", "world", "label"}));
+    TC_TRY(seq, seq_field(j, false));
+    TC_TRY(p, place_members(j, "annotate", *seq));
+    if (!p->screen && !p->world)
+        return fail(ErrorCode::bad_field, "annotate needs screen or world", *seq, "world");
+    TC_TRY(l, string_member(j, "annotate", "label", 1, kMaxName, *seq));
+    if (!*l)
+        return fail(ErrorCode::bad_field, "annotate.label is required", *seq, "label");
+    return Annotate{*seq, *p, **l};
+}
+
+std::expected<ClientMessage, ProtocolError> decode_annotation_remove(const json& j) {
+    TC_TRY(k, known_members(j, "annotation_remove", {"seq", "id"}));
+    TC_TRY(seq, seq_field(j, false));
+    TC_TRY(id, id_member(j, "annotation_remove", "id", *seq));
+    if (!*id)
+        return fail(ErrorCode::bad_field, "annotation_remove.id is required", *seq, "id");
+    return AnnotationRemove{*seq, **id};
+}
+
+std::expected<ClientMessage, ProtocolError> decode_bookmark_save(const json& j) {
+    TC_TRY(k, known_members(j, "bookmark_save", {"seq", "name"}));
+    TC_TRY(seq, seq_field(j, false));
+    TC_TRY(n, string_member(j, "bookmark_save", "name", 1, kMaxName, *seq));
+    if (!*n)
+        return fail(ErrorCode::bad_field, "bookmark_save.name is required", *seq, "name");
+    return BookmarkSave{*seq, **n};
+}
+
+std::expected<ClientMessage, ProtocolError> decode_bookmark_list(const json& j) {
+    TC_TRY(k, known_members(j, "bookmark_list", {"seq", "session", "dataset"}));
+    TC_TRY(seq, seq_field(j, false));
+    TC_TRY(s, string_member(j, "bookmark_list", "session", 1, 64, *seq));
+    TC_TRY(d, string_member(j, "bookmark_list", "dataset", 1, 256, *seq));
+    return BookmarkList{*seq, *s, *d};
+}
+
+std::expected<ClientMessage, ProtocolError> decode_bookmark_restore(const json& j) {
+    TC_TRY(k, known_members(j, "bookmark_restore", {"seq", "id"}));
+    TC_TRY(seq, seq_field(j, false));
+    TC_TRY(id, id_member(j, "bookmark_restore", "id", *seq));
+    if (!*id)
+        return fail(ErrorCode::bad_field, "bookmark_restore.id is required", *seq, "id");
+    return BookmarkRestore{*seq, static_cast<std::int64_t>(**id)};
+}
+
+#undef TC_TRY
+
+json place_json(const Place& p) {
+    json j = json::object();
+    if (p.screen)
+        j["screen"] = *p.screen;
+    if (p.world)
+        j["world"] = *p.world;
+    return j;
+}
+
 json vec(const glm::vec3& v) {
     return json::array({v.x, v.y, v.z});
 }
@@ -245,7 +520,110 @@ std::expected<glm::vec3, std::string> vec_from(const json& j, const char* name) 
     return v;
 }
 
+json session_message_json(const SessionCreate& m) {
+    json j{{"type", "session_create"}, {"tier", to_string(m.tier)}};
+    if (!m.dataset.empty())
+        j["dataset"] = m.dataset;
+    if (!m.name.empty())
+        j["name"] = m.name;
+    if (m.from_bookmark)
+        j["from_bookmark"] = *m.from_bookmark;
+    return j;
+}
+json session_message_json(const SessionJoin& m) {
+    return json{{"type", "session_join"}, {"id", m.id}, {"tier", to_string(m.tier)}};
+}
+json session_message_json(const SessionLeave&) {
+    return json{{"type", "session_leave"}};
+}
+json session_message_json(const FloorRequest& m) {
+    json j{{"type", "floor"}, {"action", to_string(m.action)}};
+    if (m.participant)
+        j["participant"] = *m.participant;
+    return j;
+}
+json session_message_json(const View& m) {
+    json j{{"type", "view"}};
+    if (m.follow)
+        j["follow"] = *m.follow;
+    if (m.tier)
+        j["tier"] = to_string(*m.tier);
+    if (m.lossless)
+        j["lossless"] = *m.lossless;
+    return j;
+}
+json session_message_json(const Pointer& m) {
+    json j = place_json(m.place);
+    j["type"] = "pointer";
+    if (!m.label.empty())
+        j["label"] = m.label;
+    return j;
+}
+json session_message_json(const Annotate& m) {
+    json j = place_json(m.place);
+    j["type"] = "annotate";
+    j["label"] = m.label;
+    return j;
+}
+json session_message_json(const AnnotationRemove& m) {
+    return json{{"type", "annotation_remove"}, {"id", m.id}};
+}
+json session_message_json(const BookmarkSave& m) {
+    return json{{"type", "bookmark_save"}, {"name", m.name}};
+}
+json session_message_json(const BookmarkList& m) {
+    json j{{"type", "bookmark_list"}};
+    if (m.session)
+        j["session"] = *m.session;
+    if (m.dataset)
+        j["dataset"] = *m.dataset;
+    return j;
+}
+json session_message_json(const BookmarkRestore& m) {
+    return json{{"type", "bookmark_restore"}, {"id", m.id}};
+}
+
 }  // namespace
+
+std::string_view to_string(Tier t) {
+    switch (t) {
+        case Tier::full:
+            return "full";
+        case Tier::low:
+            return "low";
+        case Tier::small:
+            return "small";
+    }
+    return "full";
+}
+
+std::optional<Tier> tier_from_string(std::string_view s) {
+    if (s == "full")
+        return Tier::full;
+    if (s == "low")
+        return Tier::low;
+    if (s == "small")
+        return Tier::small;
+    return std::nullopt;
+}
+
+std::string_view to_string(FloorAction a) {
+    switch (a) {
+        case FloorAction::request:
+            return "request";
+        case FloorAction::cancel:
+            return "cancel";
+        case FloorAction::release:
+            return "release";
+        case FloorAction::grant:
+            return "grant";
+        case FloorAction::deny:
+            return "deny";
+        case FloorAction::take:
+            return "take";
+    }
+    return "request";
+}
 
 std::string_view to_string(ErrorCode code) {
     switch (code) {
@@ -420,13 +798,19 @@ json to_json(const ClientMessage& message) {
                 return j;
             } else if constexpr (std::is_same_v<T, Ack>) {
                 return json{{"type", "ack"}, {"frame", m.frame}};
-            } else {
+            } else if constexpr (std::is_same_v<T, std::monostate>) {
                 return json::object();
+            } else {
+                json j = session_message_json(m);
+                if constexpr (requires { m.seq; }) {
+                    if (m.seq)
+                        j["seq"] = *m.seq;
+                }
+                return j;
             }
         },
         message);
 }
-
 json to_json(const Welcome& w) {
     json ds = json::array();
     for (const auto& d : w.datasets) {

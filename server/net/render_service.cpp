@@ -217,7 +217,13 @@ std::expected<RenderService::FrameResult, protocol::ProtocolError> encode_frame_
     const RenderService::FrameSpec& spec, RenderService::Clock::time_point arrival,
     bool keep_image) {
     const auto t0 = std::chrono::steady_clock::now();
-    auto bytes = encode_image(*image, spec.encode);
+    std::optional<Image> small;
+    if (spec.tier == protocol::Tier::small) {
+        small = downsample_half(*image);
+        h.width = static_cast<std::uint32_t>(small->width);
+        h.height = static_cast<std::uint32_t>(small->height);
+    }
+    auto bytes = encode_image(small ? *small : *image, spec.encode);
     const double encode_ms = ms_since(t0);
     if (!bytes)
         return std::unexpected(error(protocol::ErrorCode::render_failed, bytes.error()));
@@ -225,6 +231,8 @@ std::expected<RenderService::FrameResult, protocol::ProtocolError> encode_frame_
     h.lossless = spec.encode.encoding == protocol::Encoding::png;
     h.subsampled = !h.lossless && spec.encode.subsampling == Subsampling::s420;
     h.streamed = spec.streamed;
+    h.shared = spec.shared;
+    h.tier = spec.tier;
     h.level = spec.level;
     h.request_seq = spec.request_seq;
     h.encode_ms = static_cast<float>(encode_ms);
@@ -318,8 +326,8 @@ void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLe
         }
         const bool moving = Clock::now() - taken.last_motion < levels.settle;
         const FrameSpec& spec = moving ? levels.interactive : levels.full;
-        render_now(backend, std::move(taken.state), spec, /*keep_image=*/!moving, std::move(owner),
-                   std::move(done));
+        render_now(backend, std::move(taken.state), spec, levels.keep_image || !moving,
+                   std::move(owner), std::move(done));
     });
 }
 

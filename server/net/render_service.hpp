@@ -109,6 +109,10 @@ class RenderService {
         EncodeOptions encode;
         bool streamed = false;
         std::uint64_t request_seq = 0;
+        /// A review session's frame (header flag): its tier says how it is derived from the
+        /// render: `small` encodes the pixels downsampled by 2 (downsample_half).
+        bool shared = false;
+        protocol::Tier tier = protocol::Tier::full;
     };
 
     struct FrameResult {
@@ -156,6 +160,8 @@ class RenderService {
         FrameSpec interactive;  // its preset and encoding
         FrameSpec full;
         std::chrono::milliseconds settle{150};
+        /// Keep the pixels of every frame (not only full ones), to encode them again (tiers).
+        bool keep_image = false;
     };
     /// A stream frame: at its start, takes the newest state from `latest` and renders it at
     /// `levels.interactive` when the last motion is more recent than `levels.settle`, else at

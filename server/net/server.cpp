@@ -24,9 +24,11 @@
 
 #include "core/log.hpp"
 #include "net/auth.hpp"
+#include "net/bookmarks.hpp"
 #include "net/metrics.hpp"
 #include "net/rate_limit.hpp"
 #include "net/render_service.hpp"
+#include "net/review.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 #include "tensorcast/protocol/scene.hpp"
@@ -71,6 +73,9 @@ double ms_between(Clock::time_point a, Clock::time_point b) {
 struct ServerShared {
     ServerConfig config;
     RenderService* renderer = nullptr;
+    asio::io_context* io = nullptr;
+    ReviewRegistry reviews;
+    std::shared_ptr<DetachedBudget> detached = std::make_shared<DetachedBudget>();
     std::atomic<std::size_t> connections{0};
     std::atomic<std::size_t> sessions{0};  // connections that said hello
     Clock::time_point started = Clock::now();
@@ -121,7 +126,9 @@ void refresh_gauges(ServerShared& shared) {
 /// One client connection. `Stream` is beast::tcp_stream (ws://) or
 /// beast::ssl_stream<beast::tcp_stream> (wss://).
 template <class Stream>
-class Session : public Connection, public std::enable_shared_from_this<Session<Stream>> {
+class Session : public Connection,
+                public ReviewMember,
+                public std::enable_shared_from_this<Session<Stream>> {
     static constexpr bool kTls = !std::is_same_v<Stream, beast::tcp_stream>;
 
   public:
@@ -134,11 +141,14 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
           ws_(std::move(socket), tls...),
           deadline_(ws_.get_executor()),
           settle_timer_(ws_.get_executor()),
+          stall_timer_(ws_.get_executor()),
           bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
           doc_(protocol::default_scene_json()) {
         init_peer();
     }
     ~Session() override {
+        if (review_)
+            review_->leave(member_id_, /*vanished=*/true);
         --shared_->connections;
         if (hello_)
             --shared_->sessions;
@@ -155,11 +165,34 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
                    [self = this->shared_from_this(), grace] { self->on_shutdown(grace); });
     }
 
+    // ---- ReviewMember: called with the review's lock held; only posts ------------------------
+
+    void review_send(std::shared_ptr<const std::string> text) override {
+        asio::post(ws_.get_executor(), [self = this->shared_from_this(), text = std::move(text)] {
+            self->send(Kind::control, std::make_shared<const std::vector<std::uint8_t>>(
+                                          text->begin(), text->end()));
+        });
+    }
+    void review_frame(SharedFrame frame) override {
+        asio::post(ws_.get_executor(), [self = this->shared_from_this(), frame = std::move(frame)] {
+            self->on_shared_frame(frame);
+        });
+    }
+    void review_scene(RenderService::Snapshot state, std::shared_ptr<const json> doc) override {
+        asio::post(ws_.get_executor(), [self = this->shared_from_this(), state = std::move(state),
+                                        doc = std::move(doc)]() mutable {
+            self->on_review_scene(std::move(state), std::move(doc));
+        });
+    }
+
   private:
     enum class Kind { control, reply_frame, stream_frame };
     struct Outgoing {
         Kind kind;
-        std::shared_ptr<std::vector<std::uint8_t>> bytes;
+        /// A frame's header is copied here and numbered when its write starts; its payload is
+        /// sent from `bytes` as it is (shared by every follower of a review session).
+        std::shared_ptr<const std::vector<std::uint8_t>> bytes;
+        std::array<std::uint8_t, protocol::kFrameHeaderSize> head{};
     };
 
     void init_peer() {
@@ -355,9 +388,10 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
             }
             log_info("{}: disconnected", peer_);
             closing_ = true;
-            beast::error_code ignored;
             deadline_.cancel();
             settle_timer_.cancel();
+            stall_timer_.cancel();
+            vanish_from_review();
             return;
         }
         const bool text = ws_.got_text();
@@ -521,7 +555,9 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
             c.encodings.push_back(protocol::Encoding::jpeg);
         if (accept_png_)
             c.encodings.push_back(protocol::Encoding::png);
-        c.features = {"merge_patch", "render", "stream", "ack", "ladder", "progress"};
+        c.features = {"merge_patch", "render", "stream", "ack", "ladder", "progress", "sessions"};
+        if (config_.bookmarks)
+            c.features.push_back("bookmarks");
         if (accept_png_)
             c.features.push_back("lossless");
         if (kTls)
@@ -554,7 +590,7 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     // ---- load --------------------------------------------------------------------------------
 
     void on_message(protocol::Load& l) {
-        if (!require_hello(l.seq))
+        if (!require_hello(l.seq) || !not_in_review(l.seq, "load"))
             return;
         if (shutting_down_) {
             send_error(
@@ -619,6 +655,15 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     void on_message(protocol::Update& u) {
         if (!require_hello(u.seq))
             return;
+        if (review_ && following_) {
+            if (auto r = review_->update(member_id_, u); !r)
+                send_error(r.error());
+            return;
+        }
+        if (review_) {
+            detached_update(u);
+            return;
+        }
         if (u.seq <= state_seq_) {
             send_error({protocol::ErrorCode::stale_seq,
                         fmt::format("update seq {} is not greater than the last applied seq {}",
@@ -724,7 +769,7 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
         ++renders_in_flight_;
         spec.request_seq = r.seq.value_or(0);
         RenderService::FrameRequest req;
-        req.state = snapshot();
+        req.state = review_ && following_ ? review_->snapshot() : snapshot();
         req.state.arrival = Clock::now();  // the render request is the input it answers
         req.spec = spec;
         req.owner = this->weak_from_this();
@@ -753,6 +798,14 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     void on_message(protocol::Stream& st) {
         if (!require_hello(st.seq))
             return;
+        if (review_) {
+            send_error({protocol::ErrorCode::in_session,
+                        "in a review session frames come from the session (following) or from "
+                        "your own view (detached): use view, not stream",
+                        st.seq,
+                        {}});
+            return;
+        }
         if (st.lossless && !accept_png_) {
             send_error({protocol::ErrorCode::bad_field, "stream.lossless needs png in hello.accept",
                         st.seq, "lossless"});
@@ -779,6 +832,9 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
         }
         while (!unacked_.empty() && unacked_.front() <= a.frame)
             unacked_.pop_front();
+        if (unacked_.empty())
+            stall_timer_.cancel();
+        arm_stall();
         pump();
     }
 
@@ -792,6 +848,10 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
 
     /// Starts the next stream frame when one is due and the flow control allows it.
     void pump() {
+        if (review_ && following_) {
+            pump_shared();
+            return;
+        }
         if (!stream_on_ || !dataset_ || closing_ || closing_after_flush_ || shutting_down_ ||
             stream_job_)
             return;
@@ -888,6 +948,467 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
         m->server_seconds.observe(r.header.server_ms / 1000.0);
     }
 
+    // ---- review sessions ---------------------------------------------------------------------
+
+    bool in_review(std::optional<std::uint64_t> seq) {
+        if (!require_hello(seq))
+            return false;
+        if (review_)
+            return true;
+        send_error({protocol::ErrorCode::not_in_session,
+                    "join a review session first (session_join, or session_create)",
+                    seq,
+                    {}});
+        return false;
+    }
+
+    bool not_in_review(std::optional<std::uint64_t> seq, std::string_view what) {
+        if (!review_)
+            return true;
+        send_error({protocol::ErrorCode::in_session,
+                    fmt::format("{} is not allowed in review session {}; send session_leave first",
+                                what, review_->id()),
+                    seq,
+                    {}});
+        return false;
+    }
+
+    bool can_review(std::optional<std::uint64_t> seq) {
+        if (!accept_jpeg_) {
+            send_error({protocol::ErrorCode::bad_field,
+                        "review sessions stream JPEG frames: add \"jpeg\" to hello.accept", seq,
+                        "accept"});
+            return false;
+        }
+        if (shutting_down_) {
+            send_error(
+                {protocol::ErrorCode::shutting_down, "the server is shutting down", seq, {}});
+            return false;
+        }
+        return true;
+    }
+
+    ReviewSettings review_settings() const {
+        ReviewSettings s;
+        s.max_participants = config_.max_participants;
+        s.rejoin_grace = config_.rejoin_grace;
+        s.levels.interactive = level_spec(protocol::Level::interactive);
+        s.levels.full = level_spec(protocol::Level::full);
+        s.levels.settle = config_.settle;
+        s.low_jpeg_quality = config_.low_tier_jpeg_quality;
+        s.small_jpeg_quality = config_.small_tier_jpeg_quality;
+        return s;
+    }
+
+    void on_message(protocol::SessionCreate& m) {
+        if (!require_hello(m.seq) || !not_in_review(m.seq, "session_create") || !can_review(m.seq))
+            return;
+        if (!role_allows(role_, Role::presenter)) {
+            send_error({protocol::ErrorCode::forbidden,
+                        fmt::format("creating a review session needs a presenter token; {} is a {}",
+                                    user_, to_string(role_)),
+                        m.seq,
+                        {}});
+            return;
+        }
+        if (shared_->reviews.size() >= config_.max_sessions) {
+            send_error({protocol::ErrorCode::limit_reached,
+                        fmt::format("{} review sessions are open, the server's limit",
+                                    shared_->reviews.size()),
+                        m.seq,
+                        {}});
+            return;
+        }
+        if (m.from_bookmark) {
+            if (!config_.bookmarks) {
+                send_error({protocol::ErrorCode::storage_failed,
+                            "this server keeps no bookmarks (no database)", m.seq,
+                            "from_bookmark"});
+                return;
+            }
+            load_pending_ = true;
+            config_.bookmarks->get(*m.from_bookmark, [weak = this->weak_from_this(), m](auto r) {
+                auto self = weak.lock();
+                if (!self)
+                    return;
+                asio::post(self->ws_.get_executor(), [self, m, r = std::move(r)]() mutable {
+                    if (!r || !*r) {
+                        self->send_error({r ? protocol::ErrorCode::unknown_bookmark
+                                            : protocol::ErrorCode::storage_failed,
+                                          r ? fmt::format("no bookmark {}", *m.from_bookmark)
+                                            : "reading the bookmark failed: " + r.error(),
+                                          m.seq, "from_bookmark"});
+                        self->load_finished();
+                        return;
+                    }
+                    json doc = json::parse((*r)->scene_json, nullptr, false);
+                    if (!m.dataset.empty() && m.dataset != (*r)->dataset) {
+                        self->send_error(
+                            {protocol::ErrorCode::bad_field,
+                             fmt::format("bookmark {} shows dataset \"{}\", not \"{}\"",
+                                         *m.from_bookmark, (*r)->dataset, m.dataset),
+                             m.seq, "dataset"});
+                        self->load_finished();
+                        return;
+                    }
+                    if (m.name.empty())
+                        m.name = (*r)->name;
+                    self->create_review(m, (*r)->dataset, std::move(doc));
+                });
+            });
+            return;
+        }
+        if (!renderer_.store().contains(m.dataset)) {
+            send_error({protocol::ErrorCode::unknown_dataset,
+                        fmt::format("no dataset \"{}\"", m.dataset), m.seq, "dataset"});
+            return;
+        }
+        // It starts from the creator's own view of the dataset, when it has one.
+        json doc = dataset_ && dataset_->id == m.dataset ? doc_ : protocol::default_scene_json();
+        load_pending_ = true;
+        create_review(m, m.dataset, std::move(doc));
+    }
+
+    /// Loads the dataset (load_pending_ is set), then opens the review and joins it.
+    void create_review(const protocol::SessionCreate& m, const std::string& dataset, json doc) {
+        auto scene =
+            doc.is_discarded() ? std::nullopt : std::optional(protocol::scene_from_json(doc));
+        if (!scene || !*scene) {
+            send_error({protocol::ErrorCode::storage_failed,
+                        "the bookmark holds a scene this server cannot read", m.seq,
+                        "from_bookmark"});
+            load_finished();
+            return;
+        }
+        renderer_.load(dataset, {},
+                       [weak = this->weak_from_this(), m, doc = std::move(doc),
+                        sc = std::move(**scene)](auto result) mutable {
+                           auto self = weak.lock();
+                           if (!self)
+                               return;
+                           asio::post(self->ws_.get_executor(),
+                                      [self, m, doc = std::move(doc), sc = std::move(sc),
+                                       result = std::move(result)]() mutable {
+                                          self->on_review_loaded(m, std::move(doc), std::move(sc),
+                                                                 std::move(result));
+                                      });
+                       });
+    }
+
+    void on_review_loaded(
+        const protocol::SessionCreate& m, json doc, protocol::Scene scene,
+        std::expected<RenderService::LoadResult, protocol::ProtocolError> result) {
+        if (!result) {
+            result.error().seq = m.seq;
+            send_error(result.error());
+            load_finished();
+            return;
+        }
+        if (closing_ || closing_after_flush_ || shutting_down_) {
+            load_finished();
+            return;
+        }
+        Review::Origin origin;
+        origin.id = shared_->reviews.new_id();
+        origin.name =
+            m.name.empty() ? fmt::format("{}'s review of {}", user_, result->dataset->id) : m.name;
+        origin.dataset = result->dataset;
+        origin.doc = std::move(doc);
+        origin.scene = std::move(scene);
+        origin.created_by = user_;
+        origin.from_bookmark = m.from_bookmark;
+        Review::Deps deps;
+        deps.renderer = &renderer_;
+        deps.bookmarks = config_.bookmarks.get();
+        deps.executor = asio::make_strand(*shared_->io);
+        deps.detached = shared_->detached;
+        deps.on_closed = [weak = std::weak_ptr<ServerShared>(shared_)](const std::string& id) {
+            if (auto shared = weak.lock())
+                shared->reviews.remove(id);
+        };
+        auto review = Review::create(std::move(origin), review_settings(), std::move(deps));
+        shared_->reviews.add(review);
+        log_audit("session_create", {{"who", user_},
+                                     {"role", std::string(to_string(role_))},
+                                     {"peer", peer_},
+                                     {"session", review->id()},
+                                     {"dataset", review->dataset_id()}});
+        join_review(review, m.tier, /*creator=*/true, m.seq);
+        load_finished();
+    }
+
+    void join_review(const std::shared_ptr<Review>& review, protocol::Tier tier, bool creator,
+                     std::optional<std::uint64_t> seq) {
+        // Set before joining: the join sends the newest frame, which must find us following.
+        review_ = review;
+        following_ = true;
+        stream_on_ = false;
+        settle_timer_.cancel();
+        pending_shared_.reset();
+        shared_version_sent_ = 0;
+        shared_level_sent_ = protocol::Level::full;
+        auto joined = review->join(std::static_pointer_cast<ReviewMember>(this->shared_from_this()),
+                                   {user_, role_, client_}, tier, creator, seq);
+        if (!joined) {
+            review_.reset();
+            following_ = false;
+            send_error(joined.error());
+            return;
+        }
+        member_id_ = joined->id;
+        dataset_ = review->snapshot().dataset;
+        log_audit("session_join", {{"who", user_},
+                                   {"role", std::string(to_string(role_))},
+                                   {"peer", peer_},
+                                   {"session", review->id()},
+                                   {"participant", std::to_string(member_id_)}});
+    }
+
+    void on_message(protocol::SessionJoin& m) {
+        if (!require_hello(m.seq) || !not_in_review(m.seq, "session_join") || !can_review(m.seq))
+            return;
+        auto review = shared_->reviews.find(m.id);
+        if (!review) {
+            send_error({protocol::ErrorCode::unknown_session,
+                        fmt::format("no review session \"{}\" (it may have closed)", m.id), m.seq,
+                        "id"});
+            return;
+        }
+        join_review(review, m.tier, /*creator=*/false, m.seq);
+    }
+
+    /// Back to a connection of its own (no dataset, the default scene).
+    void exit_review() {
+        review_.reset();
+        member_id_ = 0;
+        following_ = false;
+        pending_shared_.reset();
+        review_doc_.reset();
+        review_state_ = {};
+        own_camera_ = nullptr;
+        stream_on_ = false;
+        settle_timer_.cancel();
+        dataset_.reset();
+        doc_ = protocol::default_scene_json();
+        scene_ = protocol::Scene{};
+    }
+
+    void vanish_from_review() {
+        if (!review_)
+            return;
+        review_->leave(member_id_, /*vanished=*/true);
+        review_.reset();
+    }
+
+    void on_message(protocol::SessionLeave& m) {
+        if (!in_review(m.seq))
+            return;
+        const std::string id = review_->id();
+        review_->leave(member_id_, /*vanished=*/false);
+        exit_review();
+        json j{{"type", "session_left"}, {"session", id}};
+        if (m.seq)
+            j["seq"] = *m.seq;
+        send_json(j);
+    }
+
+    void on_message(protocol::FloorRequest& m) {
+        if (!in_review(m.seq))
+            return;
+        if (auto r = review_->floor(member_id_, m); !r)
+            send_error(r.error());
+    }
+
+    void on_message(protocol::View& m) {
+        if (!in_review(m.seq))
+            return;
+        const bool was_following = following_;
+        if (auto r = review_->view(member_id_, m); !r) {
+            send_error(r.error());
+            return;
+        }
+        if (m.follow)
+            following_ = *m.follow;
+        if (was_following && !following_) {
+            // Detached: its own stream of the shared scene (review_scene arrives next).
+            pending_shared_.reset();
+            own_camera_ = nullptr;
+            lossless_ = m.lossless.value_or(lossless_);
+            stream_on_ = true;
+        } else if (!was_following && following_) {
+            stream_on_ = false;
+            settle_timer_.cancel();
+            own_camera_ = nullptr;
+            shared_version_sent_ = 0;
+        } else if (!following_ && m.lossless) {
+            lossless_ = *m.lossless;
+        }
+    }
+
+    void on_message(protocol::Pointer& m) {
+        if (in_review(std::nullopt))
+            review_->pointer(member_id_, m);
+    }
+
+    void on_message(protocol::Annotate& m) {
+        if (!in_review(m.seq))
+            return;
+        if (auto r = review_->annotate(member_id_, m); !r)
+            send_error(r.error());
+    }
+
+    void on_message(protocol::AnnotationRemove& m) {
+        if (!in_review(m.seq))
+            return;
+        if (auto r = review_->remove_annotation(member_id_, m); !r)
+            send_error(r.error());
+    }
+
+    void on_message(protocol::BookmarkSave& m) {
+        if (!in_review(m.seq))
+            return;
+        if (auto r = review_->save_bookmark(member_id_, m); !r)
+            send_error(r.error());
+    }
+
+    void on_message(protocol::BookmarkRestore& m) {
+        if (!in_review(m.seq))
+            return;
+        if (auto r = review_->restore_bookmark(member_id_, m); !r)
+            send_error(r.error());
+    }
+
+    void on_message(protocol::BookmarkList& m) {
+        if (!require_hello(m.seq))
+            return;
+        if (!config_.bookmarks) {
+            send_error({protocol::ErrorCode::storage_failed,
+                        "this server keeps no bookmarks (no database)",
+                        m.seq,
+                        {}});
+            return;
+        }
+        BookmarkQuery q;
+        q.session = m.session;
+        q.dataset = m.dataset;
+        if (!q.session && !q.dataset && review_)
+            q.session = review_->id();  // in a session: its own bookmarks
+        config_.bookmarks->list(q, [weak = this->weak_from_this(), seq = m.seq](auto r) {
+            auto self = weak.lock();
+            if (!self)
+                return;
+            json j;
+            if (r) {
+                j = json{{"type", "bookmarks"}, {"items", json::array()}};
+                for (const auto& b : *r)
+                    j["items"].push_back(bookmark_json(b));
+                if (seq)
+                    j["seq"] = *seq;
+            } else {
+                j = protocol::to_json(
+                    protocol::ProtocolError{protocol::ErrorCode::storage_failed,
+                                            "listing bookmarks failed: " + r.error(),
+                                            seq,
+                                            {}});
+            }
+            asio::post(self->ws_.get_executor(), [self, j = std::move(j)] { self->send_json(j); });
+        });
+    }
+
+    /// A frame of the shared stream for this follower: newest wins.
+    void on_shared_frame(const SharedFrame& f) {
+        if (!review_ || !following_ || closing_ || closing_after_flush_)
+            return;
+        // Older than what it has, or the very frame it had: dropped.
+        if (f.version < shared_version_sent_ ||
+            (f.version == shared_version_sent_ && f.tier == shared_tier_sent_ &&
+             f.level == shared_level_sent_))
+            return;
+        if (pending_shared_ && pending_shared_->version > f.version)
+            return;
+        pending_shared_ = f;
+        pump();
+    }
+
+    void pump_shared() {
+        if (!pending_shared_ || closing_ || closing_after_flush_)
+            return;
+        if (stream_in_flight() >= config_.max_frames_in_flight)
+            return;  // an ack will call again
+        SharedFrame f = std::move(*pending_shared_);
+        pending_shared_.reset();
+        shared_version_sent_ = f.version;
+        shared_tier_sent_ = f.tier;
+        shared_level_sent_ = f.level;
+        if (config_.metrics)
+            config_.metrics->frames_total.with("shared").inc();
+        send_frame(f.message, Kind::stream_frame);
+    }
+
+    /// The shared scene changed (or this participant detached): its own view follows it.
+    void on_review_scene(RenderService::Snapshot state, std::shared_ptr<const json> doc) {
+        if (!review_ || following_ || closing_)
+            return;
+        review_state_ = std::move(state);
+        review_doc_ = std::move(doc);
+        if (!compose_own_view())
+            own_camera_ = nullptr, compose_own_view();
+        state_seq_ = std::max(state_seq_, review_state_.state_seq);
+        changed(Clock::now());
+    }
+
+    /// scene_ = the shared scene with this participant's camera; false if that is invalid.
+    bool compose_own_view() {
+        dataset_ = review_state_.dataset;
+        if (own_camera_.is_null() || !review_doc_) {
+            scene_ = review_state_.scene;
+            return true;
+        }
+        auto patched = protocol::apply_scene_patch(*review_doc_, json{{"camera", own_camera_}});
+        if (!patched)
+            return false;
+        scene_ = std::move(patched->scene);
+        return true;
+    }
+
+    /// A detached participant's update: its own camera only.
+    void detached_update(protocol::Update& u) {
+        if (u.seq <= own_seq_) {
+            send_error({protocol::ErrorCode::stale_seq,
+                        fmt::format("update seq {} is not greater than the last applied seq {}",
+                                    u.seq, own_seq_),
+                        u.seq, "seq"});
+            return;
+        }
+        for (auto it = u.scene.begin(); it != u.scene.end(); ++it) {
+            if (it.key() != "camera") {
+                send_error({protocol::ErrorCode::not_driver,
+                            fmt::format("while detached only the camera is yours (scene.{} is "
+                                        "shared): follow and request the floor to change it",
+                                        it.key()),
+                            u.seq, "scene." + it.key()});
+                return;
+            }
+        }
+        if (!review_doc_)
+            return;
+        json camera =
+            own_camera_.is_null() ? review_doc_->value("camera", json(nullptr)) : own_camera_;
+        camera.merge_patch(u.scene["camera"]);
+        auto patched = protocol::apply_scene_patch(*review_doc_, json{{"camera", camera}});
+        if (!patched) {
+            send_error({protocol::ErrorCode::bad_field,
+                        fmt::format("scene.{}: {}", patched.error().field, patched.error().message),
+                        u.seq, "scene." + patched.error().field});
+            return;
+        }
+        own_camera_ = std::move(camera);
+        scene_ = std::move(patched->scene);
+        own_seq_ = u.seq;
+        state_seq_ = u.seq;
+        changed(Clock::now());
+    }
+
     // ---- shutdown ----------------------------------------------------------------------------
 
     void on_shutdown(std::chrono::milliseconds grace) {
@@ -932,11 +1453,14 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
 
     void send_json(const json& j) {
         const std::string s = j.dump();
-        send(Kind::control, std::make_shared<std::vector<std::uint8_t>>(s.begin(), s.end()));
+        send(Kind::control, std::make_shared<const std::vector<std::uint8_t>>(s.begin(), s.end()));
     }
 
     void send_frame(std::vector<std::uint8_t> message, Kind kind) {
-        auto bytes = std::make_shared<std::vector<std::uint8_t>>(std::move(message));
+        send_frame(std::make_shared<const std::vector<std::uint8_t>>(std::move(message)), kind);
+    }
+
+    void send_frame(std::shared_ptr<const std::vector<std::uint8_t>> bytes, Kind kind) {
         if (kind == Kind::stream_frame) {
             // Newest wins: a stream frame still waiting in the queue is replaced, in place.
             for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i) {
@@ -951,7 +1475,7 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
         send(kind, std::move(bytes));
     }
 
-    void send(Kind kind, std::shared_ptr<std::vector<std::uint8_t>> bytes) {
+    void send(Kind kind, std::shared_ptr<const std::vector<std::uint8_t>> bytes) {
         if (closing_ || closing_after_flush_)
             return;
         if (queue_.size() >= config_.max_queued_messages) {
@@ -963,7 +1487,7 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
             hard_close();
             return;
         }
-        queue_.push_back({kind, std::move(bytes)});
+        queue_.push_back({kind, std::move(bytes), {}});
         if (!writing_)
             do_write();
     }
@@ -971,15 +1495,48 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     void do_write() {
         Outgoing& o = queue_.front();
         writing_ = true;
-        if (o.kind != Kind::control) {
-            ++frames_sent_;
-            protocol::set_frame_number(*o.bytes, frames_sent_);
-            if (o.kind == Kind::stream_frame)
-                unacked_.push_back(frames_sent_);
-        }
         ws_.text(o.kind == Kind::control);
-        ws_.async_write(asio::buffer(*o.bytes),
+        if (o.kind == Kind::control || o.bytes->size() < protocol::kFrameHeaderSize) {
+            ws_.async_write(
+                asio::buffer(*o.bytes),
+                beast::bind_front_handler(&Session::on_write, this->shared_from_this()));
+            return;
+        }
+        ++frames_sent_;
+        std::copy_n(o.bytes->begin(), protocol::kFrameHeaderSize, o.head.begin());
+        protocol::set_frame_number(o.head, frames_sent_);
+        if (o.kind == Kind::stream_frame) {
+            unacked_.push_back(frames_sent_);
+            arm_stall();
+        }
+        const std::array<asio::const_buffer, 2> buffers{
+            asio::buffer(o.head), asio::buffer(o.bytes->data() + protocol::kFrameHeaderSize,
+                                               o.bytes->size() - protocol::kFrameHeaderSize)};
+        ws_.async_write(buffers,
                         beast::bind_front_handler(&Session::on_write, this->shared_from_this()));
+    }
+
+    /// A stream frame unacknowledged for stall_timeout: the client stopped reading (or
+    /// acking). It is closed so that it holds nothing (frames, a render slot) for long.
+    void arm_stall() {
+        if (unacked_.empty() || stall_frame_ == unacked_.front() || closing_)
+            return;
+        stall_frame_ = unacked_.front();
+        stall_timer_.expires_after(config_.stall_timeout);
+        stall_timer_.async_wait([self = this->shared_from_this()](beast::error_code ec) {
+            if (ec || self->closing_ || self->unacked_.empty() ||
+                self->unacked_.front() != self->stall_frame_)
+                return;
+            log_warn("{}: frame {} unacknowledged for {} s; closing (not_reading)", self->peer_,
+                     self->stall_frame_, self->config_.stall_timeout.count() / 1000.0);
+            self->fatal(
+                {protocol::ErrorCode::not_reading,
+                 fmt::format("frame {} was not acknowledged within {} s: send ack "
+                             "{{\"type\":\"ack\",\"frame\":N}} for the frames you have read",
+                             self->stall_frame_, self->config_.stall_timeout.count() / 1000.0),
+                 std::nullopt,
+                 {}});
+        });
     }
 
     void on_write(beast::error_code ec, std::size_t bytes) {
@@ -988,6 +1545,8 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
             log_debug("{}: write: {}", peer_, ec.message());
             closing_ = true;
             queue_.clear();
+            stall_timer_.cancel();
+            vanish_from_review();
             return;
         }
         if (config_.metrics)
@@ -1037,6 +1596,8 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
         queue_.clear();
         deadline_.cancel();
         settle_timer_.cancel();
+        stall_timer_.cancel();
+        vanish_from_review();
         beast::error_code ignored;
         beast::get_lowest_layer(ws_).socket().shutdown(tcp::socket::shutdown_both, ignored);
         beast::get_lowest_layer(ws_).close();
@@ -1051,6 +1612,8 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     std::string peer_;
     asio::steady_timer deadline_;      // hello and idle timeouts, the close's last resort
     asio::steady_timer settle_timer_;  // the ladder's step to full quality
+    asio::steady_timer stall_timer_;   // stream frames unacknowledged too long
+    std::uint64_t stall_frame_ = 0;    // the frame it watches
     Clock::time_point last_rx_{};
 
     TokenBucket bucket_;
@@ -1097,6 +1660,19 @@ class Session : public Connection, public std::enable_shared_from_this<Session<S
     protocol::Level shown_level_ = protocol::Level::lossless;
     std::shared_ptr<const Image> shown_image_;  // the last full frame's pixels
     protocol::FrameHeader shown_header_;
+
+    // A review session.
+    std::shared_ptr<Review> review_;
+    ParticipantId member_id_ = 0;
+    bool following_ = false;                     // watching the shared stream
+    std::optional<SharedFrame> pending_shared_;  // newest shared frame not yet sent
+    std::uint64_t shared_version_sent_ = 0;
+    protocol::Tier shared_tier_sent_ = protocol::Tier::full;
+    protocol::Level shared_level_sent_ = protocol::Level::full;
+    std::shared_ptr<const json> review_doc_;  // the shared scene (while detached)
+    RenderService::Snapshot review_state_;
+    json own_camera_;  // a detached participant's camera (null: shared)
+    std::uint64_t own_seq_ = 0;
 };
 
 }  // namespace
@@ -1194,6 +1770,8 @@ std::expected<std::uint16_t, std::string> WsServer::listen(const std::string& ho
 
 void WsServer::start(RenderService& renderer) {
     impl_->shared->renderer = &renderer;
+    impl_->shared->io = &impl_->io;
+    impl_->shared->detached->limit = impl_->shared->config.max_detached;
     asio::post(impl_->acceptor.get_executor(), [impl = impl_]() { impl->accept(); });
 }
 
@@ -1215,12 +1793,20 @@ void WsServer::shutdown(std::chrono::milliseconds grace, std::function<void()> d
                  live.size(), grace.count());
         for (const auto& c : live)
             c->begin_shutdown(grace);
-        impl->wait_for_sessions(Clock::now() + grace, done);
+        impl->wait_for_sessions(Clock::now() + grace, [impl, done = std::move(done)] {
+            for (const auto& r : impl->shared->reviews.all())
+                r->close();
+            done();
+        });
     });
 }
 
 std::size_t WsServer::connections() const {
     return impl_->shared->connections.load();
+}
+
+std::size_t WsServer::review_sessions() const {
+    return impl_->shared->reviews.size();
 }
 
 bool is_loopback_address(const std::string& host) {

@@ -23,6 +23,7 @@ class context;
 
 namespace tc {
 
+class BookmarkStore;
 class RenderService;
 class TokenStore;
 struct ServerMetrics;
@@ -55,6 +56,20 @@ struct ServerConfig {
     int interactive_jpeg_quality = 80;
     bool interactive_subsampled = true;  // 4:2:0 while moving (labelled in the frame flags)
     int full_jpeg_quality = 95;          // always 4:4:4
+
+    /// A connection with stream frames unacknowledged this long (it stopped reading, or
+    /// acking) is closed with `not_reading` (4009).
+    std::chrono::milliseconds stall_timeout{15000};
+
+    // Review sessions (PROTOCOL.md, "Review sessions").
+    /// Where bookmarks are kept; null: bookmark_save and _restore are refused.
+    std::shared_ptr<BookmarkStore> bookmarks;
+    std::size_t max_sessions = 32;
+    std::size_t max_participants = 64;  // per session
+    std::size_t max_detached = 4;       // per server (one GPU): each renders on its own
+    std::chrono::milliseconds rejoin_grace{30000};
+    int low_tier_jpeg_quality = 50;
+    int small_tier_jpeg_quality = 75;
 };
 
 class WsServer {
@@ -76,6 +91,8 @@ class WsServer {
     void shutdown(std::chrono::milliseconds grace, std::function<void()> done);
     /// Open connections now.
     std::size_t connections() const;
+    /// Review sessions open now.
+    std::size_t review_sessions() const;
 
   private:
     struct Impl;

@@ -25,6 +25,8 @@ struct FrameHeader {
     bool lossless = true;     // flags bit 0
     bool subsampled = false;  // flags bit 1: JPEG with 4:2:0 chroma subsampling
     bool streamed = false;    // flags bit 2: a stream frame (not the answer to a render)
+    bool shared = false;      // flags bit 3: a review session's frame, the same for its followers
+    Tier tier = Tier::full;   // byte 35: the follower's quality tier (review sessions)
     Level level = Level::full;
     std::uint32_t payload_size = 0;
     float render_ms = 0.0f;

@@ -3,6 +3,7 @@
 // error codes are each declared once (X-macros below); the type names, the decoder and the
 // dispatch all come from these lists.
 
+#include <array>
 #include <cstdint>
 #include <expected>
 #include <optional>
@@ -27,25 +28,34 @@ inline constexpr int kMaxJsonDepth = 32;
 
 // X(code, fatal, description). A fatal error is the last message before the server closes the
 // connection (with the close code in PROTOCOL.md); after any other the connection goes on.
-#define TC_PROTOCOL_ERRORS(X)                                                        \
-    X(bad_json, false, "the message is not valid JSON")                              \
-    X(bad_message, false, "the message is not a JSON object with a string \"type\"") \
-    X(unknown_type, false, "the message type is not known")                          \
-    X(bad_field, false, "a field is missing, of the wrong type or out of range")     \
-    X(hello_required, false, "the first message must be hello")                      \
-    X(protocol_mismatch, false, "the client speaks a protocol version we do not")    \
-    X(unknown_dataset, false, "no dataset with that id")                             \
-    X(load_failed, false, "the dataset could not be loaded")                         \
-    X(no_dataset, false, "render before any dataset was loaded")                     \
-    X(stale_seq, false, "an update's seq is not greater than the last one")          \
-    X(busy, false, "too many renders in flight on this connection")                  \
-    X(render_failed, false, "the renderer failed")                                   \
-    X(rate_limited, false, "the connection sends faster than its rate limit")        \
-    X(shutting_down, false, "the server is shutting down; no new work is accepted")  \
-    X(unauthorized, true, "the token is missing or not valid")                       \
-    X(timeout, true, "no hello in time, or the connection was idle too long")        \
-    X(flood, true, "the connection stayed over its rate limit")                      \
-    X(not_reading, true, "the client stopped reading what the server sends")         \
+#define TC_PROTOCOL_ERRORS(X)                                                               \
+    X(bad_json, false, "the message is not valid JSON")                                     \
+    X(bad_message, false, "the message is not a JSON object with a string \"type\"")        \
+    X(unknown_type, false, "the message type is not known")                                 \
+    X(bad_field, false, "a field is missing, of the wrong type or out of range")            \
+    X(hello_required, false, "the first message must be hello")                             \
+    X(protocol_mismatch, false, "the client speaks a protocol version we do not")           \
+    X(unknown_dataset, false, "no dataset with that id")                                    \
+    X(load_failed, false, "the dataset could not be loaded")                                \
+    X(no_dataset, false, "render before any dataset was loaded")                            \
+    X(stale_seq, false, "an update's seq is not greater than the last one")                 \
+    X(busy, false, "too many renders in flight on this connection")                         \
+    X(render_failed, false, "the renderer failed")                                          \
+    X(rate_limited, false, "the connection sends faster than its rate limit")               \
+    X(shutting_down, false, "the server is shutting down; no new work is accepted")         \
+    X(forbidden, false, "the token's role does not allow this")                             \
+    X(unknown_session, false, "no review session with that id")                             \
+    X(not_in_session, false, "the message needs a joined review session")                   \
+    X(in_session, false, "not allowed while in a review session; leave it first")           \
+    X(not_driver, false, "only the participant holding the floor may do this")              \
+    X(floor_refused, false, "the floor action is not allowed now")                          \
+    X(limit_reached, false, "a server limit (sessions, participants, detached) is reached") \
+    X(unknown_bookmark, false, "no bookmark with that id")                                  \
+    X(storage_failed, false, "the bookmark database failed")                                \
+    X(unauthorized, true, "the token is missing or not valid")                              \
+    X(timeout, true, "no hello in time, or the connection was idle too long")               \
+    X(flood, true, "the connection stayed over its rate limit")                             \
+    X(not_reading, true, "the client stopped reading what the server sends")                \
     X(internal, false, "an unexpected server error")
 
 enum class ErrorCode {
@@ -76,6 +86,12 @@ std::uint16_t close_code_for(ErrorCode code);
 enum class Level : std::uint8_t { interactive = 1, full = 2, lossless = 3 };
 std::string_view to_string(Level l);
 std::optional<Level> level_from_string(std::string_view s);
+
+/// A review-session follower's quality tier (frame header byte 35): `full` is the stream as
+/// rendered; `low` the same pixels more compressed; `small` half the size. All from one render.
+enum class Tier : std::uint8_t { full = 0, low = 1, small = 2 };
+std::string_view to_string(Tier t);
+std::optional<Tier> tier_from_string(std::string_view s);
 
 enum class Encoding : std::uint8_t { png = 1, jpeg = 2 };
 std::string_view to_string(Encoding e);
@@ -119,14 +135,93 @@ struct Ack {
     std::uint64_t frame = 0;
 };
 
+// ---- review sessions (PROTOCOL.md, "Review sessions") ----------------------------------
+
+/// Creates a review session (presenter or admin) on `dataset`, or, forking, from a bookmark's
+/// scene; the creator joins it holding the floor.
+struct SessionCreate {
+    std::optional<std::uint64_t> seq;
+    std::string dataset;  // may be empty with from_bookmark
+    std::string name;
+    std::optional<std::int64_t> from_bookmark;
+    Tier tier = Tier::full;
+};
+struct SessionJoin {
+    std::optional<std::uint64_t> seq;
+    std::string id;
+    Tier tier = Tier::full;
+};
+struct SessionLeave {
+    std::optional<std::uint64_t> seq;
+};
+enum class FloorAction { request, cancel, release, grant, deny, take };
+std::string_view to_string(FloorAction a);
+struct FloorRequest {
+    std::optional<std::uint64_t> seq;
+    FloorAction action = FloorAction::request;
+    std::optional<std::uint64_t> participant;  // grant: to whom; deny: whose request
+};
+/// How this participant views the session: following the shared stream or detached to a
+/// private camera, its tier, and whether a still scene is also sent lossless.
+struct View {
+    std::optional<std::uint64_t> seq;
+    std::optional<bool> follow;
+    std::optional<Tier> tier;
+    std::optional<bool> lossless;
+};
+/// A position to point at: normalised screen coordinates ([0,1]^2, origin top left) or world
+/// millimetres.
+struct Place {
+    std::optional<std::array<double, 2>> screen;
+    std::optional<std::array<double, 3>> world;
+};
+/// An ephemeral pointer (neither screen nor world: the pointer is hidden).
+struct Pointer {
+    Place place;
+    std::string label;
+};
+struct Annotate {
+    std::optional<std::uint64_t> seq;
+    Place place;
+    std::string label;
+};
+struct AnnotationRemove {
+    std::optional<std::uint64_t> seq;
+    std::uint64_t id = 0;
+};
+struct BookmarkSave {
+    std::optional<std::uint64_t> seq;
+    std::string name;
+};
+struct BookmarkList {
+    std::optional<std::uint64_t> seq;
+    std::optional<std::string> session;
+    std::optional<std::string> dataset;
+};
+struct BookmarkRestore {
+    std::optional<std::uint64_t> seq;
+    std::int64_t id = 0;
+};
+
 // X(type name, struct)
-#define TC_CLIENT_MESSAGES(X) \
-    X(hello, Hello)           \
-    X(load, Load)             \
-    X(update, Update)         \
-    X(render, Render)         \
-    X(stream, Stream)         \
-    X(ack, Ack)
+#define TC_CLIENT_MESSAGES(X)              \
+    X(hello, Hello)                        \
+    X(load, Load)                          \
+    X(update, Update)                      \
+    X(render, Render)                      \
+    X(stream, Stream)                      \
+    X(ack, Ack)                            \
+    X(session_create, SessionCreate)       \
+    X(session_join, SessionJoin)           \
+    X(session_leave, SessionLeave)         \
+    X(floor, FloorRequest)                 \
+    X(view, View)                          \
+    X(pointer, Pointer)                    \
+    X(annotate, Annotate)                  \
+    X(annotation_remove, AnnotationRemove) \
+    X(bookmark_save, BookmarkSave)         \
+    X(bookmark_list, BookmarkList)         \
+    X(bookmark_restore, BookmarkRestore)
 
 using ClientMessage = std::variant<
 #define TC_X(name, type) type,
