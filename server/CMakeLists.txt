@@ -40,6 +40,7 @@ target_link_libraries(tensorcast_core
 find_package(OpenSSL REQUIRED)
 add_library(tensorcast_net STATIC
     net/auth.cpp
+    net/floor.cpp
     net/metrics.cpp
     net/rate_limit.cpp
     net/render_service.cpp

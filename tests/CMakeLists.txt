@@ -42,6 +42,7 @@ tc_add_test(unit_tests unit
 tc_add_test(net_unit_tests unit
     SOURCES
         net/auth_test.cpp
+        net/floor_test.cpp
         net/metrics_test.cpp
         net/rate_limit_test.cpp
     LIBS tensorcast_net)
