@@ -16,6 +16,7 @@ build_packages=(
     zlib1g-dev libbz2-dev                       # NRRD gzip/bzip2 checks; zlib: parallel PNG deflate
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
     libssl-dev                                  # OpenSSL: token digests (SHA-256), RAND_bytes, TLS
+    libsqlite3-dev                              # SQLite: the review sessions' bookmark store
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
@@ -23,6 +24,7 @@ runtime_packages=(
     libnifti2-2                                 # nifticlib runtime
     libteem2                                    # Teem runtime (NRRD)
     libssl3                                     # OpenSSL runtime (tokens, TLS)
+    libsqlite3-0                                # SQLite runtime (bookmarks)
     openssl                                     # deploy/make-dev-cert.sh: development certificates
     libturbojpeg0 libdeflate0                   # frame encoders (JPEG, PNG)
 )

@@ -38,15 +38,18 @@ target_link_libraries(tensorcast_core
 # tokens and roles (auth), Prometheus metrics and rate limits.
 # OpenSSL: SHA-256, CRYPTO_memcmp and RAND_bytes for the tokens (Crypto); TLS for the front (SSL).
 find_package(OpenSSL REQUIRED)
+# SQLite (C API): the review sessions' bookmark store. PUBLIC: its tests use the C API directly.
+find_package(SQLite3 REQUIRED)
 add_library(tensorcast_net STATIC
     net/auth.cpp
+    net/bookmarks.cpp
     net/floor.cpp
     net/metrics.cpp
     net/rate_limit.cpp
     net/render_service.cpp
     net/server.cpp)
 target_link_libraries(tensorcast_net
-    PUBLIC tensorcast_core Boost::headers OpenSSL::SSL OpenSSL::Crypto)
+    PUBLIC tensorcast_core Boost::headers OpenSSL::SSL OpenSSL::Crypto SQLite::SQLite3)
 
 if(NOT TENSORCAST_SANITIZE)
     # tensorcast_gl: headless EGL, GL objects, programs, the GPU ray caster.
