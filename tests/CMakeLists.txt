@@ -37,11 +37,12 @@ tc_add_test(unit_tests unit
         unit/volume_loader_test.cpp
     LIBS tensorcast_core OpenGL::OpenGL)
 
-# Unit tests of the server's network-side modules (tokens and roles, metrics, rate limits): no GL
-# context, no network. Built and run under ASan+UBSan too.
+# Unit tests of the server's network-side modules (tokens and roles, metrics, rate limits, floor
+# control, the bookmark store on SQLite): no GL context, no network. Built and run under ASan+UBSan too.
 tc_add_test(net_unit_tests unit
     SOURCES
         net/auth_test.cpp
+        net/bookmarks_test.cpp
         net/floor_test.cpp
         net/metrics_test.cpp
         net/rate_limit_test.cpp
