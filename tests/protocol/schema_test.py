@@ -12,6 +12,11 @@ what both sides must do:
                  descriptions list as checked by the server only
   LENIENT        the schema rejects, the C++ accepts (documented below and in the report)
 
+Server messages: those the protocol library encodes (scene_check server) and samples of the
+review-session messages in the shapes server/net/review.cpp and server.cpp write (SERVER_OK)
+must pass the schema, SERVER_BAD must not. The schema's client_message list must equal
+TC_CLIENT_MESSAGES, and every client message needs accepted and refused cases in the corpus.
+
 Exit status 77 (ctest: skipped) when jsonschema cannot be imported.
 """
 
@@ -384,6 +389,306 @@ CLIENT = [
     (m("hello", protocol=1, token=None), OK),
 ]
 
+# ---- review sessions (client messages) ------------------------------------------------------
+# Each message: a minimal and a full valid one, then every refusal of its decoder in
+# protocol/src/messages.cpp. String limits are in UTF-8 bytes there and in characters in the
+# schema: "é" (2 bytes) makes the SERVER_ONLY cases.
+
+I64 = 2**63 - 1
+SID = "k3p9xq7mwa"
+E = "\u00e9"
+
+SESSION_CLIENT = [
+    # session_create: dataset or from_bookmark (or both: the server checks they agree)
+    (m("session_create", dataset="phantom"), OK),
+    (m("session_create", from_bookmark=1), OK),
+    (m("session_create", seq=0, dataset="phantom", name="Tumour board", from_bookmark=I64,
+       tier="small"), OK),
+    (m("session_create", seq=U64, dataset="d" * 256, name="n" * 200, tier="low"), OK),
+    (m("session_create", dataset="phantom", name="", tier="full"), OK),
+    (m("session_create", dataset="phantom", name=E * 100), OK),
+    (m("session_create"), BAD("dataset")),
+    (m("session_create", name="x", tier="full", seq=1), BAD("dataset")),
+    (m("session_create", dataset=""), BAD("dataset")),
+    (m("session_create", dataset="d" * 257), BAD("dataset")),
+    (m("session_create", dataset=5), BAD("dataset")),
+    (m("session_create", dataset=None), BAD("dataset")),
+    (m("session_create", dataset=None, from_bookmark=1), BAD("dataset")),
+    (m("session_create", dataset="phantom", name=5), BAD("name")),
+    (m("session_create", dataset="phantom", name=None), BAD("name")),
+    (m("session_create", dataset="phantom", name="n" * 201), BAD("name")),
+    (m("session_create", from_bookmark=0), BAD("from_bookmark")),
+    (m("session_create", dataset="phantom", from_bookmark=0), BAD("from_bookmark")),
+    (m("session_create", from_bookmark=-1), BAD("from_bookmark")),
+    (m("session_create", from_bookmark="1"), BAD("from_bookmark")),
+    (m("session_create", from_bookmark=1.5), BAD("from_bookmark")),
+    (m("session_create", from_bookmark=None), BAD("from_bookmark")),
+    (m("session_create", from_bookmark=I64 + 1), BAD("from_bookmark")),
+    (m("session_create", dataset="phantom", tier="medium"), BAD("tier")),
+    (m("session_create", dataset="phantom", tier="FULL"), BAD("tier")),
+    (m("session_create", dataset="phantom", tier=0), BAD("tier")),
+    (m("session_create", dataset="phantom", seq=-1), BAD("seq")),
+    (m("session_create", dataset="phantom", seq="1"), BAD("seq")),
+    (m("session_create", dataset="phantom", id=SID), BAD("id")),
+    (m("session_create", dataset="phantom", scene={}), BAD("scene")),
+    (m("session_create", dataset="phantom", name=E * 101), SERVER_ONLY("name")),
+    (m("session_create", dataset=E * 129), SERVER_ONLY("dataset")),
+    (m("session_create", from_bookmark=3.0), SERVER_ONLY("from_bookmark")),
+    (m("session_create", dataset="phantom", seq=1.0), SERVER_ONLY("seq")),
+    # session_join
+    (m("session_join", id=SID), OK),
+    (m("session_join", id="s" * 64, tier="small", seq=U64), OK),
+    (m("session_join", id="x", tier="low", seq=0), OK),
+    (m("session_join"), BAD("id")),
+    (m("session_join", tier="full", seq=2), BAD("id")),
+    (m("session_join", id=""), BAD("id")),
+    (m("session_join", id="s" * 65), BAD("id")),
+    (m("session_join", id=5), BAD("id")),
+    (m("session_join", id=None), BAD("id")),
+    (m("session_join", id=SID, tier="tiny"), BAD("tier")),
+    (m("session_join", id=SID, tier=None), BAD("tier")),
+    (m("session_join", id=SID, seq=-1), BAD("seq")),
+    (m("session_join", id=SID, dataset="phantom"), BAD("dataset")),
+    (m("session_join", session=SID), BAD("session")),
+    (m("session_join", id=E * 33), SERVER_ONLY("id")),
+    # session_leave
+    (m("session_leave"), OK),
+    (m("session_leave", seq=4), OK),
+    (m("session_leave", seq=-1), BAD("seq")),
+    (m("session_leave", seq=1.5), BAD("seq")),
+    (m("session_leave", seq=None), BAD("seq")),
+    (m("session_leave", id=SID), BAD("id")),
+    (m("session_leave", seq=2.0), SERVER_ONLY("seq")),
+    # floor: participant with grant and deny only
+    (m("floor", action="request"), OK),
+    (m("floor", action="cancel"), OK),
+    (m("floor", action="release", seq=3), OK),
+    (m("floor", action="take"), OK),
+    (m("floor", action="grant", participant=2, seq=11), OK),
+    (m("floor", action="deny", participant=I64, seq=0), OK),
+    (m("floor"), BAD("action")),
+    (m("floor", participant=2), BAD("action")),
+    (m("floor", action="steal"), BAD("action")),
+    (m("floor", action="Request"), BAD("action")),
+    (m("floor", action=1), BAD("action")),
+    (m("floor", action=None), BAD("action")),
+    (m("floor", action="grant"), BAD("participant")),
+    (m("floor", action="deny"), BAD("participant")),
+    (m("floor", action="request", participant=2), BAD("participant")),
+    (m("floor", action="cancel", participant=2), BAD("participant")),
+    (m("floor", action="release", participant=2), BAD("participant")),
+    (m("floor", action="take", participant=1), BAD("participant")),
+    (m("floor", action="grant", participant=0), BAD("participant")),
+    (m("floor", action="grant", participant=-2), BAD("participant")),
+    (m("floor", action="grant", participant="2"), BAD("participant")),
+    (m("floor", action="grant", participant=None), BAD("participant")),
+    (m("floor", action="grant", participant=2.5), BAD("participant")),
+    (m("floor", action="deny", participant=I64 + 1), BAD("participant")),
+    (m("floor", action="grant", participant=2, seq=-1), BAD("seq")),
+    (m("floor", action="grant", to=2), BAD("to")),
+    (m("floor", action="grant", participant=2.0), SERVER_ONLY("participant")),
+    # view: every member optional
+    (m("view"), OK),
+    (m("view", follow=False, tier="small", lossless=True, seq=3), OK),
+    (m("view", follow=True), OK),
+    (m("view", tier="low", lossless=False), OK),
+    (m("view", follow="no"), BAD("follow")),
+    (m("view", follow=0), BAD("follow")),
+    (m("view", follow=None), BAD("follow")),
+    (m("view", tier="huge"), BAD("tier")),
+    (m("view", tier=["full"]), BAD("tier")),
+    (m("view", lossless="true"), BAD("lossless")),
+    (m("view", lossless=1), BAD("lossless")),
+    (m("view", seq=-1), BAD("seq")),
+    (m("view", camera={}), BAD("camera")),
+    (m("view", enabled=True), BAD("enabled")),
+    # pointer: screen or world, not both; neither hides it; no seq
+    (m("pointer"), OK),
+    (m("pointer", screen=[0.5, 0.5]), OK),
+    (m("pointer", screen=[0, 1], label="p" * 200), OK),
+    (m("pointer", screen=[1, 0.0]), OK),
+    (m("pointer", world=[-1e5, 1e5, 0], label="optic chiasm"), OK),
+    (m("pointer", world=[1.5, -20, 33.25]), OK),
+    (m("pointer", label="only a label"), OK),
+    (m("pointer", label=""), OK),
+    (m("pointer", screen=[-0.01, 0.5]), BAD("screen")),
+    (m("pointer", screen=[0.5, 1.01]), BAD("screen")),
+    (m("pointer", screen=[0.5]), BAD("screen")),
+    (m("pointer", screen=[]), BAD("screen")),
+    (m("pointer", screen=[0.5, 0.5, 0.5]), BAD("screen")),
+    (m("pointer", screen=["0.5", 0.5]), BAD("screen")),
+    (m("pointer", screen=[True, 0]), BAD("screen")),
+    (m("pointer", screen=[None, 0]), BAD("screen")),
+    (m("pointer", screen={"x": 0.5, "y": 0.5}), BAD("screen")),
+    (m("pointer", screen=None), BAD("screen")),
+    (m("pointer", world=[0, 0]), BAD("world")),
+    (m("pointer", world=[0, 0, 0, 0]), BAD("world")),
+    (m("pointer", world=[0, 0, 1e5 + 1]), BAD("world")),
+    (m("pointer", world=[-100000.5, 0, 0]), BAD("world")),
+    (m("pointer", world=[0, "1", 0]), BAD("world")),
+    (m("pointer", world=None), BAD("world")),
+    (m("pointer", screen=[0.5, 0.5], world=[0, 0, 0]), BAD("world")),
+    (m("pointer", label=5), BAD("label")),
+    (m("pointer", label=None), BAD("label")),
+    (m("pointer", label="p" * 201), BAD("label")),
+    (m("pointer", seq=1), BAD("seq")),
+    (m("pointer", screen=[0.5, 0.5], colour="red"), BAD("colour")),
+    (m("pointer", label=E * 101), SERVER_ONLY("label")),
+    # annotate: screen or world (exactly one), label 1 to 200 bytes
+    (m("annotate", screen=[0.25, 0.75], label="x"), OK),
+    (m("annotate", world=[10, -20, 30], label="a" * 200, seq=5), OK),
+    (m("annotate", screen=[0, 0], label=E * 100, seq=0), OK),
+    (m("annotate", label="x"), BAD("world")),
+    (m("annotate", label="x", seq=2), BAD("world")),
+    (m("annotate", screen=[0.5, 0.5]), BAD("label")),
+    (m("annotate", screen=[0.5, 0.5], label=""), BAD("label")),
+    (m("annotate", screen=[0.5, 0.5], label="a" * 201), BAD("label")),
+    (m("annotate", screen=[0.5, 0.5], label=None), BAD("label")),
+    (m("annotate", screen=[0.5, 0.5], label=["x"]), BAD("label")),
+    (m("annotate", screen=[2, 0.5], label="x"), BAD("screen")),
+    (m("annotate", screen=[0.5], label="x"), BAD("screen")),
+    (m("annotate", world=[0, 0, -1e6], label="x"), BAD("world")),
+    (m("annotate", world=[0, 0], label="x"), BAD("world")),
+    (m("annotate", screen=[0.5, 0.5], world=[0, 0, 0], label="x"), BAD("world")),
+    (m("annotate", screen=[0.5, 0.5], label="x", seq=-1), BAD("seq")),
+    (m("annotate", screen=[0.5, 0.5], label="x", id=1), BAD("id")),
+    (m("annotate", screen=[0.5, 0.5], label="x", text="y"), BAD("text")),
+    (m("annotate", screen=[0.5, 0.5], label=E * 101), SERVER_ONLY("label")),
+    # annotation_remove
+    (m("annotation_remove", id=1), OK),
+    (m("annotation_remove", id=I64, seq=8), OK),
+    (m("annotation_remove"), BAD("id")),
+    (m("annotation_remove", seq=8), BAD("id")),
+    (m("annotation_remove", id=0), BAD("id")),
+    (m("annotation_remove", id=-1), BAD("id")),
+    (m("annotation_remove", id="1"), BAD("id")),
+    (m("annotation_remove", id=None), BAD("id")),
+    (m("annotation_remove", id=I64 + 1), BAD("id")),
+    (m("annotation_remove", id=1, seq="x"), BAD("seq")),
+    (m("annotation_remove", id=1, label="x"), BAD("label")),
+    (m("annotation_remove", id=1.0), SERVER_ONLY("id")),
+    # bookmark_save: name 1 to 200 bytes
+    (m("bookmark_save", name="x"), OK),
+    (m("bookmark_save", name="b" * 200, seq=12), OK),
+    (m("bookmark_save", name=E * 100), OK),
+    (m("bookmark_save"), BAD("name")),
+    (m("bookmark_save", seq=1), BAD("name")),
+    (m("bookmark_save", name=""), BAD("name")),
+    (m("bookmark_save", name="b" * 201), BAD("name")),
+    (m("bookmark_save", name=7), BAD("name")),
+    (m("bookmark_save", name=None), BAD("name")),
+    (m("bookmark_save", name="x", seq=-3), BAD("seq")),
+    (m("bookmark_save", name="x", scene={}), BAD("scene")),
+    (m("bookmark_save", name=E * 101), SERVER_ONLY("name")),
+    # bookmark_list: both filters optional
+    (m("bookmark_list"), OK),
+    (m("bookmark_list", session=SID, dataset="phantom", seq=1), OK),
+    (m("bookmark_list", session="s" * 64, dataset="d" * 256), OK),
+    (m("bookmark_list", session=""), BAD("session")),
+    (m("bookmark_list", session="s" * 65), BAD("session")),
+    (m("bookmark_list", session=5), BAD("session")),
+    (m("bookmark_list", session=None), BAD("session")),
+    (m("bookmark_list", dataset=""), BAD("dataset")),
+    (m("bookmark_list", dataset="d" * 257), BAD("dataset")),
+    (m("bookmark_list", dataset=["phantom"]), BAD("dataset")),
+    (m("bookmark_list", seq=-1), BAD("seq")),
+    (m("bookmark_list", limit=10), BAD("limit")),
+    (m("bookmark_list", session=E * 33), SERVER_ONLY("session")),
+    (m("bookmark_list", dataset=E * 129), SERVER_ONLY("dataset")),
+    # bookmark_restore
+    (m("bookmark_restore", id=1), OK),
+    (m("bookmark_restore", id=I64, seq=U64), OK),
+    (m("bookmark_restore"), BAD("id")),
+    (m("bookmark_restore", seq=4), BAD("id")),
+    (m("bookmark_restore", id=0), BAD("id")),
+    (m("bookmark_restore", id=-5), BAD("id")),
+    (m("bookmark_restore", id="1"), BAD("id")),
+    (m("bookmark_restore", id=None), BAD("id")),
+    (m("bookmark_restore", id=1.5), BAD("id")),
+    (m("bookmark_restore", id=I64 + 1), BAD("id")),
+    (m("bookmark_restore", id=1, seq=-1), BAD("seq")),
+    (m("bookmark_restore", id=1, name="x"), BAD("name")),
+    (m("bookmark_restore", id=2.0), SERVER_ONLY("id")),
+    # server message types are not client messages
+    (m("session", id=SID), BAD("type")),
+    (m("scene", patch={}), BAD("type")),
+    (m("bookmarks", items=[]), BAD("type")),
+]
+CLIENT += SESSION_CLIENT
+
+# Review-session server messages, in the exact shapes of server/net/review.cpp and
+# server/net/server.cpp (their encoders are the server's, not the protocol library's, so
+# scene_check cannot print them).
+
+
+def participant(id_, **over):
+    p = {"id": id_, "user": "dr-lee", "role": "presenter", "client": "viewer/1.0",
+         "present": True, "following": True, "tier": "full", "lossless": False, "driver": False}
+    p.update(over)
+    return p
+
+
+BOOKMARK = {"id": 17, "session": SID, "dataset": "phantom", "name": "corpus callosum",
+            "created_by": "dr-lee", "created_at_ms": 1767225600000}
+SERVER_OK = [
+    {"type": "session", "id": SID, "name": "dr-lee's review of phantom", "dataset": "phantom",
+     "created_by": "dr-lee", "you": 1, "rejoined": False,
+     "participants": [participant(1, driver=True)], "floor": {"holder": 1, "requests": []},
+     "scene": {}, "state_seq": 0, "annotations": [],
+     "limits": {"max_participants": 64, "rejoin_grace_s": 30.0, "max_detached": 4}},
+    {"type": "session", "id": SID, "name": "Tumour board", "dataset": "phantom",
+     "created_by": "dr-lee", "you": 3, "rejoined": True,
+     "participants": [participant(1, driver=True),
+                      participant(2, user="b", role="viewer", client="", present=False),
+                      participant(3, role="admin", following=False, tier="small",
+                                  lossless=True)],
+     "floor": {"holder": None, "requests": [3, 2]}, "scene": FULL, "state_seq": U64,
+     "annotations": [{"screen": [0.25, 0.75], "id": 1, "by": 2, "user": "b", "label": "here"},
+                     {"world": [10.5, -20, 30], "id": 4, "by": 1, "user": "dr-lee",
+                      "label": "a" * 200}],
+     "limits": {"max_participants": 64, "rejoin_grace_s": 0.5, "max_detached": 0},
+     "from_bookmark": 17, "seq": 5},
+    {"type": "participant", "session": SID, "event": "joined", "participant": participant(2)},
+    *({"type": "participant", "session": SID, "event": e,
+       "participant": participant(2, present=e != "away")}
+      for e in ["left", "away", "back", "changed"]),
+    {"type": "floor_state", "session": SID, "event": "granted", "by": 1, "to": 1,
+     "floor": {"holder": 1, "requests": []}},
+    {"type": "floor_state", "session": SID, "event": "requested", "by": 2, "subject": 2,
+     "floor": {"holder": 1, "requests": [2]}},
+    {"type": "floor_state", "session": SID, "event": "released", "by": 1, "from": 1,
+     "floor": {"holder": None, "requests": []}},
+    {"type": "floor_state", "session": SID, "event": "handed_over", "by": 1, "from": 1, "to": 2,
+     "floor": {"holder": 2, "requests": []}},
+    *({"type": "floor_state", "session": SID, "event": e, "by": 3,
+       "floor": {"holder": 3, "requests": [2]}} for e in ["cancelled", "taken", "denied"]),
+    {"type": "scene", "session": SID, "by": 1, "state_seq": 7,
+     "patch": {"camera": {"eye": [0, 0, 300]}}},
+    # the patch is sent on as the driver wrote it (a null for an unknown member included)
+    {"type": "scene", "session": SID, "by": 1, "state_seq": 8, "patch": {"viewpoint": None}},
+    {"type": "scene", "session": SID, "by": 2, "state_seq": 8, "restored": 17, "scene": FULL},
+    {"type": "scene", "session": SID, "by": 2, "state_seq": 0, "restored": 17, "scene": {},
+     "seq": 9},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": True,
+     "screen": [0.5, 0.5]},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": True,
+     "world": [1, 2, 3], "label": "optic chiasm"},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": False},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": False, "label": "x"},
+    {"type": "annotation", "session": SID, "screen": [0, 1], "id": 1, "by": 2, "user": "b",
+     "label": "here"},
+    {"type": "annotation", "session": SID, "world": [0, 0, 0], "id": 2, "by": 2, "user": "b",
+     "label": "there", "seq": 4},
+    {"type": "annotation_removed", "session": SID, "id": 1, "by": 1},
+    {"type": "annotation_removed", "session": SID, "id": 1, "by": 1, "seq": 0},
+    {"type": "bookmark", "session": SID, "bookmark": BOOKMARK},
+    {"type": "bookmark", "session": SID, "bookmark": BOOKMARK, "seq": 12},
+    {"type": "bookmarks", "items": []},
+    {"type": "bookmarks", "items": [BOOKMARK] * 200, "seq": 3},
+    {"type": "session_left", "session": SID},
+    {"type": "session_left", "session": SID, "seq": 2},
+]
+
 # Server messages the schema must reject (the C++ side has no validator for them).
 SERVER_BAD = [
     {"type": "error", "code": "unauthorized", "message": "x", "fatal": False},
@@ -392,6 +697,45 @@ SERVER_BAD = [
     {"type": "shutdown", "reason": "x"},
     {"type": "progress", "dataset": "x", "stage": "think", "fraction": 0.5},
     {"type": "progress", "dataset": "x", "stage": "fit", "fraction": 1.5},
+    # review sessions
+    dict(SERVER_OK[0], scene=None),
+    {k: v for k, v in SERVER_OK[0].items() if k != "limits"},
+    dict(SERVER_OK[0], you=0),
+    dict(SERVER_OK[0], floor={"holder": "1", "requests": []}),
+    dict(SERVER_OK[0], floor={"holder": 1}),
+    dict(SERVER_OK[0], participants=[participant(1, role="guest")]),
+    dict(SERVER_OK[0], participants=[participant(1, tier="medium")]),
+    dict(SERVER_OK[0], participants=[{k: v for k, v in participant(1).items() if k != "driver"}]),
+    dict(SERVER_OK[0], annotations=[{"id": 1, "by": 2, "user": "b", "label": "no place"}]),
+    dict(SERVER_OK[0], scene={"viewport": {"width": 0}}),
+    {"type": "participant", "session": SID, "event": "kicked", "participant": participant(2)},
+    {"type": "participant", "session": SID, "event": "joined"},
+    {"type": "floor_state", "session": SID, "event": "stolen", "by": 1,
+     "floor": {"holder": 1, "requests": []}},
+    {"type": "floor_state", "session": SID, "event": "granted", "by": 1, "to": 1},
+    {"type": "scene", "session": SID, "by": 1, "state_seq": 7},
+    {"type": "scene", "session": SID, "by": 1, "state_seq": 7, "patch": {}, "restored": 17,
+     "scene": {}},
+    {"type": "scene", "session": SID, "by": 1, "state_seq": 7, "patch": {}, "seq": 1},
+    {"type": "scene", "session": SID, "by": 1, "state_seq": 7, "restored": 17},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": True},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": False,
+     "screen": [0.5, 0.5]},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": True,
+     "screen": [0.5, 0.5], "world": [0, 0, 0]},
+    {"type": "pointer", "session": SID, "from": 2, "user": "b", "visible": True,
+     "screen": [0.5, 0.5], "label": ""},
+    {"type": "annotation", "session": SID, "id": 1, "by": 2, "user": "b", "label": "x"},
+    {"type": "annotation", "session": SID, "screen": [0, 1], "id": 1, "by": 2, "user": "b",
+     "label": ""},
+    {"type": "annotation_removed", "session": SID, "id": 0, "by": 1},
+    {"type": "bookmark", "session": SID, "bookmark": dict(BOOKMARK, id=0)},
+    {"type": "bookmark", "session": SID,
+     "bookmark": {k: v for k, v in BOOKMARK.items() if k != "created_at_ms"}},
+    {"type": "bookmarks", "items": [BOOKMARK] * 201},
+    {"type": "bookmarks"},
+    {"type": "session_left"},
+    {"type": "session_left", "session": SID, "reason": "x"},
 ]
 
 
@@ -462,6 +806,19 @@ def header_error_codes(header):
     return [c for c, _ in items], [c for c, f in items if f == "true"]
 
 
+def header_client_types(header):
+    body = header[header.index("#define TC_CLIENT_MESSAGES(X)"):]
+    body = body[:body.index("\n\n")]
+    return re.findall(r"X\((\w+),\s*\w+\)", body)
+
+
+def def_types(schema, union):
+    """The "type" consts of the messages listed in $defs[union], in order."""
+    defs = schema["$defs"]
+    return [defs[r["$ref"].split("/")[-1]]["properties"]["type"]["const"]
+            for r in defs[union]["oneOf"]]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene-check", required=True)
@@ -493,7 +850,8 @@ def main():
 
     # (b) every json example of PROTOCOL.md
     examples = json_examples((pdir / "PROTOCOL.md").read_text())
-    client_types = {"hello", "load", "update", "render", "stream", "ack"}
+    client_types = set(def_types(msg_schema, "client_message"))
+    server_types = set(def_types(msg_schema, "server_message"))
     n_scene = n_msg = 0
     for ex in examples:
         text = json.dumps(ex)[:80]
@@ -501,7 +859,9 @@ def main():
             n_msg += 1
             for e in schema_errors(msg_v, ex)[:2]:
                 fails.add(f"PROTOCOL.md example {text}: {e}")
-            if ex["type"] in client_types:
+            # a type both sides use (pointer) is a client example when it is a valid one
+            if ex["type"] in client_types and (ex["type"] not in server_types or
+                                               not schema_errors(client_v, ex)):
                 [r] = run_check(args.scene_check, "client", [ex])
                 if r != "ok":
                     fails.add(f"PROTOCOL.md example {text}: scene_check says {r}")
@@ -525,6 +885,25 @@ def main():
         "client": agree(fails, "client", client_v, args.scene_check, "client", CLIENT),
     }
 
+    # every message the schema accepts is one of exactly one direction (the root's oneOf)
+    for doc, (pattern, _) in CLIENT:
+        if pattern in ("ok", "server_only") and schema_errors(msg_v, doc):
+            fails.add(f"client: the root schema rejects {json.dumps(doc)[:80]} "
+                      f"{schema_errors(msg_v, doc)[:2]}")
+
+    # every client message of the header is in the schema and in the corpus, accepted and
+    # refused
+    header = (pdir / "include/tensorcast/protocol/messages.hpp").read_text()
+    header_types = header_client_types(header)
+    if def_types(msg_schema, "client_message") != header_types:
+        fails.add(f"client_message {def_types(msg_schema, 'client_message')} != header "
+                  f"TC_CLIENT_MESSAGES {header_types}")
+    for type_ in header_types:
+        seen = {pattern for doc, (pattern, _) in CLIENT
+                if isinstance(doc, dict) and doc.get("type") == type_}
+        if not {"ok", "bad"} <= seen:
+            fails.add(f"client corpus: {type_} has cases {sorted(seen)}, needs ok and bad")
+
     # server messages as the C++ encoders write them
     server_docs = [json.loads(line) for line in subprocess.run(
         [args.scene_check, "server"], capture_output=True, text=True,
@@ -532,12 +911,20 @@ def main():
     for doc in server_docs:
         for e in schema_errors(server_v, doc)[:2]:
             fails.add(f"server message {json.dumps(doc)[:80]}: {e}")
+    # review-session server messages in the shapes the server writes them
+    for doc in SERVER_OK:
+        for e in schema_errors(server_v, doc)[:2]:
+            fails.add(f"server message {json.dumps(doc)[:80]}: {e}")
+        for e in schema_errors(msg_v, doc)[:1]:
+            fails.add(f"server message {json.dumps(doc)[:80]} (root schema): {e}")
+    missing = server_types - {d["type"] for d in server_docs + SERVER_OK}
+    if missing:
+        fails.add(f"server messages without a sample: {sorted(missing)}")
     for doc in SERVER_BAD:
         if not schema_errors(server_v, doc):
-            fails.add(f"server message schema accepts {json.dumps(doc)}")
+            fails.add(f"server message schema accepts {json.dumps(doc)[:200]}")
 
     # (e) the error codes equal the C++ list, and fatal is true exactly for the fatal ones
-    header = (pdir / "include/tensorcast/protocol/messages.hpp").read_text()
     codes, fatal = header_error_codes(header)
     err = msg_schema["$defs"]["error"]
     if err["properties"]["code"]["enum"] != codes:
@@ -553,7 +940,7 @@ def main():
     for k, c in counts.items():
         print(f"{k}: {sum(c.values())} cases {dict(sorted(c.items()))}")
     print(f"corpus: {total} cases; server messages: {len(server_docs)} encoded, "
-          f"{len(SERVER_BAD)} rejected")
+          f"{len(SERVER_OK)} session samples, {len(SERVER_BAD)} rejected")
     if fails.items:
         print(f"{len(fails.items)} disagreement(s)")
         return 1
