@@ -16,6 +16,7 @@ build_packages=(
     zlib1g-dev libbz2-dev                       # NRRD gzip/bzip2 checks; zlib: parallel PNG deflate
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
     libssl-dev                                  # OpenSSL: token digests (SHA-256), RAND_bytes, TLS
+    libusb-1.0-0-dev                            # the client's SpaceMouse support (3Dconnexion, libusb)
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
