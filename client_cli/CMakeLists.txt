@@ -4,3 +4,9 @@ target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::header
 
 add_executable(tensorcast main.cpp)
 target_link_libraries(tensorcast PRIVATE tensorcast_client tensorcast_core Boost::program_options)
+
+# 3Dconnexion SpaceMouse support for the drive command: the report parser and motion mapping
+# (spacemouse.cpp, no libusb).
+add_library(tensorcast_spacemouse STATIC spacemouse.cpp)
+target_include_directories(tensorcast_spacemouse PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
+target_link_libraries(tensorcast_spacemouse PUBLIC tensorcast_warnings tensorcast_protocol)
