@@ -46,6 +46,13 @@ tc_add_test(net_unit_tests unit
         net/rate_limit_test.cpp
     LIBS tensorcast_net)
 
+# The client's SpaceMouse support: report parsing, motion mapping, rate limiting and the
+# SpaceMouse class over a scripted HID source; no device needed. Built and run under ASan+UBSan
+# too.
+tc_add_test(spacemouse_tests unit
+    SOURCES unit/spacemouse_test.cpp
+    LIBS tensorcast_spacemouse)
+
 # deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
 # it with openssl.
 add_test(NAME make_dev_cert
