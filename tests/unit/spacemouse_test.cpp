@@ -154,8 +154,9 @@ TEST(SpaceMouseUdev, RuleCoversBothVendorsAndEveryLogitechEraDevice) {
 // ---- Report parser ---------------------------------------------------------------------------
 
 TEST(SpaceMouseParser, SplitReportsKeepStateAcrossReports) {
-    // A SpaceNavigator (046d:c626): its reports at rest, as captured with usbmon, then the cap
-    // pushed right (tx = +350) while tilted (ry = -30). Byte 0 is the report id.
+    // A SpaceNavigator (046d:c626). The at-rest translation report and the tilt (ry = -30) are
+    // byte for byte as a public usbmon capture of one shows them; the pushes (tx = +350, then
+    // ty -100 and tz +200 added) are written in the same layout. Byte 0 is the report id.
     const Bytes at_rest_translation{0x01, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00};
     const Bytes push_right{0x01, 0x5e, 0x01, 0x00, 0x00, 0x00, 0x00};         // tx = 0x015e = 350
     const Bytes tilt{0x02, 0x00, 0x00, 0xe2, 0xff, 0x00, 0x00};               // ry = 0xffe2 = -30
@@ -178,8 +179,9 @@ TEST(SpaceMouseParser, SplitReportsKeepStateAcrossReports) {
 }
 
 TEST(SpaceMouseParser, CombinedReport) {
-    // A SpaceMouse Wireless (256f:c62e) sends one report 1 with all six axes: here the cap
-    // pulled back a little (ty = +120), twisted anticlockwise (rz = -310), tilted (rx = +45).
+    // A SpaceMouse Wireless (256f:c62e) sends one report 1 with all six axes (layout as in
+    // the open-source drivers; not captured here): the cap pulled back a little (ty = +120),
+    // twisted anticlockwise (rz = -310), tilted (rx = +45).
     const Bytes twist{0x01,         // report id
                       0x00, 0x00,   // tx 0
                       0x78, 0x00,   // ty +120
@@ -202,7 +204,8 @@ TEST(SpaceMouseParser, CombinedReport) {
 }
 
 TEST(SpaceMouseParser, ButtonEdges) {
-    // SpaceNavigator buttons (usbmon): left down, both down, left up, right up.
+    // SpaceNavigator buttons, as the usbmon capture shows them (report 3, 2 data bytes): left
+    // down, both down, left up, right up.
     const Bytes left_down{0x03, 0x01, 0x00};
     const Bytes both_down{0x03, 0x03, 0x00};
     const Bytes left_up{0x03, 0x02, 0x00};
