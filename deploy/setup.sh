@@ -17,6 +17,7 @@ build_packages=(
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
     libssl-dev                                  # OpenSSL: token digests (SHA-256), RAND_bytes, TLS
     libsqlite3-dev                              # SQLite: the review sessions' bookmark store
+    libusb-1.0-0-dev                            # the client's SpaceMouse support (3Dconnexion, libusb)
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
@@ -25,6 +26,7 @@ runtime_packages=(
     libteem2                                    # Teem runtime (NRRD)
     libssl3                                     # OpenSSL runtime (tokens, TLS)
     libsqlite3-0                                # SQLite runtime (bookmarks)
+    libusb-1.0-0                                # libusb runtime (the client's SpaceMouse)
     openssl                                     # deploy/make-dev-cert.sh: development certificates
     libturbojpeg0 libdeflate0                   # frame encoders (JPEG, PNG)
 )
