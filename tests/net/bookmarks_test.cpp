@@ -665,8 +665,13 @@ int thread_count() {
     return n;
 }
 
+/// Threads before main: the shared libraries' own (the Debug build pulls in OpenImageIO's
+/// dependencies, and liblog4cplus starts an idle pool of 4 at load time). Those wait on a condition
+/// variable and hold no lock, so a fork() child is safe; threads of this binary must be gone.
+const int kThreadsAtStart = thread_count();
+
 TEST(BookmarkStore, AcknowledgedSavesSurviveSigkill) {
-    // fork() needs a single-threaded parent: every store here is closed (its thread joined)
+    // fork() wants a parent without busy threads: every store here is closed (its thread joined)
     // before the next fork, and gtest runs no threads of its own.
     TempDir dir;
     const std::string path = dir.file("crash/bookmarks.db");
@@ -678,7 +683,7 @@ TEST(BookmarkStore, AcknowledgedSavesSurviveSigkill) {
     std::vector<Ack> acked;  // over all rounds: each round reopens the same file
     for (std::size_t round = 0; round < std::size(rounds); ++round) {
         SCOPED_TRACE(::testing::Message() << "round " << round);
-        ASSERT_EQ(thread_count(), 1) << "fork() from a multi-threaded process";
+        ASSERT_EQ(thread_count(), kThreadsAtStart) << "a thread of this binary is still running";
         int fds[2];
         ASSERT_EQ(pipe(fds), 0);
         const pid_t pid = fork();
