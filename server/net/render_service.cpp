@@ -338,8 +338,10 @@ void RenderService::encode(std::shared_ptr<const Image> image, protocol::FrameHe
                  owner = std::move(owner), done = std::move(done)]() mutable {
         if (owner.expired())
             return;
-        header.render_ms = 0.0f;  // nothing was rendered for this frame
-        header.readback_ms = 0.0f;
+        if (spec.tier == protocol::Tier::full) {
+            header.render_ms = 0.0f;  // nothing was rendered for this frame (lossless step)
+            header.readback_ms = 0.0f;
+        }  // a review tier's frame carries the timings of the render it shares
         auto r = encode_frame_job(std::move(image), header, spec, arrival, false);
         if (r)
             r->version = version;

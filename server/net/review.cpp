@@ -854,8 +854,10 @@ void Review::on_frame(std::expected<RenderService::FrameResult, ProtocolError> r
     }
     shown_version_ = r->version;
     shown_level_ = r->header.level;
+    if (!lossless_step)
+        ++last_image_serial_;
     SharedFrame f{std::make_shared<const std::vector<std::uint8_t>>(std::move(r->message)),
-                  r->version, r->header.level, Tier::full};
+                  r->version, r->header.level, Tier::full, last_image_serial_};
     if (lossless_step) {
         newest_lossless_ = f;
     } else {
@@ -902,21 +904,23 @@ RenderService::FrameSpec Review::tier_spec(Tier t, protocol::Level level) const 
 
 void Review::encode_tier_locked(Tier t) {
     const std::size_t i = tier_index(t);
-    if (tier_busy_[i] || !last_image_ || tier_done_version_[i] >= last_image_version_)
+    if (tier_busy_[i] || !last_image_ || tier_done_serial_[i] >= last_image_serial_)
         return;  // one encode per tier at a time; it picks up the newest pixels when done
     tier_busy_[i] = true;
     deps_.renderer->encode(last_image_, last_header_, tier_spec(t, last_header_.level),
                            last_image_arrival_, last_image_version_, owner_token_,
-                           [weak = weak_from_this(), t](auto r) {
+                           [weak = weak_from_this(), t, serial = last_image_serial_](auto r) {
                                if (auto self = weak.lock())
-                                   self->on_tier_frame(t, std::move(r));
+                                   self->on_tier_frame(t, serial, std::move(r));
                            });
 }
 
-void Review::on_tier_frame(Tier t, std::expected<RenderService::FrameResult, ProtocolError> r) {
+void Review::on_tier_frame(Tier t, std::uint64_t serial,
+                           std::expected<RenderService::FrameResult, ProtocolError> r) {
     Lock lock(mutex_);
     const std::size_t i = tier_index(t);
     tier_busy_[i] = false;
+    tier_done_serial_[i] = serial;
     if (closed_)
         return;
     if (!r) {
@@ -924,10 +928,9 @@ void Review::on_tier_frame(Tier t, std::expected<RenderService::FrameResult, Pro
                  r.error().message);
         return;
     }
-    tier_done_version_[i] = r->version;
     SharedFrame f{std::make_shared<const std::vector<std::uint8_t>>(std::move(r->message)),
-                  r->version, r->header.level, t};
-    if (!newest_[i] || newest_[i]->version <= f.version) {
+                  r->version, r->header.level, t, serial};
+    if (!newest_[i] || newest_[i]->serial < f.serial) {
         newest_[i] = f;
         deliver_locked(f);
     }
@@ -941,7 +944,7 @@ void Review::send_newest_locked(Participant& p) {
         return;
     const std::size_t i = tier_index(p.tier);
     const auto& full = newest_[tier_index(Tier::full)];
-    if (newest_[i] && (!full || newest_[i]->version >= full->version)) {
+    if (newest_[i] && (!full || newest_[i]->serial >= full->serial)) {
         m->review_frame(*newest_[i]);
         if (p.tier == Tier::full && p.lossless && newest_lossless_ &&
             newest_lossless_->version == newest_[i]->version)

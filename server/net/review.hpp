@@ -47,6 +47,8 @@ struct SharedFrame {
     std::uint64_t version = 0;
     protocol::Level level = protocol::Level::full;
     protocol::Tier tier = protocol::Tier::full;
+    /// Which render of the review it shows (the ladder renders one version more than once).
+    std::uint64_t serial = 0;
 };
 
 /// What a review needs from a participant's connection. Every method is called with the
@@ -198,7 +200,7 @@ class Review : public std::enable_shared_from_this<Review> {
     bool tier_wanted_locked(protocol::Tier t) const;
     bool lossless_wanted_locked() const;
     void encode_tier_locked(protocol::Tier t);
-    void on_tier_frame(protocol::Tier t,
+    void on_tier_frame(protocol::Tier t, std::uint64_t serial,
                        std::expected<RenderService::FrameResult, protocol::ProtocolError> r);
     RenderService::FrameSpec tier_spec(protocol::Tier t, protocol::Level level) const;
     void send_newest_locked(Participant& p);
@@ -240,11 +242,12 @@ class Review : public std::enable_shared_from_this<Review> {
     std::shared_ptr<const Image> last_image_;  // the pixels of the newest frame
     protocol::FrameHeader last_header_;
     std::uint64_t last_image_version_ = 0;
+    std::uint64_t last_image_serial_ = 0;  // counts the renders
     std::chrono::steady_clock::time_point last_image_arrival_{};
     std::array<std::optional<SharedFrame>, 3> newest_;  // per tier
     std::optional<SharedFrame> newest_lossless_;
     std::array<bool, 3> tier_busy_{};
-    std::array<std::uint64_t, 3> tier_done_version_{};
+    std::array<std::uint64_t, 3> tier_done_serial_{};
 };
 
 /// The server's review sessions by id.

@@ -1144,6 +1144,8 @@ class Session : public Connection,
         following_ = true;
         stream_on_ = false;
         settle_timer_.cancel();
+        latest_->set({}, std::nullopt);  // its own stream's state (and dataset) is not used now
+        shown_image_.reset();
         pending_shared_.reset();
         shared_version_sent_ = 0;
         shared_level_sent_ = protocol::Level::full;
@@ -1189,6 +1191,8 @@ class Session : public Connection,
         stream_on_ = false;
         settle_timer_.cancel();
         dataset_.reset();
+        latest_->set({}, std::nullopt);
+        shown_image_.reset();
         doc_ = protocol::default_scene_json();
         scene_ = protocol::Scene{};
     }

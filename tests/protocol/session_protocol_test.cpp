@@ -156,7 +156,9 @@ TEST_F(SessionProtocol, FollowersWatchTheDriverAndALateJoinerGetsTheStateAtOnce)
     EXPECT_EQ(created["dataset"], "small");
     EXPECT_EQ(created["scene"]["viewport"]["width"], 40);  // the creator's own view
     EXPECT_EQ(s.server.review_sessions(), 1u);
-    const Frame first = frame_showing(p, 1);
+    // The session has had no update yet: its frames show state seq 0.
+    const Frame first = frame_showing(p, 0);
+    EXPECT_EQ(first.header.state_seq, 0u);
     EXPECT_TRUE(first.header.shared);
     EXPECT_TRUE(first.header.streamed);
     EXPECT_EQ(first.header.width, 40u);
@@ -169,7 +171,7 @@ TEST_F(SessionProtocol, FollowersWatchTheDriverAndALateJoinerGetsTheStateAtOnce)
     EXPECT_EQ(ja["floor"]["holder"], 1);
     EXPECT_EQ(ja["scene"]["viewport"]["width"], 40);
     // The newest frame at once, without any update.
-    const Frame newest = frame_showing(a, 1);
+    const Frame newest = frame_showing(a, 0);
     EXPECT_TRUE(newest.header.shared);
     EXPECT_EQ(newest.payload, first.payload);
     const json joined = read_type(p, "participant");
@@ -328,6 +330,8 @@ TEST_F(SessionProtocol, FloorControlPassesTakesAndReleasesTheDriver) {
     e = floor_event(b, "granted");
     EXPECT_EQ(e["to"], 3);
     EXPECT_EQ(e["floor"]["holder"], 3);
+    floor_event(p, "granted");
+    floor_event(a, "granted");
 
     // A driver that vanishes releases the floor at once.
     clients_[2]->close();  // b
@@ -350,7 +354,7 @@ TEST_F(SessionProtocol, DetachedViewersHaveTheirOwnCameraUpToTheServersCap) {
     join(b, kViewerB, id);
 
     send(a, {{"type", "view"}, {"follow", false}, {"seq", 1}});
-    const Frame own = frame_showing(a, 1);
+    const Frame own = frame_showing(a, 0);
     EXPECT_FALSE(own.header.shared);  // its own stream now
     const json changed = read_until(p, [](const json& j) {
         return j.value("type", "") == "participant" && j["event"] == "changed";
@@ -371,7 +375,7 @@ TEST_F(SessionProtocol, DetachedViewersHaveTheirOwnCameraUpToTheServersCap) {
     read_error(a, "floor_refused");
 
     // The driver's change of the shared scene reaches the detached view, seen from its camera.
-    send(p, {{"type", "update"}, {"seq", 7}, {"scene", {{"dti", {{"opacity_scale", 0.2}}}}}});
+    send(p, {{"type", "update"}, {"seq", 7}, {"scene", {{"dti", {{"weight", 0.4}}}}}});
     const Frame shared_p = frame_showing(p, 7);
     const Frame own_a = frame_showing(a, 7);
     EXPECT_FALSE(own_a.header.shared);
@@ -382,7 +386,10 @@ TEST_F(SessionProtocol, DetachedViewersHaveTheirOwnCameraUpToTheServersCap) {
     EXPECT_TRUE(back.header.shared);
     EXPECT_EQ(back.payload, shared_p.payload);
     send(b, {{"type", "view"}, {"follow", false}});
-    EXPECT_FALSE(frame_showing(b, 7).header.shared);
+    Frame fb = frame_showing(b, 7);
+    for (int i = 0; i < 10 && fb.header.shared; ++i)  // shared frames sent before it detached
+        fb = frame_showing(b, 7);
+    EXPECT_FALSE(fb.header.shared);
     // The driver cannot detach.
     send(p, {{"type", "view"}, {"follow", false}});
     read_error(p, "floor_refused");
@@ -444,7 +451,10 @@ TEST_F(SessionProtocol, AStalledFollowerDelaysNobodyAndIsClosed) {
         EXPECT_GE(frame_showing(a, seq).header.state_seq, seq);
     }
     // Twelve frames each for the others, while the stalled one had at most 2 in flight.
-    // It vanishes once its frame waited stall_timeout for an ack.
+    // It vanishes once its frame waited stall_timeout for an ack. (a leaves now: while this
+    // thread waits on the driver's connection, nobody would read a's.)
+    send(a, {{"type", "session_leave"}});
+    read_type(a, "session_left");
     const json away = read_until(p, [](const json& j) {
         return j.value("type", "") == "participant" && j["participant"]["user"] == "dr-park" &&
                j["event"] == "left";
@@ -485,7 +495,7 @@ TEST_F(SessionProtocol, AVanishedViewerGetsItsPlaceBackWithinTheGracePeriod) {
     const json back = join(again, kViewerA, id);
     EXPECT_TRUE(back["rejoined"]);
     EXPECT_EQ(back["you"], 2);
-    const Frame f = frame_showing(again, 1);
+    const Frame f = frame_showing(again, 0);
     EXPECT_EQ(f.header.tier, protocol::Tier::small);  // its tier was kept
     EXPECT_EQ(read_until(p,
                          [](const json& j) {
@@ -514,7 +524,7 @@ TEST_F(SessionProtocol, ASessionWithNobodyLeftClosesAndFreesItsDataset) {
     const std::string id = create(p)["id"];
     auto& a = connect(s);
     join(a, kViewerA, id);
-    frame_showing(a, 1);
+    frame_showing(a, 0);
     EXPECT_EQ(s.server.review_sessions(), 1u);
     send(a, {{"type", "session_leave"}});
     read_type(a, "session_left");

@@ -302,5 +302,33 @@ TEST(Encoder, RejectsInconsistentImagesAndGarbage) {
     EXPECT_FALSE(decode_image(junk));
 }
 
+TEST(Image, DownsampleHalfAveragesBlocksAndKeepsOddEdges) {
+    Image in;
+    in.width = 3;
+    in.height = 3;
+    in.rgba.resize(3 * 3 * 4);
+    for (int y = 0; y < 3; ++y)
+        for (int x = 0; x < 3; ++x)
+            for (int c = 0; c < 4; ++c)
+                in.rgba[static_cast<std::size_t>((y * 3 + x) * 4 + c)] =
+                    static_cast<std::uint8_t>(10 * (y * 3 + x) + c);
+    const Image out = downsample_half(in);
+    ASSERT_EQ(out.width, 2);
+    ASSERT_EQ(out.height, 2);
+    // Top left: pixels 0, 1, 3, 4 -> mean 20 (+c); right edge: 2, 2, 5, 5 -> 35; bottom edge:
+    // 6, 7, 6, 7 -> 65; the corner: pixel 8 alone -> 80.
+    EXPECT_EQ(out.pixel(0, 0)[0], 20);
+    EXPECT_EQ(out.pixel(0, 0)[3], 23);
+    EXPECT_EQ(out.pixel(1, 0)[0], 35);
+    EXPECT_EQ(out.pixel(0, 1)[0], 65);
+    EXPECT_EQ(out.pixel(1, 1)[2], 82);
+    // Rounding to nearest: 0, 0, 1, 1 averages to 0.5 -> 1 (+2 before the division by 4).
+    Image two;
+    two.width = 2;
+    two.height = 2;
+    two.rgba = {0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1};
+    EXPECT_EQ(downsample_half(two).pixel(0, 0)[0], 1);
+}
+
 }  // namespace
 }  // namespace tc

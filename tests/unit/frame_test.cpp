@@ -108,5 +108,21 @@ TEST(Frame, RejectsDamagedMessages) {
     EXPECT_FALSE(decode_frame(header_only));
 }
 
+TEST(Frame, SharedFramesCarryFlagBit3AndTheirTierInByte35) {
+    FrameHeader h = sample_header();
+    h.shared = true;
+    h.tier = Tier::small;
+    const auto bytes = encode_frame(h, std::vector<std::uint8_t>{9});
+    EXPECT_EQ(bytes[33], 2 | 4 | 8);
+    EXPECT_EQ(bytes[35], 2);
+    auto d = decode_frame(bytes);
+    ASSERT_TRUE(d) << d.error();
+    EXPECT_TRUE(d->header.shared);
+    EXPECT_EQ(d->header.tier, Tier::small);
+    auto bad = bytes;
+    bad[35] = 3;  // no such tier
+    EXPECT_FALSE(decode_frame(bad));
+}
+
 }  // namespace
 }  // namespace tc::protocol
