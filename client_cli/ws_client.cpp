@@ -1,31 +1,51 @@
 #include "ws_client.hpp"
 
 #include <fmt/format.h>
+#include <openssl/ssl.h>
+#include <openssl/x509.h>
+#include <cerrno>
+#include <cstdio>
+#include <cstring>
 #include <optional>
+#include <type_traits>
+#include <variant>
 
 #include <boost/asio/connect.hpp>
 #include <boost/asio/io_context.hpp>
+#include <boost/asio/ip/address.hpp>
 #include <boost/asio/ip/tcp.hpp>
+#include <boost/asio/ssl.hpp>
 #include <boost/beast/core.hpp>
+#include <boost/beast/ssl.hpp>
 #include <boost/beast/websocket.hpp>
+#include <boost/beast/websocket/ssl.hpp>
 
 namespace tc::client {
 
 namespace beast = boost::beast;
 namespace websocket = beast::websocket;
 namespace asio = boost::asio;
+namespace ssl = asio::ssl;
 using tcp = asio::ip::tcp;
 
+std::string Url::to_string() const {
+    const bool v6 = host.find(':') != std::string::npos;
+    return fmt::format("{}://{}{}{}:{}{}", tls ? "wss" : "ws", v6 ? "[" : "", host, v6 ? "]" : "",
+                       port, path);
+}
+
 std::expected<Url, std::string> parse_url(const std::string& text) {
-    const std::string scheme = "ws://";
-    if (text.rfind("wss://", 0) == 0) {
-        return std::unexpected("wss:// (TLS) is not supported yet; use ws://");
-    }
-    if (text.rfind(scheme, 0) != 0) {
-        return std::unexpected(fmt::format("\"{}\": the server URL must start with ws://", text));
-    }
-    std::string rest = text.substr(scheme.size());
     Url u;
+    std::string rest;
+    if (text.rfind("wss://", 0) == 0) {
+        u.tls = true;
+        rest = text.substr(6);
+    } else if (text.rfind("ws://", 0) == 0) {
+        rest = text.substr(5);
+    } else {
+        return std::unexpected(
+            fmt::format("\"{}\": the server URL must start with ws:// (or wss:// for TLS)", text));
+    }
     if (auto slash = rest.find('/'); slash != std::string::npos) {
         u.path = rest.substr(slash);
         rest = rest.substr(0, slash);
@@ -54,26 +74,172 @@ std::expected<Url, std::string> parse_url(const std::string& text) {
     return u;
 }
 
-struct WsClient::Impl {
-    asio::io_context io;
-    std::optional<websocket::stream<beast::tcp_stream>> ws;
-    beast::flat_buffer buffer;
+namespace {
 
-    /// Runs the io_context until `done` or the timeout; on timeout closes the socket.
-    bool run(const bool& done, std::chrono::milliseconds timeout) {
+using PlainWs = websocket::stream<beast::tcp_stream>;
+using TlsWs = websocket::stream<beast::ssl_stream<beast::tcp_stream>>;
+
+bool is_ip_address(const std::string& host) {
+    beast::error_code ec;
+    (void)asio::ip::make_address(host, ec);
+    return !ec;
+}
+
+}  // namespace
+
+struct WsClient::Impl {
+    TlsOptions tls_options;
+    asio::io_context io;
+    std::optional<ssl::context> ssl_ctx;
+    std::variant<std::monostate, PlainWs, TlsWs> ws;
+    beast::flat_buffer buffer;
+    bool reading = false;                                    // an async_read is outstanding
+    std::optional<std::expected<Message, std::string>> got;  // its result, not yet taken
+
+    bool open() const { return ws.index() != 0; }
+
+    /// Calls f(stream) on the open stream (nothing when not connected).
+    template <class F>
+    void visit(F&& f) {
+        std::visit(
+            [&](auto& s) {
+                if constexpr (!std::is_same_v<std::decay_t<decltype(s)>, std::monostate>)
+                    f(s);
+            },
+            ws);
+    }
+
+    void close_socket() {
+        visit([](auto& s) {
+            beast::error_code ignored;
+            beast::get_lowest_layer(s).socket().close(ignored);
+        });
+    }
+
+    /// Runs the io_context until `done()` or the deadline. False on timeout.
+    template <class Pred>
+    bool run_until(Pred done, std::chrono::steady_clock::time_point deadline) {
         io.restart();
-        io.run_for(timeout);
-        if (done)
+        while (!done()) {
+            if (io.run_one_until(deadline) == 0)
+                break;
+        }
+        return done();
+    }
+
+    /// Like run_until; on timeout closes the socket and lets the cancelled operations finish.
+    template <class Pred>
+    bool run_or_close(Pred done, std::chrono::milliseconds timeout) {
+        if (run_until(done, std::chrono::steady_clock::now() + timeout))
             return true;
-        if (ws)
-            beast::get_lowest_layer(*ws).close();
+        close_socket();
         io.restart();
-        io.run();  // let the cancelled operation complete
+        io.run();
         return false;
+    }
+
+    void start_read() {
+        if (reading || got)
+            return;
+        buffer.consume(buffer.size());
+        reading = true;
+        visit([this](auto& s) {
+            s.async_read(buffer, [this, &s](beast::error_code ec, std::size_t) {
+                reading = false;
+                if (ec == websocket::error::closed) {
+                    const auto reason = s.reason();
+                    got = std::unexpected(fmt::format("the server closed the connection ({} {})",
+                                                      static_cast<int>(reason.code),
+                                                      std::string(reason.reason.c_str())));
+                } else if (ec) {
+                    got = std::unexpected(fmt::format("reading failed: {}", ec.message()));
+                } else {
+                    Message msg;
+                    msg.binary = s.got_binary();
+                    const auto data = buffer.data();
+                    msg.data.resize(data.size());
+                    asio::buffer_copy(asio::buffer(msg.data), data);
+                    buffer.consume(buffer.size());
+                    got = std::move(msg);
+                }
+            });
+        });
+    }
+
+    std::expected<Message, std::string> take() {
+        auto r = std::move(*got);
+        got.reset();
+        return r;
+    }
+
+    /// TCP connect, then (TLS) the TLS handshake, then the WebSocket handshake.
+    template <class Stream>
+    std::expected<void, std::string> connect(Stream& s, const Url& url,
+                                             const tcp::resolver::results_type& endpoints,
+                                             std::chrono::milliseconds timeout) {
+        beast::error_code ec;
+        bool done = false;
+        auto is_done = [&] { return done; };
+        beast::get_lowest_layer(s).async_connect(endpoints,
+                                                 [&](beast::error_code e, const tcp::endpoint&) {
+                                                     ec = e;
+                                                     done = true;
+                                                 });
+        if (!run_or_close(is_done, timeout)) {
+            return std::unexpected(
+                fmt::format("connecting to {}:{} timed out", url.host, url.port));
+        }
+        if (ec) {
+            return std::unexpected(
+                fmt::format("cannot connect to {}:{}: {}", url.host, url.port, ec.message()));
+        }
+        beast::get_lowest_layer(s).socket().set_option(tcp::no_delay(true), ec);
+        if constexpr (std::is_same_v<Stream, TlsWs>) {
+            auto& tls = s.next_layer();
+            if (!is_ip_address(url.host))  // SNI takes host names only
+                SSL_set_tlsext_host_name(tls.native_handle(), url.host.c_str());
+            if (!tls_options.insecure)
+                tls.set_verify_callback(ssl::host_name_verification(url.host));
+            done = false;
+            tls.async_handshake(ssl::stream_base::client, [&](beast::error_code e) {
+                ec = e;
+                done = true;
+            });
+            if (!run_or_close(is_done, timeout)) {
+                return std::unexpected(
+                    fmt::format("TLS handshake with {}:{} timed out", url.host, url.port));
+            }
+            if (ec) {
+                std::string why = ec.message();
+                const long verify = SSL_get_verify_result(tls.native_handle());
+                if (verify != X509_V_OK) {
+                    why = fmt::format("the server's certificate is not trusted: {}",
+                                      X509_verify_cert_error_string(verify));
+                }
+                return std::unexpected(
+                    fmt::format("TLS handshake with {}:{} failed: {}", url.host, url.port, why));
+            }
+        }
+        done = false;
+        s.read_message_max(256u << 20);
+        s.async_handshake(url.host + ":" + url.port, url.path, [&](beast::error_code e) {
+            ec = e;
+            done = true;
+        });
+        if (!run_or_close(is_done, timeout))
+            return std::unexpected("WebSocket handshake timed out");
+        if (ec) {
+            return std::unexpected(fmt::format("WebSocket handshake with {}:{}{} failed: {}",
+                                               url.host, url.port, url.path, ec.message()));
+        }
+        return {};
     }
 };
 
 WsClient::WsClient() : impl_(std::make_unique<Impl>()) {}
+WsClient::WsClient(TlsOptions tls) : impl_(std::make_unique<Impl>()) {
+    impl_->tls_options = std::move(tls);
+}
 WsClient::~WsClient() {
     close();
 }
@@ -81,55 +247,70 @@ WsClient::~WsClient() {
 std::expected<void, std::string> WsClient::connect(const Url& url,
                                                    std::chrono::milliseconds timeout) {
     auto& m = *impl_;
-    m.ws.emplace(m.io);
+    close();
+    m.ws.emplace<std::monostate>();
+    m.got.reset();
+    m.reading = false;
     tcp::resolver resolver(m.io);
     beast::error_code ec;
     auto endpoints = resolver.resolve(url.host, url.port, ec);
     if (ec) {
         return std::unexpected(fmt::format("cannot resolve {}: {}", url.host, ec.message()));
     }
-    bool done = false;
-    beast::get_lowest_layer(*m.ws).async_connect(endpoints,
-                                                 [&](beast::error_code e, const tcp::endpoint&) {
-                                                     ec = e;
-                                                     done = true;
-                                                 });
-    if (!m.run(done, timeout)) {
-        return std::unexpected(fmt::format("connecting to {}:{} timed out", url.host, url.port));
+    std::expected<void, std::string> ok;
+    if (!url.tls) {
+        ok = m.connect(m.ws.emplace<PlainWs>(m.io), url, endpoints, timeout);
+    } else {
+        m.ssl_ctx.emplace(ssl::context::tls_client);
+        SSL_CTX_set_min_proto_version(m.ssl_ctx->native_handle(), TLS1_2_VERSION);
+        if (m.tls_options.insecure) {
+            m.ssl_ctx->set_verify_mode(ssl::verify_none);
+        } else {
+            m.ssl_ctx->set_verify_mode(ssl::verify_peer);
+            if (!m.tls_options.ca_file.empty()) {
+                if (FILE* f = std::fopen(m.tls_options.ca_file.c_str(), "rb"); !f) {
+                    return std::unexpected(fmt::format("cannot read CA certificates from {}: {}",
+                                                       m.tls_options.ca_file,
+                                                       std::strerror(errno)));
+                } else {
+                    std::fclose(f);
+                }
+                m.ssl_ctx->load_verify_file(m.tls_options.ca_file, ec);
+                if (ec) {
+                    return std::unexpected(fmt::format(
+                        "cannot read CA certificates from {}: it holds no PEM certificate ({})",
+                        m.tls_options.ca_file, ec.message()));
+                }
+            } else {
+                m.ssl_ctx->set_default_verify_paths(ec);
+                if (ec) {
+                    return std::unexpected(
+                        fmt::format("cannot load the system's CA certificates: {}", ec.message()));
+                }
+            }
+        }
+        ok = m.connect(m.ws.emplace<TlsWs>(m.io, *m.ssl_ctx), url, endpoints, timeout);
     }
-    if (ec) {
-        return std::unexpected(
-            fmt::format("cannot connect to {}:{}: {}", url.host, url.port, ec.message()));
-    }
-    done = false;
-    m.ws->read_message_max(256u << 20);
-    m.ws->async_handshake(url.host + ":" + url.port, url.path, [&](beast::error_code e) {
-        ec = e;
-        done = true;
-    });
-    if (!m.run(done, timeout)) {
-        return std::unexpected("WebSocket handshake timed out");
-    }
-    if (ec) {
-        return std::unexpected(fmt::format("WebSocket handshake with {}:{}{} failed: {}", url.host,
-                                           url.port, url.path, ec.message()));
-    }
-    return {};
+    if (!ok)
+        m.ws.emplace<std::monostate>();
+    return ok;
 }
 
 std::expected<void, std::string> WsClient::write(bool text, const void* data, std::size_t size,
                                                  std::chrono::milliseconds timeout) {
     auto& m = *impl_;
-    if (!m.ws)
+    if (!m.open())
         return std::unexpected("not connected");
     beast::error_code ec;
     bool done = false;
-    m.ws->text(text);
-    m.ws->async_write(asio::buffer(data, size), [&](beast::error_code e, std::size_t) {
-        ec = e;
-        done = true;
+    m.visit([&](auto& s) {
+        s.text(text);
+        s.async_write(asio::buffer(data, size), [&](beast::error_code e, std::size_t) {
+            ec = e;
+            done = true;
+        });
     });
-    if (!m.run(done, timeout))
+    if (!m.run_or_close([&] { return done; }, timeout))
         return std::unexpected("sending timed out");
     if (ec)
         return std::unexpected(fmt::format("sending failed: {}", ec.message()));
@@ -148,31 +329,27 @@ std::expected<void, std::string> WsClient::send_binary(const std::vector<std::ui
 
 std::expected<Message, std::string> WsClient::read(std::chrono::milliseconds timeout) {
     auto& m = *impl_;
-    if (!m.ws)
+    if (!m.open() && !m.got)
         return std::unexpected("not connected");
-    beast::error_code ec;
-    bool done = false;
-    m.buffer.consume(m.buffer.size());
-    m.ws->async_read(m.buffer, [&](beast::error_code e, std::size_t) {
-        ec = e;
-        done = true;
-    });
-    if (!m.run(done, timeout))
+    m.start_read();
+    if (!m.run_or_close([&] { return m.got.has_value(); }, timeout)) {
+        m.got.reset();
         return std::unexpected("timed out waiting for the server");
-    if (ec == websocket::error::closed) {
-        const auto reason = m.ws->reason();
-        return std::unexpected(fmt::format("the server closed the connection ({} {})",
-                                           static_cast<int>(reason.code),
-                                           std::string(reason.reason.c_str())));
     }
-    if (ec)
-        return std::unexpected(fmt::format("reading failed: {}", ec.message()));
-    Message msg;
-    msg.binary = m.ws->got_binary();
-    const auto data = m.buffer.data();
-    msg.data.resize(data.size());
-    asio::buffer_copy(asio::buffer(msg.data), data);
-    return msg;
+    return m.take();
+}
+
+std::expected<std::optional<Message>, std::string> WsClient::poll(std::chrono::milliseconds wait) {
+    auto& m = *impl_;
+    if (!m.open() && !m.got)
+        return std::unexpected("not connected");
+    m.start_read();
+    if (!m.run_until([&] { return m.got.has_value(); }, std::chrono::steady_clock::now() + wait))
+        return std::optional<Message>{};
+    auto r = m.take();
+    if (!r)
+        return std::unexpected(r.error());
+    return std::optional<Message>(std::move(*r));
 }
 
 std::expected<nlohmann::json, std::string> WsClient::read_json(std::chrono::milliseconds timeout) {
@@ -188,17 +365,29 @@ std::expected<nlohmann::json, std::string> WsClient::read_json(std::chrono::mill
 }
 
 int WsClient::close_code() const {
-    return impl_->ws ? static_cast<int>(impl_->ws->reason().code) : 0;
+    int code = 0;
+    impl_->visit([&](auto& s) { code = static_cast<int>(s.reason().code); });
+    return code;
+}
+
+bool WsClient::tls() const {
+    return std::holds_alternative<TlsWs>(impl_->ws);
 }
 
 void WsClient::close() {
     auto& m = *impl_;
-    if (!m.ws || !beast::get_lowest_layer(*m.ws).socket().is_open())
+    bool is_open = false;
+    m.visit([&](auto& s) { is_open = beast::get_lowest_layer(s).socket().is_open(); });
+    if (!is_open)
         return;
     bool done = false;
-    m.ws->async_close(websocket::close_code::normal, [&](beast::error_code) { done = true; });
-    m.run(done, std::chrono::milliseconds(1000));
-    m.ws.reset();
+    m.visit([&](auto& s) {
+        s.async_close(websocket::close_code::normal, [&](beast::error_code) { done = true; });
+    });
+    // A pending read finishes with the close; wait for both (or give up after a second).
+    m.run_or_close([&] { return done && !m.reading; }, std::chrono::milliseconds(1000));
+    m.got.reset();
+    m.ws.emplace<std::monostate>();
 }
 
 }  // namespace tc::client
