@@ -1,6 +1,37 @@
+# OpenSSL: TLS for wss:// (Boost.Asio ssl).
+find_package(OpenSSL REQUIRED)
+
+# The WebSocket client library (ws:// and wss://), used by the CLI and by the tests.
 add_library(tensorcast_client STATIC ws_client.cpp)
 target_include_directories(tensorcast_client PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
-target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::headers nlohmann_json::nlohmann_json)
+target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::headers
+                                               nlohmann_json::nlohmann_json OpenSSL::SSL)
 
-add_executable(tensorcast main.cpp)
-target_link_libraries(tensorcast PRIVATE tensorcast_client tensorcast_core Boost::program_options)
+# The CLI's pure parts (script format and checks, statistics, frame files and numbering, drive's
+# actions and camera moves): no network, no terminal, no window; unit-tested under the sanitizers.
+add_library(tensorcast_cli_core STATIC drive_control.cpp frame_output.cpp script.cpp stats.cpp)
+target_include_directories(tensorcast_cli_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
+target_link_libraries(tensorcast_cli_core PUBLIC tensorcast_core glm::glm
+                                          PRIVATE PkgConfig::OpenImageIO)
+
+# SDL2 (Debian's libsdl2-dev) for drive's window; without it drive saves frames.
+pkg_check_modules(SDL2 IMPORTED_TARGET sdl2)
+
+add_executable(tensorcast
+    main.cpp
+    cli_common.cpp
+    cmd_bench.cpp
+    cmd_datasets.cpp
+    cmd_drive.cpp
+    cmd_render.cpp
+    cmd_script.cpp
+    frame_window.cpp
+    scene_flags.cpp
+    terminal.cpp)
+target_link_libraries(tensorcast PRIVATE tensorcast_client tensorcast_cli_core Boost::program_options)
+if(SDL2_FOUND)
+    target_link_libraries(tensorcast PRIVATE PkgConfig::SDL2)
+    target_compile_definitions(tensorcast PRIVATE TENSORCAST_HAVE_SDL2)
+else()
+    message(STATUS "SDL2 not found (libsdl2-dev): tensorcast drive will save frames, not show them")
+endif()

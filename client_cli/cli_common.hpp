@@ -1,0 +1,116 @@
+#pragma once
+// What every `tensorcast` subcommand shares: exit codes, the connection options (server URL,
+// token, TLS), connecting and saying hello, loading a dataset with progress, and the wording
+// of errors (each says what to do).
+
+#include <chrono>
+#include <cstdint>
+#include <expected>
+#include <memory>
+#include <optional>
+#include <string>
+#include <string_view>
+
+#include <boost/program_options.hpp>
+#include <nlohmann/json.hpp>
+
+#include "tensorcast/protocol/frame.hpp"
+#include "tensorcast/protocol/messages.hpp"
+#include "ws_client.hpp"
+
+namespace tc::cli {
+
+// Exit codes, the same for every subcommand (README "The client").
+inline constexpr int kExitOk = 0;
+inline constexpr int kExitFailed = 1;       // a failed expectation (script), a benchmark problem
+inline constexpr int kExitUsage = 2;        // bad command line or input file
+inline constexpr int kExitConnect = 3;      // cannot connect, TLS, or the token was refused
+inline constexpr int kExitServerError = 4;  // the server answered with an error
+inline constexpr int kExitOutput = 5;       // cannot write an output file
+inline constexpr int kExitProtocol = 6;     // an unexpected reply, or no reply in time
+
+/// The exit-code paragraph of every --help.
+std::string exit_codes_help();
+
+struct Failure {
+    int code = kExitFailed;
+    std::string message;
+};
+
+/// Prints "tensorcast COMMAND: message" to stderr and returns the code.
+int report(std::string_view command, const Failure& f);
+/// A usage error: prints it with a pointer to --help and returns kExitUsage.
+int usage_error(std::string_view command, const std::string& message);
+
+struct ConnectOptions {
+    std::string server = "ws://127.0.0.1:8700";
+    std::string token_file;
+    std::string ca_file;
+    bool insecure = false;
+    double timeout_s = 30.0;
+    std::chrono::milliseconds timeout() const {
+        return std::chrono::milliseconds(static_cast<long>(timeout_s * 1000.0));
+    }
+};
+/// --server, --token-file, --ca, --insecure, --timeout.
+void add_connect_options(boost::program_options::options_description& opts, ConnectOptions& o);
+/// The token and TLS paragraph of every --help.
+std::string connect_help();
+
+/// The token for hello: --token-file (first line), else $TENSORCAST_TOKEN, else none.
+std::expected<std::optional<std::string>, Failure> read_token(const ConnectOptions& o);
+
+/// "code: message (field F)" of an error reply.
+std::string describe_error(const nlohmann::json& error);
+/// The failure an error reply means: exit 3 for unauthorized (with what to do), else 4.
+Failure server_failure(const nlohmann::json& error);
+
+/// One connection that has said hello.
+class Connection {
+  public:
+    /// Connects, says hello (with the token) and reads the welcome. `command` names the
+    /// subcommand in messages (and in hello.client).
+    static std::expected<std::unique_ptr<Connection>, Failure> open(const ConnectOptions& o,
+                                                                    std::string command);
+
+    const protocol::Welcome& welcome() const { return welcome_; }
+    const nlohmann::json& welcome_json() const { return welcome_json_; }
+    client::WsClient& ws() { return *ws_; }
+    std::chrono::milliseconds timeout() const { return timeout_; }
+    const std::string& command() const { return command_; }
+
+    /// Loads a dataset and waits for `loaded`, showing its progress on stderr (every percent
+    /// on a terminal, one line per stage otherwise). Frames and other messages that arrive
+    /// meanwhile are skipped.
+    std::expected<protocol::Loaded, Failure> load(const std::string& dataset,
+                                                  std::optional<std::uint64_t> seq);
+    /// Like load, but also returns the reply as JSON (loaded or error) instead of failing on an
+    /// error reply.
+    std::expected<nlohmann::json, Failure> load_reply(const std::string& dataset,
+                                                      std::optional<std::uint64_t> seq);
+    std::expected<void, Failure> send(const nlohmann::json& message);
+    /// The hello message this connection sent (a second one is a barrier: see script).
+    nlohmann::json hello_json() const;
+
+  private:
+    Connection() = default;
+    std::unique_ptr<client::WsClient> ws_;
+    protocol::Welcome welcome_;
+    nlohmann::json welcome_json_;
+    std::optional<std::string> token_;
+    std::chrono::milliseconds timeout_{30000};
+    std::string command_;
+};
+
+/// Parses "X,Y,Z".
+std::optional<std::array<float, 3>> parse_vec3(const std::string& s);
+/// Parses "WxH" with each side in 1..4096.
+std::optional<std::pair<int, int>> parse_size(const std::string& s);
+
+/// Decodes a binary message as a frame; a Failure (kExitProtocol) when it is not one.
+std::expected<protocol::DecodedFrame, Failure> decode(const client::Message& m);
+
+/// "interactive lossy JPEG 4:2:0" and the like.
+std::string describe_quality(const protocol::FrameHeader& h);
+
+}  // namespace tc::cli

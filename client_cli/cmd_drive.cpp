@@ -1,0 +1,501 @@
+// tensorcast drive: interactive driving of the view. Keys (a raw terminal, or piped in), a
+// window's keys and mouse, and any InputDevice move the camera and toggle the scene's filters,
+// lens, MRI and presets; the stream brings frames back (acknowledged), shown in a window where
+// a display exists, saved (numbered) otherwise; a status line tells fps, latency, level and
+// whether the frame is lossy.
+
+#include <fmt/format.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <deque>
+#include <filesystem>
+#include <iostream>
+
+#include "cli_common.hpp"
+#include "commands.hpp"
+#include "core/encoder.hpp"
+#include "drive_control.hpp"
+#include "frame_output.hpp"
+#include "frame_window.hpp"
+#include "scene_flags.hpp"
+#include "stats.hpp"
+#include "terminal.hpp"
+
+namespace tc::cli {
+
+namespace po = boost::program_options;
+namespace fs = std::filesystem;
+using nlohmann::json;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+constexpr std::string_view kCmd = "drive";
+
+/// Keys from standard input: a raw terminal (every key at once), or a pipe or file (scripted:
+/// one key at a time, each once the frame of the previous one has come).
+class KeyboardInput final : public InputDevice {
+  public:
+    KeyboardInput(int fd, bool scripted) : fd_(fd), scripted_(scripted) {}
+    std::string_view name() const override { return scripted_ ? "keys from stdin" : "keyboard"; }
+    void poll(DriveControl& control) override {
+        if (!eof_) {
+            bool eof = false;
+            auto bytes = read_available(fd_, 0, eof);
+            if (!bytes) {
+                eof = true;
+                std::cerr << "tensorcast drive: reading the keys: " << bytes.error() << "\n";
+            }
+            eof_ = eof;
+            if (bytes) {
+                for (Action a : decoder_.feed(*bytes))
+                    queue_.push_back(a);
+            }
+        }
+        while (!queue_.empty() && (!scripted_ || control.caught_up())) {
+            const Action a = queue_.front();
+            queue_.pop_front();
+            control.apply(a);
+            if (scripted_)
+                break;
+        }
+    }
+    /// At end of input with every key used.
+    bool ended() const { return eof_ && queue_.empty(); }
+    bool scripted() const { return scripted_; }
+
+  private:
+    int fd_;
+    bool scripted_;
+    bool eof_ = false;
+    KeyDecoder decoder_;
+    std::deque<Action> queue_;
+};
+
+struct DriveOptions {
+    std::string out_dir;
+    std::string pattern = "frame_%05d.png";
+    std::string save = "all";
+    bool no_window = false;
+    bool lossless = false;
+    double max_rate = 60.0;
+    DriveSteps steps;
+};
+
+class Driver final : public DriveControl {
+  public:
+    Driver(Connection& c, DriveScene scene, const DriveOptions& o, std::uint64_t first_seq,
+           bool log_lines)
+        : conn_(c), scene_(std::move(scene)), opt_(o), seq_(first_seq), log_lines_(log_lines) {}
+
+    // ---- DriveControl ----
+    const protocol::Camera& camera() const override { return scene_.camera(); }
+    void apply_camera(const protocol::Camera& camera) override {
+        pending_.merge_patch(scene_.set_camera(camera));
+    }
+    void apply(Action a) override {
+        switch (a) {
+            case Action::quit:
+                quit_ = true;
+                break;
+            case Action::help:
+                std::cerr << "\n" << key_help();
+                break;
+            case Action::toggle_lossless:
+                scene_.set_lossless(!scene_.lossless());
+                stream_changed_ = true;
+                break;
+            case Action::orbit_left:
+            case Action::orbit_right:
+            case Action::orbit_up:
+            case Action::orbit_down:
+            case Action::pan_left:
+            case Action::pan_right:
+            case Action::pan_up:
+            case Action::pan_down:
+            case Action::zoom_in:
+            case Action::zoom_out:
+            case Action::reset_view:
+                apply_camera(scene_.moved(a));
+                break;
+            default: {
+                auto patch = scene_.apply(a);
+                if (!patch.is_null())
+                    pending_.merge_patch(patch);
+            }
+        }
+        if (log_lines_) {
+            const auto& e = scene_.camera().eye;
+            log(fmt::format("action {}: {}; eye [{:.1f}, {:.1f}, {:.1f}] | {}", to_string(a),
+                            describe(a), e.x, e.y, e.z, scene_.describe()));
+        }
+    }
+    bool caught_up() const override { return pending_.is_null() && tracker_.pending() == 0; }
+
+    // ---- the loop's side ----
+    bool quit_requested() const { return quit_; }
+    /// An update sent by the caller (the first one).
+    void sent(std::uint64_t seq, Clock::time_point t) { tracker_.sent(seq, t); }
+    void set_viewport(int w, int h) {
+        pending_.merge_patch(
+            {{"viewport",
+              {{"width", std::clamp(w, 1, 4096)}, {"height", std::clamp(h, 1, 4096)}}}});
+    }
+    /// The last frame shows the newest state at its final quality.
+    bool settled() const {
+        if (!caught_up() || !last_)
+            return false;
+        const auto want = scene_.lossless() ? protocol::Level::lossless : protocol::Level::full;
+        return last_->level == want && last_->state_seq >= tracker_.last_sent();
+    }
+    /// Sends what changed (at most one update per 1/max_rate s).
+    std::expected<void, Failure> flush(Clock::time_point now) {
+        if (stream_changed_) {
+            stream_changed_ = false;
+            if (auto ok = conn_.send(
+                    {{"type", "stream"}, {"enabled", true}, {"lossless", scene_.lossless()}});
+                !ok)
+                return ok;
+        }
+        if (pending_.is_null())
+            return {};
+        const auto interval = std::chrono::duration<double>(1.0 / opt_.max_rate);
+        if (last_update_ && now - *last_update_ < interval)
+            return {};
+        ++seq_;
+        if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
+            return ok;
+        tracker_.sent(seq_, now);
+        ++updates_;
+        last_update_ = now;
+        pending_ = nullptr;
+        return {};
+    }
+    /// One frame: acknowledge, measure, show or save, status.
+    std::expected<void, Failure> frame(const client::Message& m, FrameWindow* window) {
+        const auto now = Clock::now();
+        auto f = decode(m);
+        if (!f)
+            return std::unexpected(f.error());
+        const auto& h = f->header;
+        if (h.streamed) {
+            if (auto ok = conn_.send({{"type", "ack"}, {"frame", h.frame_number}}); !ok)
+                return ok;
+        }
+        std::optional<double> latency;  // of the newest update this frame shows first
+        for (double ms : tracker_.frame(h.state_seq, now))
+            latency = last_latency_ = ms;
+        rate_.tick(now);
+        last_ = h;
+        ++frames_;
+        levels_[static_cast<int>(h.level) - 1]++;
+        if (window) {
+            if (auto img = decode_image(f->payload))
+                window->show(*img);
+        }
+        std::string saved;
+        const bool settled_frame = h.level != protocol::Level::interactive;
+        if (!opt_.out_dir.empty() && (opt_.save == "all" || settled_frame)) {
+            auto name = numbered_path(opt_.pattern, h.frame_number);
+            if (!name)
+                return std::unexpected(Failure{kExitUsage, name.error()});
+            const std::string path = (fs::path(opt_.out_dir) / *name).string();
+            if (auto ok = save_frame(f->payload, h.encoding, path); !ok)
+                return std::unexpected(Failure{kExitOutput, ok.error()});
+            ++saved_;
+            saved = ", saved " + path;
+        }
+        if (log_lines_) {
+            log(
+                fmt::format("frame {}: {} {}x{}, state seq {}, latency {}, fps {:.1f}, server "
+                            "{:.1f} ms{}",
+                            h.frame_number, describe_quality(h), h.width, h.height, h.state_seq,
+                            latency ? fmt::format("{:.1f} ms", *latency) : "-", rate_.rate(now),
+                            h.server_ms, saved));
+        }
+        if (window)
+            window->set_title("tensorcast drive - " + status(now, true));
+        return {};
+    }
+    /// The status line: fps, latency, level, lossy or lossless, and the scene's toggles.
+    std::string status(Clock::time_point now, bool brief = false) {
+        std::string s = fmt::format(
+            "fps {:4.1f} | latency {}", rate_.rate(now),
+            last_latency_ ? fmt::format("{:4.0f} ms", *last_latency_) : std::string("   - ms"));
+        if (last_)
+            s +=
+                fmt::format(" | {} | {}x{}", describe_quality(*last_), last_->width, last_->height);
+        if (!brief)
+            s += " | " + scene_.describe();
+        return s;
+    }
+    void log(const std::string& line) { std::cout << line << "\n" << std::flush; }
+
+    void summary(std::ostream& os) {
+        const Summary lat = summarize(tracker_.latencies());
+        os << fmt::format(
+            "tensorcast drive: {} frames (interactive {}, full {}, lossless {}), {} updates; "
+            "latency p50 {:.1f} ms, p95 {:.1f} ms, p99 {:.1f} ms\n",
+            frames_, levels_[0], levels_[1], levels_[2], updates_, lat.p50, lat.p95, lat.p99);
+        if (!opt_.out_dir.empty())
+            os << fmt::format("tensorcast drive: saved {} frame(s) in {}\n", saved_, opt_.out_dir);
+    }
+
+  private:
+    Connection& conn_;
+    DriveScene scene_;
+    DriveOptions opt_;
+    std::uint64_t seq_;
+    bool log_lines_;
+    json pending_;  // the patch not yet sent (null: none)
+    bool stream_changed_ = false;
+    bool quit_ = false;
+    std::optional<Clock::time_point> last_update_;
+    LatencyTracker tracker_;
+    RateMeter rate_;
+    std::optional<double> last_latency_;
+    std::optional<protocol::FrameHeader> last_;
+    std::size_t frames_ = 0, updates_ = 0, saved_ = 0;
+    std::size_t levels_[3] = {0, 0, 0};
+};
+
+}  // namespace
+
+int drive_main(int argc, char** argv) {
+    ConnectOptions conn;
+    SceneFlags scene_flags;
+    DriveOptions opt;
+    po::options_description opts("drive options");
+    opts.add_options()("help,h", "show this help")(
+        "out", po::value(&opt.out_dir),
+        "save frames into this folder (default without a window: ./tensorcast-frames)")(
+        "pattern", po::value(&opt.pattern)->default_value(opt.pattern),
+        "file names of saved frames, numbered by frame (%05d: the frame number); the extension "
+        "picks the format: .png, .jpg, .tif, .exr")(
+        "save", po::value(&opt.save)->default_value(opt.save),
+        "which frames to save: all, or settled (full and lossless only)")(
+        "no-window", po::bool_switch(&opt.no_window),
+        "do not open a window even where a display exists (save frames instead)")(
+        "lossless", po::bool_switch(&opt.lossless),
+        "ask for a lossless PNG after each settled frame (key z toggles it)")(
+        "max-rate", po::value(&opt.max_rate)->default_value(opt.max_rate),
+        "at most this many updates a second (camera moves in between are merged)")(
+        "orbit-step", po::value(&opt.steps.orbit_deg)->default_value(opt.steps.orbit_deg),
+        "degrees per orbit key")("pan-step",
+                                 po::value(&opt.steps.pan)->default_value(opt.steps.pan),
+                                 "fraction of the view per pan key")(
+        "zoom-step", po::value(&opt.steps.zoom)->default_value(opt.steps.zoom),
+        "zoom factor per key");
+    add_scene_options(opts, scene_flags);
+    add_connect_options(opts, conn);
+    po::variables_map vm;
+    try {
+        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
+        if (vm.count("help")) {
+            std::cout
+                << "Usage: tensorcast drive [options]\n\n"
+                   "Drives the view from the keyboard. Frames come over the stream (each one\n"
+                   "acknowledged) and are shown in a window where a display exists (SDL2), else\n"
+                   "saved, numbered, into --out. A status line tells fps, the latency of the\n"
+                   "last update (from the frames' echoed state seq), the quality level and\n"
+                   "whether the frame is lossy or lossless.\n"
+                   "On a terminal the keys act at once (raw mode, restored on exit). When\n"
+                   "standard input is not a terminal it is read as keys, one at a time, each\n"
+                   "once the frame of the one before has come; after the last key (or q) drive\n"
+                   "waits for the settled frame and quits (with a window open, only q quits):\n"
+                   "  printf 'aaww+q' | tensorcast drive --out frames\n"
+                   "Then one line per frame and per key goes to standard output.\n\n"
+                << key_help() << "\n"
+                << opts << "\n"
+                << connect_help() << "\n"
+                << exit_codes_help()
+                << "drive exits 0 when told to quit (q, Escape in the window, closing it,\n"
+                   "Ctrl-C).\n";
+            return kExitOk;
+        }
+        po::notify(vm);
+    } catch (const po::error& e) {
+        return usage_error(kCmd, e.what());
+    }
+    if (opt.save != "all" && opt.save != "settled")
+        return usage_error(kCmd, "--save must be all or settled");
+    if (!(opt.max_rate > 0.0 && opt.max_rate <= 240.0))
+        return usage_error(kCmd, "--max-rate must be in (0, 240]");
+    if (auto p = numbered_path(opt.pattern, 1); !p)
+        return usage_error(kCmd, "--pattern " + p.error());
+    else if (auto fmt_ok = format_for_path(*p); !fmt_ok)
+        return usage_error(kCmd, "--pattern " + fmt_ok.error());
+    auto scene = scene_patch(scene_flags, vm);
+    if (!scene)
+        return usage_error(kCmd, scene.error());
+    const int width = (*scene)["viewport"]["width"], height = (*scene)["viewport"]["height"];
+
+    handle_quit_signals();
+    auto c = Connection::open(conn, std::string(kCmd));
+    if (!c)
+        return report(kCmd, c.error());
+    Connection& cn = **c;
+    auto loaded = cn.load(scene_flags.dataset, 1);
+    if (!loaded)
+        return report(kCmd, loaded.error());
+
+    // The window, or where frames go instead.
+    std::unique_ptr<FrameWindow> window;
+    if (!opt.no_window) {
+        auto w = FrameWindow::open(fmt::format("tensorcast drive - {}", scene_flags.dataset), width,
+                                   height);
+        if (w) {
+            window = std::move(*w);
+            std::cerr << fmt::format("tensorcast drive: showing frames in a window ({}, {}x{})\n",
+                                     window->driver(), width, height);
+        } else {
+            std::cerr << "tensorcast drive: no window: " << w.error() << "\n";
+        }
+    }
+    if (!window && opt.out_dir.empty())
+        opt.out_dir = "tensorcast-frames";
+    if (!opt.out_dir.empty()) {
+        std::error_code ec;
+        fs::create_directories(opt.out_dir, ec);
+        if (ec)
+            return report(kCmd, {kExitOutput,
+                                 fmt::format("cannot create {}: {}", opt.out_dir, ec.message())});
+        std::cerr << fmt::format("tensorcast drive: saving {} frames into {} as {}\n", opt.save,
+                                 fs::absolute(opt.out_dir).string(), opt.pattern);
+    }
+
+    // The starting view: the flags' camera, else the dataset's default view (fitted to the
+    // viewport), which the server also shows while no camera has been sent.
+    protocol::Camera home = fit_aspect(loaded->default_camera, static_cast<double>(width) / height);
+    if (scene->contains("camera")) {
+        const auto& cam = (*scene)["camera"];
+        home.eye = {cam["eye"][0], cam["eye"][1], cam["eye"][2]};
+        home.target = {cam["target"][0], cam["target"][1], cam["target"][2]};
+        home.up = {cam["up"][0], cam["up"][1], cam["up"][2]};
+        home.fov_deg = cam["fov_deg"];
+    }
+    DriveScene ds(home, opt.steps);
+    if (!scene_flags.preset.empty())
+        ds.set_preset(scene_flags.preset);
+    ds.set_lossless(opt.lossless);
+
+    const bool tty_in = ::isatty(STDIN_FILENO) != 0;
+    const bool tty_out = ::isatty(STDOUT_FILENO) != 0;
+    std::unique_ptr<RawTerminal> raw;
+    if (tty_in) {
+        auto r = RawTerminal::enter(STDIN_FILENO);
+        if (!r)
+            std::cerr << "tensorcast drive: the terminal stays as it is: " << r.error() << "\n";
+        else
+            raw = std::move(*r);
+    }
+    Driver driver(cn, ds, opt, 2, !tty_out);
+    if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", *scene}}); !ok)
+        return report(kCmd, ok.error());
+    driver.sent(2, Clock::now());
+    if (auto ok = cn.send({{"type", "stream"}, {"enabled", true}, {"lossless", opt.lossless}}); !ok)
+        return report(kCmd, ok.error());
+    if (tty_in)
+        std::cerr << key_help() << "\n";
+
+    KeyboardInput keyboard(STDIN_FILENO, !tty_in);
+    // Further input devices (a 6-DOF SpaceMouse) are created here and polled like the keyboard;
+    // each moves the camera through DriveControl::apply_camera.
+    std::vector<InputDevice*> devices{&keyboard};
+
+    int rc = kExitOk;
+    std::optional<Clock::time_point> quit_since;
+    auto last_status = Clock::now();
+    while (g_quit_signal.load() == 0) {
+        const auto now = Clock::now();
+        for (auto* d : devices)
+            d->poll(driver);
+        if (window) {
+            WindowEvents ev = window->poll();
+            for (Action a : ev.actions)
+                driver.apply(a);
+            if (ev.orbit_dx != 0.0 || ev.orbit_dy != 0.0)
+                driver.apply_camera(orbit(driver.camera(), ev.orbit_dx, ev.orbit_dy));
+            if (ev.pan_dx != 0.0 || ev.pan_dy != 0.0)
+                driver.apply_camera(pan(driver.camera(), ev.pan_dx, ev.pan_dy));
+            if (ev.wheel != 0)
+                driver.apply_camera(zoom(driver.camera(), std::pow(opt.steps.zoom, ev.wheel)));
+            if (ev.resized)
+                driver.set_viewport(ev.resized->first, ev.resized->second);
+            if (ev.closed)
+                break;
+        }
+        // Scripted keys end with the settled frame of the last one.
+        const bool scripted_done = keyboard.scripted() && (keyboard.ended() && !window);
+        if (driver.quit_requested() || scripted_done) {
+            if (!keyboard.scripted())
+                break;
+            if (!quit_since)
+                quit_since = now;
+            if (driver.settled())
+                break;
+            if (now - *quit_since > cn.timeout()) {
+                std::cerr << "tensorcast drive: quitting without the settled frame (none came "
+                             "within --timeout)\n";
+                rc = kExitProtocol;
+                break;
+            }
+        }
+        if (auto ok = driver.flush(now); !ok) {
+            rc = report(kCmd, ok.error());
+            break;
+        }
+        auto m = cn.ws().poll(std::chrono::milliseconds(5));
+        if (!m) {
+            rc = report(kCmd, {kExitProtocol, "the connection was lost: " + m.error()});
+            break;
+        }
+        bool failed = false;
+        while (*m) {
+            if ((*m)->binary) {
+                if (auto ok = driver.frame(**m, window.get()); !ok) {
+                    rc = report(kCmd, ok.error());
+                    failed = true;
+                    break;
+                }
+            } else {
+                auto j = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
+                const std::string type = j.is_object() ? j.value("type", "") : "";
+                if (type == "error") {
+                    if (j.value("fatal", false)) {
+                        rc = report(kCmd, server_failure(j));
+                        failed = true;
+                        break;
+                    }
+                    std::cerr << "\ntensorcast drive: the server answered: " << describe_error(j)
+                              << "\n";
+                } else if (type == "shutdown") {
+                    std::cerr << "\ntensorcast drive: the server is shutting down\n";
+                }
+            }
+            m = cn.ws().poll(std::chrono::milliseconds(0));
+            if (!m) {
+                rc = report(kCmd, {kExitProtocol, "the connection was lost: " + m.error()});
+                failed = true;
+                break;
+            }
+        }
+        if (failed)
+            break;
+        if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
+            last_status = now;
+            std::cout << "\r\x1b[K" << driver.status(now) << std::flush;
+        }
+    }
+    if (tty_out)
+        std::cout << "\r\x1b[K" << driver.status(Clock::now()) << "\n";
+    raw.reset();  // the terminal back as it was
+    window.reset();
+    (void)cn.send({{"type", "stream"}, {"enabled", false}});
+    cn.ws().close();
+    driver.summary(std::cerr);
+    return rc;
+}
+
+}  // namespace tc::cli
