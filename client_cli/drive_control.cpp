@@ -193,8 +193,8 @@ protocol::Camera orbit(const protocol::Camera& c, double yaw_deg, double pitch_d
     glm::dvec3 right = glm::rotate(f.right, glm::radians(-yaw_deg), yaw_axis);
     glm::dvec3 cam_up = glm::rotate(f.up, glm::radians(-yaw_deg), yaw_axis);
     // Pitch about the (turned) right axis; the camera's up turns with it.
-    offset = glm::rotate(offset, glm::radians(pitch_deg), right);
-    cam_up = glm::rotate(cam_up, glm::radians(pitch_deg), right);
+    offset = glm::rotate(offset, glm::radians(-pitch_deg), right);
+    cam_up = glm::rotate(cam_up, glm::radians(-pitch_deg), right);
     protocol::Camera out = c;
     out.eye = glm::vec3(d(c.target) + offset);
     // Keep the given up while it is safely away from the view direction (a turntable), else

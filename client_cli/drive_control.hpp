@@ -69,8 +69,10 @@ class KeyDecoder {
 
 // ---- camera moves (world mm, RAS) -----------------------------------------------------------
 
-/// Turns the eye about the target: `yaw_deg` about the camera's up axis, then `pitch_deg` about
-/// its right axis (up turns with it, so it never becomes parallel to the view direction).
+/// Turns the eye about the target: `yaw_deg` about the camera's up vector (> 0: the eye moves to
+/// the right), then `pitch_deg` about its right axis (> 0: the eye rises). The up vector stays
+/// (a turntable) until the view comes within about 11 degrees of it; then the turned up is taken,
+/// so it never becomes parallel to the view direction.
 protocol::Camera orbit(const protocol::Camera& c, double yaw_deg, double pitch_deg);
 /// Moves eye and target together by fractions of the view's height at the target's distance
 /// (+x right, +y up on the screen).
