@@ -166,6 +166,12 @@ class Driver final : public DriveControl {
         ++seq_;
         if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
             return ok;
+        if (log_lines_) {
+            std::string what;
+            for (const auto& [k, v] : pending_.items())
+                what += (what.empty() ? "" : ", ") + k;
+            log(fmt::format("update seq {}: {}", seq_, what));
+        }
         tracker_.sent(seq_, now);
         ++updates_;
         last_update_ = now;
@@ -331,7 +337,6 @@ int drive_main(int argc, char** argv) {
         return usage_error(kCmd, scene.error());
     const int width = (*scene)["viewport"]["width"], height = (*scene)["viewport"]["height"];
 
-    handle_quit_signals();
     auto c = Connection::open(conn, std::string(kCmd));
     if (!c)
         return report(kCmd, c.error());
@@ -339,6 +344,7 @@ int drive_main(int argc, char** argv) {
     auto loaded = cn.load(scene_flags.dataset, 1);
     if (!loaded)
         return report(kCmd, loaded.error());
+    handle_quit_signals();  // from here on Ctrl-C ends the loop, which restores the terminal
 
     // The window, or where frames go instead.
     std::unique_ptr<FrameWindow> window;
