@@ -46,6 +46,16 @@ tc_add_test(net_unit_tests unit
         net/rate_limit_test.cpp
     LIBS tensorcast_net)
 
+# Unit tests of the client's pure parts (script format and checks, statistics, frame files,
+# drive's controls): no network. Built and run under ASan+UBSan too.
+tc_add_test(client_unit_tests unit
+    SOURCES
+        unit/client_drive_test.cpp
+        unit/client_output_test.cpp
+        unit/client_script_test.cpp
+        unit/client_stats_test.cpp
+    LIBS tensorcast_cli_core)
+
 # deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
 # it with openssl.
 add_test(NAME make_dev_cert
@@ -92,6 +102,16 @@ if(NOT TENSORCAST_SANITIZE)
         TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>"
         TENSORCAST_CLIENT_BIN="$<TARGET_FILE:tensorcast>")
     add_dependencies(e2e_tests tensorcast-server tensorcast)
+
+    # The client's subcommands against the real server: script, drive (saving, and a window
+    # under Xvfb when it is installed), bench, datasets, TLS and tokens, every --help.
+    tc_add_test(client_e2e_tests e2e
+        SOURCES e2e/client_test.cpp
+        LIBS tensorcast_client tensorcast_cli_core)
+    target_compile_definitions(client_e2e_tests PRIVATE
+        TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>"
+        TENSORCAST_CLIENT_BIN="$<TARGET_FILE:tensorcast>")
+    add_dependencies(client_e2e_tests tensorcast-server tensorcast)
 
     # The Python example client (protocol/examples/tensorcast_client.py) against the real server:
     # wss:// with a dev certificate and a token, then ws:// --open. Skips without websockets.
