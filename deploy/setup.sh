@@ -16,6 +16,7 @@ build_packages=(
     zlib1g-dev libbz2-dev                       # NRRD gzip/bzip2 checks; zlib: parallel PNG deflate
     libegl-dev libopengl-dev libgl-dev          # EGL + GLVND libOpenGL + glcorearb.h
     libssl-dev                                  # OpenSSL: token digests (SHA-256), RAND_bytes, TLS
+    libsdl2-dev                                 # the client's window (tensorcast drive)
 )
 runtime_packages=(
     libegl1 libopengl0                          # GLVND dispatch
@@ -25,6 +26,7 @@ runtime_packages=(
     libssl3                                     # OpenSSL runtime (tokens, TLS)
     openssl                                     # deploy/make-dev-cert.sh: development certificates
     libturbojpeg0 libdeflate0                   # frame encoders (JPEG, PNG)
+    libsdl2-2.0-0                               # SDL2 runtime: tensorcast drive's window
 )
 test_packages=(
     libgtest-dev libgmock-dev libbenchmark-dev clang-format
@@ -33,6 +35,7 @@ test_packages=(
     mrtrix3                                     # reference tensor fit for the real-scan test
     mricron-data                                # the Colin27 T1 (ch2.nii.gz) the MRI tests load
     gnuplot-nox                                 # tests/bench/plot_pareto.gp: the quality benchmark's plot
+    xvfb xauth xdotool                          # tensorcast drive's window under Xvfb, keys sent to it
     # libFuzzer (tests/fuzz); clang 19 because clang 14 cannot compile libstdc++ 12's <expected>
     clang-19 libclang-rt-19-dev
     llvm-19                                     # llvm-symbolizer: the fuzz run's leak suppressions
