@@ -202,13 +202,13 @@ int bench_main(int argc, char** argv) {
         }
         const double angle = 360.0 * turns * i / steps;
         ++seq;
+        tracker.sent(seq, Clock::now());  // before the send: the server may read it at once
         if (auto ok =
                 cn.send({{"type", "update"},
                          {"seq", seq},
                          {"scene", {{"camera", protocol::camera_to_json(orbit(home, angle, 0))}}}});
             !ok)
             return report(kCmd, ok.error());
-        tracker.sent(seq, Clock::now());
     }
     const auto deadline = Clock::now() + cn.timeout();
     while (!last_shown && Clock::now() < deadline) {

@@ -164,6 +164,7 @@ class Driver final : public DriveControl {
         if (last_update_ && now - *last_update_ < interval)
             return {};
         ++seq_;
+        tracker_.sent(seq_, Clock::now());  // before the send: the server may read it at once
         if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
             return ok;
         if (log_lines_) {
@@ -172,7 +173,6 @@ class Driver final : public DriveControl {
                 what += (what.empty() ? "" : ", ") + k;
             log(fmt::format("update seq {}: {}", seq_, what));
         }
-        tracker_.sent(seq_, now);
         ++updates_;
         last_update_ = now;
         pending_ = nullptr;
@@ -397,9 +397,9 @@ int drive_main(int argc, char** argv) {
             raw = std::move(*r);
     }
     Driver driver(cn, ds, opt, 2, !tty_out);
+    driver.sent(2, Clock::now());
     if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", *scene}}); !ok)
         return report(kCmd, ok.error());
-    driver.sent(2, Clock::now());
     if (auto ok = cn.send({{"type", "stream"}, {"enabled", true}, {"lossless", opt.lossless}}); !ok)
         return report(kCmd, ok.error());
     if (tty_in)
