@@ -134,17 +134,19 @@ int bench_main(int argc, char** argv) {
     auto loaded = cn.load(scene_flags.dataset, 1);
     if (!loaded)
         return report(kCmd, loaded.error());
-    const int width = (*scene)["viewport"]["width"], height = (*scene)["viewport"]["height"];
-    protocol::Camera home = fit_aspect(loaded->default_camera, static_cast<double>(width) / height);
-    if (scene->contains("camera")) {
-        const auto& cam = (*scene)["camera"];
-        home.eye = {cam["eye"][0], cam["eye"][1], cam["eye"][2]};
-        home.target = {cam["target"][0], cam["target"][1], cam["target"][2]};
-        home.up = {cam["up"][0], cam["up"][1], cam["up"][2]};
-        home.fov_deg = cam["fov_deg"];
+    // Each update and each frame's ack is a message; the server drops those over its limit.
+    if (const double limit = cn.welcome().capabilities.rate_per_s; limit > 0 && 2 * rate > limit) {
+        std::cerr << fmt::format(
+            "tensorcast bench: warning: {} updates a second and their frames' acks approach the "
+            "server's limit of {} messages a second; messages over it are dropped\n",
+            rate, limit);
     }
+    const int width = scene->scene.viewport.width, height = scene->scene.viewport.height;
+    protocol::Camera home = fit_aspect(loaded->default_camera, static_cast<double>(width) / height);
+    if (scene->scene.camera)
+        home = *scene->scene.camera;
     home = orbit(home, 0.0, pitch);
-    json first = *scene;
+    json first = scene->patch;
     first["camera"] = protocol::camera_to_json(home);
     std::uint64_t seq = 2;
     if (auto ok = cn.send({{"type", "update"}, {"seq", seq}, {"scene", first}}); !ok)

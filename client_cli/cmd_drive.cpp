@@ -335,7 +335,7 @@ int drive_main(int argc, char** argv) {
     auto scene = scene_patch(scene_flags, vm);
     if (!scene)
         return usage_error(kCmd, scene.error());
-    const int width = (*scene)["viewport"]["width"], height = (*scene)["viewport"]["height"];
+    const int width = scene->scene.viewport.width, height = scene->scene.viewport.height;
 
     auto c = Connection::open(conn, std::string(kCmd));
     if (!c)
@@ -374,13 +374,8 @@ int drive_main(int argc, char** argv) {
     // The starting view: the flags' camera, else the dataset's default view (fitted to the
     // viewport), which the server also shows while no camera has been sent.
     protocol::Camera home = fit_aspect(loaded->default_camera, static_cast<double>(width) / height);
-    if (scene->contains("camera")) {
-        const auto& cam = (*scene)["camera"];
-        home.eye = {cam["eye"][0], cam["eye"][1], cam["eye"][2]};
-        home.target = {cam["target"][0], cam["target"][1], cam["target"][2]};
-        home.up = {cam["up"][0], cam["up"][1], cam["up"][2]};
-        home.fov_deg = cam["fov_deg"];
-    }
+    if (scene->scene.camera)
+        home = *scene->scene.camera;
     DriveScene ds(home, opt.steps);
     if (!scene_flags.preset.empty())
         ds.set_preset(scene_flags.preset);
@@ -398,7 +393,7 @@ int drive_main(int argc, char** argv) {
     }
     Driver driver(cn, ds, opt, 2, !tty_out);
     driver.sent(2, Clock::now());
-    if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", *scene}}); !ok)
+    if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", scene->patch}}); !ok)
         return report(kCmd, ok.error());
     if (auto ok = cn.send({{"type", "stream"}, {"enabled", true}, {"lossless", opt.lossless}}); !ok)
         return report(kCmd, ok.error());

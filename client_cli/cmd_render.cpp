@@ -92,7 +92,7 @@ int render_main(int argc, char** argv) {
     if (!lvl || !encoding.empty())
         render.encoding = enc;
     render.quality = quality;
-    if (auto ok = cn.send(protocol::to_json(protocol::Update{2, *scene})); !ok)
+    if (auto ok = cn.send(protocol::to_json(protocol::Update{2, scene->patch})); !ok)
         return report(kCmd, ok.error());
     if (auto ok = cn.send(protocol::to_json(render)); !ok)
         return report(kCmd, ok.error());

@@ -2,6 +2,7 @@
 
 #include <fmt/format.h>
 
+#include <exception>
 #include <iostream>
 #include <string_view>
 
@@ -44,8 +45,16 @@ void usage_text(std::ostream& os) {
 int main(int argc, char** argv) {
     const std::string_view cmd = argc > 1 ? argv[1] : "";
     for (const auto& c : kCommands) {
-        if (c.name == cmd)
+        if (c.name != cmd)
+            continue;
+        // Failures are std::expected values; this only keeps a surprise (a reply of an
+        // unexpected JSON type, say) from aborting without a word. One thread: nothing crosses.
+        try {
             return c.run(argc - 1, argv + 1);
+        } catch (const std::exception& e) {
+            std::cerr << "tensorcast " << cmd << ": unexpected: " << e.what() << "\n";
+            return tc::cli::kExitProtocol;
+        }
     }
     if (cmd == "--version" || cmd == "version") {
         std::cout << "tensorcast " TENSORCAST_VERSION "\n";

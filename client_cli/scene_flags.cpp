@@ -39,7 +39,8 @@ void add_scene_options(po::options_description& opts, SceneFlags& f) {
                      "over what the other options set (see protocol/PROTOCOL.md)");
 }
 
-std::expected<json, std::string> scene_patch(const SceneFlags& f, const po::variables_map& vm) {
+std::expected<ScenePatch, std::string> scene_patch(const SceneFlags& f,
+                                                   const po::variables_map& vm) {
     auto size = parse_size(f.size);
     if (!size)
         return std::unexpected(
@@ -95,7 +96,14 @@ std::expected<json, std::string> scene_patch(const SceneFlags& f, const po::vari
         }
         scene.merge_patch(patch);
     }
-    return scene;
+    auto checked = protocol::apply_scene_patch(protocol::default_scene_json(), scene);
+    if (!checked) {
+        return std::unexpected(
+            fmt::format("{}scene.{}: {}",
+                        f.scene_file.empty() ? std::string() : "--scene " + f.scene_file + ": ",
+                        checked.error().field, checked.error().message));
+    }
+    return ScenePatch{std::move(scene), checked->scene};
 }
 
 }  // namespace tc::cli

@@ -8,6 +8,8 @@
 #include <boost/program_options.hpp>
 #include <nlohmann/json.hpp>
 
+#include "tensorcast/protocol/scene.hpp"
+
 namespace tc::cli {
 
 struct SceneFlags {
@@ -23,9 +25,14 @@ struct SceneFlags {
 /// --preset, --samples-per-voxel, --scene.
 void add_scene_options(boost::program_options::options_description& opts, SceneFlags& f);
 
+struct ScenePatch {
+    nlohmann::json patch;   // what the first update sends
+    protocol::Scene scene;  // the scene it makes of the defaults (validated here)
+};
 /// The merge patch the flags make (viewport always; camera only with --eye), with the scene
-/// file merged over it. Errors name the flag.
-std::expected<nlohmann::json, std::string> scene_patch(
-    const SceneFlags& f, const boost::program_options::variables_map& vm);
+/// file merged over it, checked against the scene document's rules before anything is sent.
+/// Errors name the flag (or the scene file and its field).
+std::expected<ScenePatch, std::string> scene_patch(const SceneFlags& f,
+                                                   const boost::program_options::variables_map& vm);
 
 }  // namespace tc::cli
