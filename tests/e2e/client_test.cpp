@@ -122,6 +122,7 @@ TEST(ClientCli, UsageErrorsAreExit2AndUnreachableServersExit3) {
         std::string args, says;
     };
     const TempDir dir("usage");
+    write_file(dir / "scene.json", R"({"viewport": {"width": "wide"}})");
     write_file(dir / "bad.jsonl",
                "{\"step\":\"load\",\"dataset\":\"phantom\"}\n\n{\"step\":\"jump\"}\n");
     for (const Usage& u : std::vector<Usage>{
@@ -131,6 +132,10 @@ TEST(ClientCli, UsageErrorsAreExit2AndUnreachableServersExit3) {
              {"drive --pattern f_%s.png", "--pattern"},
              {"drive --pattern f_%d.gif", ".png, .jpg, .tif or .exr"},
              {"render --out a.bmp", "--out"},
+             // The scene is checked before anything is sent.
+             {"drive --scene " + (dir / "scene.json"),
+              "scene.json: scene.viewport.width: must be an integer"},
+             {"render --out a.png --eye 1,2,3 --target 1,2,3", "must differ from camera.eye"},
              {"render --out a.png --level best", "--level"},
              {"render --bogus", "unrecognised option"},
              {"script", "give the script file"},
