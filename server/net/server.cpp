@@ -263,7 +263,12 @@ class Session : public Connection,
             return;
         }
         beast::get_lowest_layer(ws_).expires_never();
-        ws_.set_option(websocket::stream_base::timeout::suggested(beast::role_type::server));
+        // Beast's server defaults, but with pings: a peer that vanished without a close (a
+        // review participant that only watches sends nothing for minutes) is found by its
+        // missing pong, so its place is kept and the floor released.
+        auto timeouts = websocket::stream_base::timeout::suggested(beast::role_type::server);
+        timeouts.keep_alive_pings = true;
+        ws_.set_option(timeouts);
         ws_.set_option(websocket::stream_base::decorator(
             [name = config_.server_name](websocket::response_type& res) {
                 res.set(http::field::server, name);
@@ -358,12 +363,17 @@ class Session : public Connection,
             return;
         }
         const auto idle = now - last_rx_;
-        if (idle >= config_.idle_timeout) {
+        // A review participant may watch in silence; its liveness is the WebSocket pings'.
+        if (idle >= config_.idle_timeout && !review_) {
             fatal({protocol::ErrorCode::timeout,
                    fmt::format("no message for {} s; the connection was idle too long",
                                config_.idle_timeout.count() / 1000),
                    std::nullopt,
                    {}});
+            return;
+        }
+        if (idle >= config_.idle_timeout) {
+            arm_deadline(config_.idle_timeout);  // in a review session: checked again later
             return;
         }
         arm_deadline(
