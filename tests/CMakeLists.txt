@@ -156,6 +156,14 @@ if(NOT TENSORCAST_SANITIZE)
             TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
         add_test(NAME latency_bench_smoke COMMAND latency_bench --smoke)
         set_tests_properties(latency_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
+
+        # Review sessions over loopback: one driver and 1, 5, 20, 50 followers, each also with a
+        # stalled follower (tests/bench/results/session.txt). The smoke run (N 1 and 5, ~15 s)
+        # checks that frames arrive, without errors, and that the stalled one is closed.
+        add_executable(session_bench bench/session_bench.cpp)
+        target_link_libraries(session_bench PRIVATE tensorcast_gl)
+        add_test(NAME session_bench_smoke COMMAND session_bench --smoke)
+        set_tests_properties(session_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
     endif()
 endif()
 
