@@ -185,7 +185,7 @@ std::expected<Review::Joined, ProtocolError> Review::join(
         return refuse(ErrorCode::unknown_session, fmt::format("session {} has closed", id_), seq);
     // A place kept for this user (it vanished within the grace period) is given back.
     for (auto& p : participants_) {
-        if (!p.present && p.who.user == who.user) {
+        if (!p.present && who.identified && p.who.identified && p.who.user == who.user) {
             p.present = true;
             p.member = member;
             p.who = who;

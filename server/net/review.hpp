@@ -111,6 +111,9 @@ class Review : public std::enable_shared_from_this<Review> {
         std::string user;
         Role role = Role::viewer;
         std::string client;
+        /// Named by a token: only such a user gets a kept place back (on an open server
+        /// everyone is "anonymous", and one must not take another's place).
+        bool identified = true;
     };
     struct Joined {
         ParticipantId id = 0;

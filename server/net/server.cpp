@@ -1160,7 +1160,8 @@ class Session : public Connection,
         shared_version_sent_ = 0;
         shared_level_sent_ = protocol::Level::full;
         auto joined = review->join(std::static_pointer_cast<ReviewMember>(this->shared_from_this()),
-                                   {user_, role_, client_}, tier, creator, seq);
+                                   {user_, role_, client_, config_.tokens != nullptr}, tier,
+                                   creator, seq);
         if (!joined) {
             review_.reset();
             following_ = false;
@@ -1460,6 +1461,7 @@ class Session : public Connection,
     void fatal(const protocol::ProtocolError& e) {
         if (closing_ || closing_after_flush_)
             return;
+        vanish_from_review();  // at once, not after the close handshake
         send_error(e);
         close_after_flush(protocol::close_code_for(e.code),
                           std::string(protocol::to_string(e.code)));
