@@ -222,7 +222,10 @@ TEST_F(SessionProtocol, FollowersWatchTheDriverAndALateJoinerGetsTheStateAtOnce)
     ASSERT_EQ(jb["annotations"].size(), 1u);
     EXPECT_EQ(jb["annotations"][0]["label"], "genu");
     EXPECT_EQ(jb["scene"]["camera"]["up"], json::array({0, 0, 1}));
-    EXPECT_EQ(frame_showing(b, 3).payload, fp.payload);  // at once: no update since
+    // At once, no update since: the newest frame of seq 3 (the full one, once settled).
+    const Frame fb = frame_showing(b, 3);
+    EXPECT_TRUE(fb.header.shared);
+    EXPECT_EQ(fb.header.state_seq, 3u);
 
     // A follower's on-demand render shows the shared view.
     send(b, {{"type", "render"}, {"level", "full"}, {"seq", 7}});
@@ -461,11 +464,23 @@ TEST_F(SessionProtocol, AStalledFollowerDelaysNobodyAndIsClosed) {
     });
     EXPECT_GE(std::chrono::steady_clock::now() - t0, 1500ms);
     // What it had been sent, then the error, then the close.
-    std::vector<Frame> frames;
-    const json err = read_type(stalled, "error", &frames);
-    EXPECT_EQ(err["code"], "not_reading");
-    EXPECT_TRUE(err["fatal"]);
-    EXPECT_LE(frames.size(), 3u);
+    // (Read without acking: the server has closed, so an ack would fail.)
+    std::size_t frames = 0;
+    json err;
+    while (auto m = stalled.read(5s)) {
+        if (m->binary) {
+            ++frames;
+            continue;
+        }
+        const json j = json::parse(m->text());
+        if (j.value("type", "") == "error") {
+            err = j;
+            break;
+        }
+    }
+    EXPECT_EQ(err.value("code", ""), "not_reading") << err.dump();
+    EXPECT_TRUE(err.value("fatal", false));
+    EXPECT_LE(frames, 3u);
     EXPECT_FALSE(stalled.read(5s));
     EXPECT_EQ(stalled.close_code(), 4009);
 }
