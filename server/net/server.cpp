@@ -1159,9 +1159,9 @@ class Session : public Connection,
         pending_shared_.reset();
         shared_version_sent_ = 0;
         shared_level_sent_ = protocol::Level::full;
-        auto joined = review->join(std::static_pointer_cast<ReviewMember>(this->shared_from_this()),
-                                   {user_, role_, client_, config_.tokens != nullptr}, tier,
-                                   creator, seq);
+        auto joined =
+            review->join(std::static_pointer_cast<ReviewMember>(this->shared_from_this()),
+                         {user_, role_, client_, config_.tokens != nullptr}, tier, creator, seq);
         if (!joined) {
             review_.reset();
             following_ = false;

@@ -66,12 +66,11 @@ TEST(SessionEndToEnd, AcknowledgedBookmarksSurviveAKilledServer) {
         // Each bookmark holds a different camera; the scene goes with it.
         auto save = [&](int i) {
             ++sent;
-            ASSERT_TRUE(p->send_json({{"type", "update"},
-                                      {"seq", i},
-                                      {"scene",
-                                       {{"viewport", {{"width", 48}, {"height", 48}}},
-                                        {"camera", camera(i)}}}},
-                                     5s));
+            ASSERT_TRUE(p->send_json(
+                {{"type", "update"},
+                 {"seq", i},
+                 {"scene", {{"viewport", {{"width", 48}, {"height", 48}}}, {"camera", camera(i)}}}},
+                5s));
             ASSERT_TRUE(p->send_json(
                 {{"type", "bookmark_save"}, {"name", fmt::format("view {}", i)}, {"seq", i}}, 5s));
         };
