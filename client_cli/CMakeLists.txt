@@ -9,7 +9,8 @@ target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::header
 
 # The CLI's pure parts (script format and checks, statistics, frame files and numbering, drive's
 # actions and camera moves): no network, no terminal, no window; unit-tested under the sanitizers.
-add_library(tensorcast_cli_core STATIC drive_control.cpp frame_output.cpp script.cpp stats.cpp)
+add_library(tensorcast_cli_core STATIC drive_control.cpp frame_output.cpp script.cpp
+                                      session_events.cpp stats.cpp)
 target_include_directories(tensorcast_cli_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_cli_core PUBLIC tensorcast_core glm::glm
                                           PRIVATE PkgConfig::OpenImageIO)

@@ -65,6 +65,9 @@ constexpr KeyBinding kKeys[] = {
     {'p', Action::next_preset},
     {'[', Action::previous_preset},
     {'z', Action::toggle_lossless},
+    {'b', Action::save_bookmark},
+    {'g', Action::grant_floor},
+    {'t', Action::take_floor},
     {'?', Action::help},
     {'q', Action::quit},
     {'Q', Action::quit},
@@ -81,6 +84,25 @@ std::optional<Action> action_for_key(char key) {
             return k.action;
     }
     return std::nullopt;
+}
+
+bool is_camera_action(Action a) {
+    switch (a) {
+        case Action::orbit_left:
+        case Action::orbit_right:
+        case Action::orbit_up:
+        case Action::orbit_down:
+        case Action::pan_left:
+        case Action::pan_right:
+        case Action::pan_up:
+        case Action::pan_down:
+        case Action::zoom_in:
+        case Action::zoom_out:
+        case Action::reset_view:
+            return true;
+        default:
+            return false;
+    }
 }
 
 std::string key_help() {
@@ -100,6 +122,9 @@ std::string key_help() {
            "  ] or p, [         next, previous quality preset (interactive, balanced, refined,\n"
            "                    reference)\n"
            "  z                 lossless PNG after each settled frame on/off\n"
+           "  b                 review session (drive --share): save a bookmark of the view\n"
+           "  g                 review session: grant the floor to the oldest requester\n"
+           "  t                 review session: take the floor back\n"
            "  ?                 these keys\n"
            "  q, Ctrl-C         quit\n"
            "In the window: the same keys, drag with the left button to orbit, with the right\n"

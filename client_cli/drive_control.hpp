@@ -40,6 +40,9 @@ namespace tc::cli {
     X(next_preset, "next quality preset")                                         \
     X(previous_preset, "previous quality preset")                                 \
     X(toggle_lossless, "ask for a lossless PNG after each settled frame")         \
+    X(save_bookmark, "save a bookmark of the shared view (review sessions)")      \
+    X(grant_floor, "grant the floor to the oldest requester (review sessions)")   \
+    X(take_floor, "take the floor back (review sessions, presenters)")            \
     X(help, "print the keys")                                                     \
     X(quit, "quit")
 
@@ -53,6 +56,9 @@ std::string_view describe(Action a);
 
 /// The terminal's keys (also what the window maps its keys to).
 std::optional<Action> action_for_key(char key);
+/// Whether an action moves the camera (orbit, pan, zoom, reset): what a detached review-session
+/// participant may do.
+bool is_camera_action(Action a);
 /// The key table for --help and the `?` key.
 std::string key_help();
 

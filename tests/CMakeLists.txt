@@ -62,6 +62,7 @@ tc_add_test(client_unit_tests unit
         unit/client_drive_test.cpp
         unit/client_output_test.cpp
         unit/client_script_test.cpp
+        unit/client_session_test.cpp
         unit/client_stats_test.cpp
     LIBS tensorcast_cli_core)
 
