@@ -24,6 +24,7 @@ add_executable(tensorcast
     cmd_bench.cpp
     cmd_datasets.cpp
     cmd_drive.cpp
+    cmd_join.cpp
     cmd_render.cpp
     cmd_script.cpp
     frame_window.cpp
@@ -44,3 +45,6 @@ add_library(tensorcast_spacemouse STATIC spacemouse.cpp spacemouse_usb.cpp)
 target_include_directories(tensorcast_spacemouse PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_spacemouse PUBLIC tensorcast_warnings tensorcast_protocol
                                                    PkgConfig::LibUSB)
+
+# drive --spacemouse.
+target_link_libraries(tensorcast PRIVATE tensorcast_spacemouse)

@@ -11,6 +11,8 @@
 #include <deque>
 #include <filesystem>
 #include <iostream>
+#include <variant>
+#include <vector>
 
 #include "cli_common.hpp"
 #include "commands.hpp"
@@ -18,7 +20,11 @@
 #include "drive_control.hpp"
 #include "frame_output.hpp"
 #include "frame_window.hpp"
+#include "keyboard_input.hpp"
 #include "scene_flags.hpp"
+#include "session_events.hpp"
+#include "spacemouse.hpp"
+#include "spacemouse_usb.hpp"
 #include "stats.hpp"
 #include "terminal.hpp"
 
@@ -33,46 +39,6 @@ namespace {
 
 constexpr std::string_view kCmd = "drive";
 
-/// Keys from standard input: a raw terminal (every key at once), or a pipe or file (scripted:
-/// one key at a time, each once the frame of the previous one has come).
-class KeyboardInput final : public InputDevice {
-  public:
-    KeyboardInput(int fd, bool scripted) : fd_(fd), scripted_(scripted) {}
-    std::string_view name() const override { return scripted_ ? "keys from stdin" : "keyboard"; }
-    void poll(DriveControl& control) override {
-        if (!eof_) {
-            bool eof = false;
-            auto bytes = read_available(fd_, 0, eof);
-            if (!bytes) {
-                eof = true;
-                std::cerr << "tensorcast drive: reading the keys: " << bytes.error() << "\n";
-            }
-            eof_ = eof;
-            if (bytes) {
-                for (Action a : decoder_.feed(*bytes))
-                    queue_.push_back(a);
-            }
-        }
-        while (!queue_.empty() && (!scripted_ || control.caught_up())) {
-            const Action a = queue_.front();
-            queue_.pop_front();
-            control.apply(a);
-            if (scripted_)
-                break;
-        }
-    }
-    /// At end of input with every key used.
-    bool ended() const { return eof_ && queue_.empty(); }
-    bool scripted() const { return scripted_; }
-
-  private:
-    int fd_;
-    bool scripted_;
-    bool eof_ = false;
-    KeyDecoder decoder_;
-    std::deque<Action> queue_;
-};
-
 struct DriveOptions {
     std::string out_dir;
     std::string pattern = "frame_%05d.png";
@@ -81,7 +47,17 @@ struct DriveOptions {
     bool lossless = false;
     double max_rate = 60.0;
     DriveSteps steps;
+    // Review sessions.
+    bool share = false;
+    std::string session_name;
+    // The SpaceMouse.
+    bool spacemouse = false;
+    std::vector<std::string> spacemouse_buttons;
 };
+
+bool same_camera(const protocol::Camera& a, const protocol::Camera& b) {
+    return a.eye == b.eye && a.target == b.target && a.up == b.up && a.fov_deg == b.fov_deg;
+}
 
 class Driver final : public DriveControl {
   public:
@@ -92,9 +68,15 @@ class Driver final : public DriveControl {
     // ---- DriveControl ----
     const protocol::Camera& camera() const override { return scene_.camera(); }
     void apply_camera(const protocol::Camera& camera) override {
+        if (!may_drive())
+            return;
         pending_.merge_patch(scene_.set_camera(camera));
     }
     void apply(Action a) override {
+        if (session_action(a))
+            return;
+        if (a != Action::quit && a != Action::help && a != Action::toggle_lossless && !may_drive())
+            return;
         switch (a) {
             case Action::quit:
                 quit_ = true;
@@ -133,6 +115,37 @@ class Driver final : public DriveControl {
     }
     bool caught_up() const override { return pending_.is_null() && tracker_.pending() == 0; }
 
+    // ---- review sessions (--share) ----
+    /// The session is created: from now on the frames are its shared frames. The first update
+    /// is part of the session's scene, whose frames show state seq 0 until the next one.
+    void start_session(const json& session) {
+        session_.emplace(session);
+        tracker_ = LatencyTracker{};
+        if (scene_.lossless())
+            stream_changed_ = true;  // as view {lossless}
+    }
+    const std::optional<SessionState>& session() const { return session_; }
+    /// A session message: told (one line), and the camera followed while others drive.
+    void session_message(const json& m) {
+        if (!session_)
+            return;
+        const std::string line = session_->apply(m);
+        if (!line.empty())
+            log(line, true);
+        if (session_->camera_changed) {
+            session_->camera_changed = false;
+            if (!session_->driving() && session_->camera())
+                (void)scene_.set_camera(*session_->camera());
+        }
+        if (session_->driving())
+            refused_ = false;
+    }
+    /// A SpaceMouse button asked for a snapshot: a lossless render of the view, saved.
+    void request_snapshot() {
+        snapshot_seq_ = ++ctl_seq_;
+        outbox_.push_back({{"type", "render"}, {"level", "lossless"}, {"seq", snapshot_seq_}});
+    }
+
     // ---- the loop's side ----
     bool quit_requested() const { return quit_; }
     /// An update sent by the caller (the first one).
@@ -151,11 +164,19 @@ class Driver final : public DriveControl {
     }
     /// Sends what changed (at most one update per 1/max_rate s).
     std::expected<void, Failure> flush(Clock::time_point now) {
+        for (const auto& m : outbox_) {
+            if (auto ok = conn_.send(m); !ok)
+                return ok;
+        }
+        outbox_.clear();
         if (stream_changed_) {
             stream_changed_ = false;
-            if (auto ok = conn_.send(
-                    {{"type", "stream"}, {"enabled", true}, {"lossless", scene_.lossless()}});
-                !ok)
+            // In a session the stream is the session's: lossless is a view setting.
+            const json m =
+                session_
+                    ? json{{"type", "view"}, {"lossless", scene_.lossless()}}
+                    : json{{"type", "stream"}, {"enabled", true}, {"lossless", scene_.lossless()}};
+            if (auto ok = conn_.send(m); !ok)
                 return ok;
         }
         if (pending_.is_null())
@@ -163,6 +184,10 @@ class Driver final : public DriveControl {
         const auto interval = std::chrono::duration<double>(1.0 / opt_.max_rate);
         if (last_update_ && now - *last_update_ < interval)
             return {};
+        // Above every seq the session has shown, so that frames of another driver's updates
+        // (before the floor came back) never count as showing ours.
+        if (session_)
+            seq_ = std::max(seq_, session_->state_seq());
         ++seq_;
         tracker_.sent(seq_, Clock::now());  // before the send: the server may read it at once
         if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
@@ -188,6 +213,17 @@ class Driver final : public DriveControl {
         if (h.streamed) {
             if (auto ok = conn_.send({{"type", "ack"}, {"frame", h.frame_number}}); !ok)
                 return ok;
+        } else if (snapshot_seq_ != 0 && h.request_seq == snapshot_seq_) {
+            snapshot_seq_ = 0;
+            const std::string dir = opt_.out_dir.empty() ? "." : opt_.out_dir;
+            const std::string path =
+                (fs::path(dir) / fmt::format("snapshot_{:03d}.png", ++snapshots_)).string();
+            if (auto ok = save_frame(f->payload, h.encoding, path); !ok)
+                return std::unexpected(Failure{kExitOutput, ok.error()});
+            log(fmt::format("snapshot: {} ({}x{}, {})", path, h.width, h.height,
+                            describe_quality(h)),
+                true);
+            return {};
         }
         std::optional<double> latency;  // of the newest update this frame shows first
         for (double ms : tracker_.frame(h.state_seq, now))
@@ -213,12 +249,14 @@ class Driver final : public DriveControl {
             saved = ", saved " + path;
         }
         if (log_lines_) {
-            log(
-                fmt::format("frame {}: {} {}x{}, state seq {}, latency {}, fps {:.1f}, server "
-                            "{:.1f} ms{}",
-                            h.frame_number, describe_quality(h), h.width, h.height, h.state_seq,
-                            latency ? fmt::format("{:.1f} ms", *latency) : "-", rate_.rate(now),
-                            h.server_ms, saved));
+            log(fmt::format(
+                "frame {}: {} {}x{}, state seq {}, latency {}, fps {:.1f}, server "
+                "{:.1f} ms{}",
+                h.frame_number, describe_quality(h), h.width, h.height, h.state_seq,
+                latency ? fmt::format("{:.1f} ms", *latency) : "-", rate_.rate(now), h.server_ms,
+                (h.shared ? fmt::format(", shared tier {}", protocol::to_string(h.tier))
+                          : std::string()) +
+                    saved));
         }
         if (window)
             window->set_title("tensorcast drive - " + status(now, true));
@@ -234,9 +272,19 @@ class Driver final : public DriveControl {
                 fmt::format(" | {} | {}x{}", describe_quality(*last_), last_->width, last_->height);
         if (!brief)
             s += " | " + scene_.describe();
+        if (session_ && !brief)
+            s += fmt::format(" | session {}, {} present, {}", session_->id(), session_->present(),
+                             session_->driving() ? "driving" : "floor elsewhere (t takes it)");
         return s;
     }
-    void log(const std::string& line) { std::cout << line << "\n" << std::flush; }
+    /// One line on standard output when it is not a terminal; `always`: on a terminal too
+    /// (on standard error, over the status line).
+    void log(const std::string& line, bool always = false) {
+        if (log_lines_)
+            std::cout << line << "\n" << std::flush;
+        else if (always)
+            std::cerr << "\r\x1b[K" << line << "\n";
+    }
 
     void summary(std::ostream& os) {
         const Summary lat = summarize(tracker_.latencies());
@@ -246,9 +294,57 @@ class Driver final : public DriveControl {
             frames_, levels_[0], levels_[1], levels_[2], updates_, lat.p50, lat.p95, lat.p99);
         if (!opt_.out_dir.empty())
             os << fmt::format("tensorcast drive: saved {} frame(s) in {}\n", saved_, opt_.out_dir);
+        if (session_)
+            os << "tensorcast drive: " << session_->describe() << "\n";
     }
 
   private:
+    /// Whether changes of the scene may be sent: always outside a session; in one, while this
+    /// participant holds the floor (else one note says so).
+    bool may_drive() {
+        if (!session_ || session_->driving())
+            return true;
+        if (!refused_) {
+            refused_ = true;
+            log("not holding the floor: the view is not changed (t takes the floor back)", true);
+        }
+        return false;
+    }
+    /// The review-session keys (b, g, t); true when `a` is one of them.
+    bool session_action(Action a) {
+        if (a != Action::save_bookmark && a != Action::grant_floor && a != Action::take_floor)
+            return false;
+        if (!session_) {
+            log(fmt::format("{}: only in a review session (drive --share)", to_string(a)), true);
+            return true;
+        }
+        if (a == Action::save_bookmark) {
+            const std::string base = session_->name().empty() ? "bookmark" : session_->name();
+            const std::string name = fmt::format("{} {}", base, ++bookmarks_);
+            outbox_.push_back({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
+            log(fmt::format("action save_bookmark: \"{}\"", name), true);
+        } else if (a == Action::grant_floor) {
+            auto to = session_->oldest_requester();
+            if (!to) {
+                log("action grant_floor: nobody has asked for the floor", true);
+                return true;
+            }
+            outbox_.push_back({{"type", "floor"},
+                               {"action", "grant"},
+                               {"participant", *to},
+                               {"seq", ++ctl_seq_}});
+            log(fmt::format("action grant_floor: to {}", session_->who(*to)), true);
+        } else {
+            if (session_->driving()) {
+                log("action take_floor: you hold the floor already", true);
+                return true;
+            }
+            outbox_.push_back({{"type", "floor"}, {"action", "take"}, {"seq", ++ctl_seq_}});
+            log("action take_floor", true);
+        }
+        return true;
+    }
+
     Connection& conn_;
     DriveScene scene_;
     DriveOptions opt_;
@@ -264,6 +360,87 @@ class Driver final : public DriveControl {
     std::optional<protocol::FrameHeader> last_;
     std::size_t frames_ = 0, updates_ = 0, saved_ = 0;
     std::size_t levels_[3] = {0, 0, 0};
+    std::optional<SessionState> session_;
+    std::vector<json> outbox_;      // control messages for the next flush
+    std::uint64_t ctl_seq_ = 1000;  // seqs of control messages (bookmarks, floor, snapshots)
+    std::uint64_t snapshot_seq_ = 0;
+    int bookmarks_ = 0, snapshots_ = 0;
+    bool refused_ = false;
+};
+
+namespace sm = client::spacemouse;
+
+/// The drive action of a SpaceMouse button (snapshot is the caller's).
+std::optional<Action> drive_action(sm::Action a) {
+    switch (a) {
+        case sm::Action::next_preset:
+            return Action::next_preset;
+        case sm::Action::previous_preset:
+            return Action::previous_preset;
+        case sm::Action::reset_view:
+            return Action::reset_view;
+        case sm::Action::toggle_lens:
+            return Action::toggle_lens;
+        case sm::Action::none:
+        case sm::Action::snapshot:
+            break;
+    }
+    return std::nullopt;
+}
+
+/// A 3Dconnexion SpaceMouse (libusb): its motion moves the camera, its buttons do drive's
+/// actions. Polled without blocking (each read waits at most about a millisecond).
+class SpaceMouseInput final : public InputDevice {
+  public:
+    SpaceMouseInput(sm::SpaceMouse mouse, Driver& driver)
+        : mouse_(std::move(mouse)),
+          driver_(driver),
+          known_(mouse_.camera()),
+          opened_as_(mouse_.description()),
+          clear_(::isatty(STDERR_FILENO) ? "\r\x1b[K" : "") {}
+    std::string_view name() const override { return "SpaceMouse"; }
+    void poll(DriveControl& control) override {
+        // Keys, the window or a presenter moved the camera: motion goes on from there.
+        if (!same_camera(control.camera(), known_)) {
+            mouse_.set_camera(control.camera());
+            known_ = control.camera();
+        }
+        for (int i = 0; i < 16; ++i) {
+            const sm::Event ev = mouse_.poll(std::chrono::milliseconds(0));
+            if (std::holds_alternative<sm::events::Nothing>(ev))
+                break;
+            if (const auto* p = std::get_if<sm::events::CameraPatch>(&ev)) {
+                control.apply_camera(p->camera);
+                known_ = p->camera;  // the device's own camera: no resync (it keeps its motion)
+            } else if (const auto* b = std::get_if<sm::events::Button>(&ev)) {
+                if (b->action == sm::Action::snapshot)
+                    driver_.request_snapshot();
+                else if (auto a = drive_action(b->action))
+                    control.apply(*a);
+            } else if (const auto* lost = std::get_if<sm::events::DeviceLost>(&ev)) {
+                // Not when it was never there (drive said so when it opened).
+                if (arrived_ || lost->reason != opened_as_)
+                    std::cerr << clear_ << "tensorcast drive: SpaceMouse lost (" << lost->reason
+                              << "); plug it in again, drive goes on\n";
+            } else if (const auto* arrived = std::get_if<sm::events::DeviceArrived>(&ev)) {
+                arrived_ = true;
+                std::cerr << clear_ << "tensorcast drive: SpaceMouse: " << arrived->description
+                          << "\n";
+            }
+            if (!same_camera(control.camera(), known_)) {
+                mouse_.set_camera(control.camera());
+                known_ = control.camera();
+            }
+        }
+    }
+
+  private:
+    sm::SpaceMouse mouse_;
+    Driver& driver_;
+    protocol::Camera known_;
+    std::string opened_as_;
+    const char* clear_;
+    bool arrived_ = false;
 };
 
 }  // namespace
@@ -292,7 +469,20 @@ int drive_main(int argc, char** argv) {
                                  po::value(&opt.steps.pan)->default_value(opt.steps.pan),
                                  "fraction of the view per pan key")(
         "zoom-step", po::value(&opt.steps.zoom)->default_value(opt.steps.zoom),
-        "zoom factor per key");
+        "zoom factor per key")(
+        "share", po::bool_switch(&opt.share),
+        "after loading, create a review session (needs a presenter or admin token), print its "
+        "id as a line 'session ID' on standard output, and drive it: the frames are the "
+        "session's shared frames")("session-name", po::value(&opt.session_name),
+                                   "--share: the session's name (also names bookmarks)")(
+        "spacemouse", po::bool_switch(&opt.spacemouse),
+        "also drive with a 3Dconnexion SpaceMouse (USB): its cap moves the camera, its buttons "
+        "change the preset (left) and reset the view (right); without the device or the "
+        "permission drive says why and goes on with the keys")(
+        "spacemouse-button", po::value(&opt.spacemouse_buttons)->composing(),
+        "bind a SpaceMouse button: BUTTON=ACTION, BUTTON from 0 (left), ACTION one of "
+        "next_preset, previous_preset, reset_view, toggle_lens, snapshot (a lossless PNG "
+        "snapshot_NNN.png into --out), none; repeatable");
     add_scene_options(opts, scene_flags);
     add_connect_options(opts, conn);
     po::variables_map vm;
@@ -312,6 +502,12 @@ int drive_main(int argc, char** argv) {
                    "waits for the settled frame and quits (with a window open, only q quits):\n"
                    "  printf 'aaww+q' | tensorcast drive --out frames\n"
                    "Then one line per frame and per key goes to standard output.\n\n"
+                   "With --share drive presents: it creates a review session of its view and\n"
+                   "prints 'session ID'; others follow with 'tensorcast join --session ID' (or\n"
+                   "watch). Keys b (bookmark), g (grant the floor to the oldest request) and t\n"
+                   "(take it back) work then; participants, floor changes, pointers,\n"
+                   "annotations and bookmarks are told one line each. While someone else holds\n"
+                   "the floor drive follows their camera and changes nothing.\n\n"
                 << key_help() << "\n"
                 << opts << "\n"
                 << connect_help() << "\n"
@@ -328,6 +524,17 @@ int drive_main(int argc, char** argv) {
         return usage_error(kCmd, "--save must be all or settled");
     if (!(opt.max_rate > 0.0 && opt.max_rate <= 240.0))
         return usage_error(kCmd, "--max-rate must be in (0, 240]");
+    if (!opt.session_name.empty() && !opt.share)
+        return usage_error(kCmd, "--session-name needs --share");
+    if (opt.session_name.size() > 200)
+        return usage_error(kCmd, "--session-name: at most 200 bytes");
+    sm::SpaceMouseSettings sm_settings;
+    for (const auto& b : opt.spacemouse_buttons) {
+        if (auto ok = sm::parse_button_binding(b, sm_settings.buttons); !ok)
+            return usage_error(kCmd, "--spacemouse-button " + ok.error());
+    }
+    if (!opt.spacemouse_buttons.empty() && !opt.spacemouse)
+        return usage_error(kCmd, "--spacemouse-button needs --spacemouse");
     if (auto p = numbered_path(opt.pattern, 1); !p)
         return usage_error(kCmd, "--pattern " + p.error());
     else if (auto fmt_ok = format_for_path(*p); !fmt_ok)
@@ -393,17 +600,72 @@ int drive_main(int argc, char** argv) {
     }
     Driver driver(cn, ds, opt, 2, !tty_out);
     driver.sent(2, Clock::now());
-    if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", scene->patch}}); !ok)
+    json first = scene->patch;
+    if (opt.share && !first.contains("camera"))  // joiners see (and may orbit) the same camera
+        first["camera"] = protocol::camera_to_json(home);
+    if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", first}}); !ok)
         return report(kCmd, ok.error());
-    if (auto ok = cn.send({{"type", "stream"}, {"enabled", true}, {"lossless", opt.lossless}}); !ok)
+    if (opt.share) {
+        // The session starts from this connection's view; its frames replace the stream.
+        json create{{"type", "session_create"}, {"dataset", scene_flags.dataset}, {"seq", 3}};
+        if (!opt.session_name.empty())
+            create["name"] = opt.session_name;
+        if (auto ok = cn.send(create); !ok)
+            return report(kCmd, ok.error());
+        for (;;) {
+            auto m = cn.ws().read(cn.timeout());
+            if (!m)
+                return report(kCmd, {kExitProtocol, "waiting for the session: " + m.error()});
+            if (m->binary)
+                continue;  // no stream yet: nothing to show
+            auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
+            const std::string type = j.is_object() ? j.value("type", "") : "";
+            if (type == "error") {
+                Failure f = server_failure(j);
+                if (j.value("code", "") == "forbidden")
+                    f.message += fmt::format(
+                        "\n  Creating a review session needs a presenter or admin token (you "
+                        "are {}, {}); without --share drive works with any token.",
+                        cn.welcome().user, cn.welcome().role);
+                return report(kCmd, f);
+            }
+            if (type != "session")
+                continue;
+            driver.start_session(j);
+            break;
+        }
+        const std::string id = driver.session()->id();
+        std::cout << "session " << id << "\n" << std::flush;
+        std::cerr << fmt::format(
+            "tensorcast drive: review session {} created; others follow with\n"
+            "  tensorcast join --session {} --server {}\n",
+            id, id, conn.server);
+    } else if (auto ok =
+                   cn.send({{"type", "stream"}, {"enabled", true}, {"lossless", opt.lossless}});
+               !ok) {
         return report(kCmd, ok.error());
+    }
     if (tty_in)
         std::cerr << key_help() << "\n";
 
     KeyboardInput keyboard(STDIN_FILENO, !tty_in);
-    // Further input devices (a 6-DOF SpaceMouse) are created here and polled like the keyboard;
-    // each moves the camera through DriveControl::apply_camera.
+    // Further input devices are polled like the keyboard; each moves the camera through
+    // DriveControl::apply_camera.
     std::vector<InputDevice*> devices{&keyboard};
+    std::unique_ptr<SpaceMouseInput> spacemouse;
+    if (opt.spacemouse) {
+        sm::UsbOptions usb;
+        usb.require_device = false;  // plugged in later is fine
+        auto mouse = sm::open_spacemouse(usb, sm_settings, driver.camera());
+        if (!mouse) {
+            std::cerr << "tensorcast drive: no SpaceMouse: " << mouse.error()
+                      << "\ntensorcast drive: going on with the keys\n";
+        } else {
+            std::cerr << "tensorcast drive: SpaceMouse: " << mouse->description() << "\n";
+            spacemouse = std::make_unique<SpaceMouseInput>(std::move(*mouse), driver);
+            devices.push_back(spacemouse.get());
+        }
+    }
 
     int rc = kExitOk;
     std::optional<Clock::time_point> quit_since;
@@ -473,6 +735,8 @@ int drive_main(int argc, char** argv) {
                               << "\n";
                 } else if (type == "shutdown") {
                     std::cerr << "\ntensorcast drive: the server is shutting down\n";
+                } else {
+                    driver.session_message(j);
                 }
             }
             m = cn.ws().poll(std::chrono::milliseconds(0));
@@ -493,7 +757,10 @@ int drive_main(int argc, char** argv) {
         std::cout << "\r\x1b[K" << driver.status(Clock::now()) << "\n";
     raw.reset();  // the terminal back as it was
     window.reset();
-    (void)cn.send({{"type", "stream"}, {"enabled", false}});
+    if (driver.session())
+        (void)cn.send({{"type", "session_leave"}});
+    else
+        (void)cn.send({{"type", "stream"}, {"enabled", false}});
     cn.ws().close();
     driver.summary(std::cerr);
     return rc;

@@ -9,5 +9,7 @@ int script_main(int argc, char** argv);
 int drive_main(int argc, char** argv);
 int bench_main(int argc, char** argv);
 int datasets_main(int argc, char** argv);
+int join_main(int argc, char** argv);
+int watch_main(int argc, char** argv);
 
 }  // namespace tc::cli

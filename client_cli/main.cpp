@@ -17,8 +17,6 @@ struct Command {
     int (*run)(int argc, char** argv);
 };
 
-// Review sessions (`join`, `watch`: follow a presenter's view) join this table when the
-// server side of them lands; each is one more row and one more cmd_*.cpp.
 constexpr Command kCommands[] = {
     {"render", "render one frame of a scene to a file", tc::cli::render_main},
     {"script", "run a file of protocol steps and expectations (regression tests)",
@@ -27,6 +25,9 @@ constexpr Command kCommands[] = {
     {"bench", "a fixed camera path: fps and motion-to-photon latency percentiles",
      tc::cli::bench_main},
     {"datasets", "list the datasets the server offers", tc::cli::datasets_main},
+    {"join", "join a review session: follow it, ask for the floor, or detach", tc::cli::join_main},
+    {"watch", "watch a review session (no input): frames in a window or saved",
+     tc::cli::watch_main},
 };
 
 void usage_text(std::ostream& os) {

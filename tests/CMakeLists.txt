@@ -117,7 +117,7 @@ if(NOT TENSORCAST_SANITIZE)
     # The client's subcommands against the real server: script, drive (saving, and a window
     # under Xvfb when it is installed), bench, datasets, TLS and tokens, every --help.
     tc_add_test(client_e2e_tests e2e
-        SOURCES e2e/client_test.cpp
+        SOURCES e2e/client_test.cpp e2e/client_session_test.cpp
         LIBS tensorcast_client tensorcast_cli_core)
     target_compile_definitions(client_e2e_tests PRIVATE
         TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>"

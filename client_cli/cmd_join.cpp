@@ -1,0 +1,639 @@
+// tensorcast join / watch: a participant of a review session (PROTOCOL.md, "Review sessions").
+// It joins by id, receives the session's shared frames (each acknowledged), shows them in a
+// window where a display exists or saves them (numbered), and tells what happens in the
+// session: one line per participant, floor change, pointer, annotation and bookmark when
+// standard output is not a terminal, a status line when it is. `join` also takes keys: with
+// --request-floor, once the floor is granted, drive's keys drive the shared scene; with
+// --detach, drive's camera keys move its own view. `watch` only watches.
+
+#include <fmt/format.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+#include <iostream>
+
+#include "cli_common.hpp"
+#include "commands.hpp"
+#include "core/encoder.hpp"
+#include "drive_control.hpp"
+#include "frame_output.hpp"
+#include "frame_window.hpp"
+#include "keyboard_input.hpp"
+#include "session_events.hpp"
+#include "stats.hpp"
+#include "terminal.hpp"
+
+namespace tc::cli {
+
+namespace po = boost::program_options;
+namespace fs = std::filesystem;
+using nlohmann::json;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+struct JoinOptions {
+    bool watch = false;  // no input at all
+    std::string session;
+    std::string tier = "full";
+    bool lossless = false;
+    bool detach = false;
+    bool request_floor = false;
+    std::string bookmark;
+    std::uint64_t frames = 0;  // 0: no limit
+    double duration_s = 0.0;   // 0: no limit
+    std::string out_dir;
+    std::string pattern = "frame_%05d.png";
+    bool no_window = false;
+    double max_rate = 60.0;
+    DriveSteps steps;
+};
+
+class Joiner final : public DriveControl {
+  public:
+    Joiner(Connection& c, const JoinOptions& o, const json& session, bool log_lines)
+        : conn_(c), opt_(o), session_(session), log_lines_(log_lines), detached_(o.detach) {
+        if (session_.camera())
+            scene_.emplace(*session_.camera(), opt_.steps);
+    }
+
+    // ---- DriveControl ----
+    const protocol::Camera& camera() const override {
+        static const protocol::Camera none;
+        return scene_ ? scene_->camera() : none;
+    }
+    void apply_camera(const protocol::Camera& camera) override {
+        if (!may_change(true))
+            return;
+        pending_.merge_patch(scene_->set_camera(camera));
+    }
+    void apply(Action a) override {
+        switch (a) {
+            case Action::quit:
+                quit_ = true;
+                return;
+            case Action::help:
+                std::cerr << "\n" << key_help();
+                return;
+            case Action::toggle_lossless:
+                lossless_ = !lossless_;
+                outbox_.push_back({{"type", "view"}, {"lossless", lossless_}});
+                log(fmt::format("action toggle_lossless: lossless {}", lossless_ ? "on" : "off"),
+                    true);
+                return;
+            case Action::save_bookmark:
+                save_bookmark(fmt::format("{} {}", conn_.welcome().user, ++bookmarks_));
+                return;
+            case Action::grant_floor:
+                if (auto to = session_.oldest_requester(); to && session_.driving()) {
+                    outbox_.push_back(
+                        {{"type", "floor"}, {"action", "grant"}, {"participant", *to}});
+                    log(fmt::format("action grant_floor: to {}", session_.who(*to)), true);
+                } else {
+                    log("action grant_floor: you do not hold the floor, or nobody asked for it",
+                        true);
+                }
+                return;
+            case Action::take_floor:
+                outbox_.push_back({{"type", "floor"}, {"action", "take"}});
+                log("action take_floor (presenters only)", true);
+                return;
+            default:
+                break;
+        }
+        if (is_camera_action(a)) {
+            if (!may_change(true))
+                return;
+            pending_.merge_patch(scene_->set_camera(scene_->moved(a)));
+        } else if (may_change(false)) {
+            auto patch = scene_->apply(a);
+            if (!patch.is_null())
+                pending_.merge_patch(patch);
+        } else {
+            return;
+        }
+        if (log_lines_ && scene_) {
+            const auto& e = scene_->camera().eye;
+            log(fmt::format("action {}: {}; eye [{:.1f}, {:.1f}, {:.1f}]", to_string(a),
+                            describe(a), e.x, e.y, e.z));
+        }
+    }
+    /// Scripted keys wait for the floor (with --request-floor, until it is first granted), then
+    /// for each key's frame.
+    bool caught_up() const override {
+        if (opt_.request_floor && !had_floor_)
+            return false;
+        return pending_.is_null() && tracker_.pending() == 0;
+    }
+
+    // ---- the loop's side ----
+    bool quit_requested() const { return quit_; }
+    std::uint64_t frames() const { return frames_; }
+    SessionState& session() { return session_; }
+
+    void save_bookmark(const std::string& name) {
+        outbox_.push_back({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
+        log(fmt::format("action save_bookmark: \"{}\"", name), true);
+    }
+    void queue(json message) { outbox_.push_back(std::move(message)); }
+
+    /// A session message: told, and the shared camera followed (when not detached and not
+    /// driving: then the camera is this participant's).
+    void session_message(const json& m) {
+        const std::string line = session_.apply(m);
+        if (!line.empty())
+            log(line, true);
+        if (session_.camera_changed) {
+            session_.camera_changed = false;
+            if (!scene_ && session_.camera())
+                scene_.emplace(*session_.camera(), opt_.steps);
+            else if (scene_ && !detached_ && !session_.driving() && session_.camera())
+                (void)scene_->set_camera(*session_.camera());
+        }
+        if (session_.driving()) {
+            refused_ = false;
+            had_floor_ = true;
+        }
+    }
+
+    std::expected<void, Failure> flush(Clock::time_point now) {
+        for (const auto& m : outbox_) {
+            if (auto ok = conn_.send(m); !ok)
+                return ok;
+        }
+        outbox_.clear();
+        if (pending_.is_null())
+            return {};
+        const auto interval = std::chrono::duration<double>(1.0 / opt_.max_rate);
+        if (last_update_ && now - *last_update_ < interval)
+            return {};
+        // Above every seq the session has shown: frames of others' updates never count as ours.
+        seq_ = std::max(seq_, session_.state_seq()) + 1;
+        tracker_.sent(seq_, Clock::now());
+        if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
+            return ok;
+        std::string what;
+        for (const auto& [k, v] : pending_.items())
+            what += (what.empty() ? "" : ", ") + k;
+        log(fmt::format("update seq {}: {}", seq_, what));
+        ++updates_;
+        last_update_ = now;
+        pending_ = nullptr;
+        return {};
+    }
+
+    std::expected<void, Failure> frame(const client::Message& m, FrameWindow* window) {
+        const auto now = Clock::now();
+        auto f = decode(m);
+        if (!f)
+            return std::unexpected(f.error());
+        const auto& h = f->header;
+        if (h.streamed) {  // flow control: every stream frame, shared or the detached view's own
+            if (auto ok = conn_.send({{"type", "ack"}, {"frame", h.frame_number}}); !ok)
+                return ok;
+        }
+        std::optional<double> latency;
+        for (double ms : tracker_.frame(h.state_seq, now))
+            latency = last_latency_ = ms;
+        rate_.tick(now);
+        last_ = h;
+        ++frames_;
+        levels_[static_cast<int>(h.level) - 1]++;
+        if (h.shared) {
+            ++shared_;
+            tiers_[static_cast<int>(h.tier) % 3]++;
+        }
+        server_ms_.push_back(h.server_ms);
+        if (window) {
+            if (auto img = decode_image(f->payload))
+                window->show(*img);
+        }
+        std::string saved;
+        if (!opt_.out_dir.empty()) {
+            auto name = numbered_path(opt_.pattern, h.frame_number);
+            if (!name)
+                return std::unexpected(Failure{kExitUsage, name.error()});
+            const std::string path = (fs::path(opt_.out_dir) / *name).string();
+            if (auto ok = save_frame(f->payload, h.encoding, path); !ok)
+                return std::unexpected(Failure{kExitOutput, ok.error()});
+            ++saved_;
+            saved = ", saved " + path;
+        }
+        log(
+            fmt::format("frame {}: {} {}x{}, {}, state seq {}, latency {}, fps {:.1f}, server "
+                        "{:.1f} ms{}",
+                        h.frame_number, describe_quality(h), h.width, h.height,
+                        h.shared ? fmt::format("shared tier {}", protocol::to_string(h.tier))
+                                 : std::string("own view"),
+                        h.state_seq, latency ? fmt::format("{:.1f} ms", *latency) : "-",
+                        rate_.rate(now), h.server_ms, saved));
+        if (window)
+            window->set_title(fmt::format("tensorcast {} {} - {}", opt_.watch ? "watch" : "join",
+                                          session_.id(), status(now)));
+        return {};
+    }
+
+    std::string status(Clock::time_point now) {
+        std::string s = fmt::format("frames {} | fps {:4.1f}", frames_, rate_.rate(now));
+        if (last_) {
+            s += fmt::format(" | {} {}x{} | tier {}", describe_quality(*last_), last_->width,
+                             last_->height, protocol::to_string(last_->tier));
+        }
+        if (last_latency_)
+            s += fmt::format(" | latency {:.0f} ms", *last_latency_);
+        s += fmt::format(" | {} present | floor {}", session_.present(),
+                         session_.driving()  ? "yours"
+                         : session_.holder() ? session_.who(*session_.holder())
+                                             : "free");
+        if (detached_)
+            s += " | detached";
+        return s;
+    }
+    void log(const std::string& line, bool always = false) {
+        if (log_lines_)
+            std::cout << line << "\n" << std::flush;
+        else if (always)
+            std::cerr << "\r\x1b[K" << line << "\n";
+    }
+    void summary(std::ostream& os, const std::string& cmd) {
+        os << fmt::format(
+            "tensorcast {}: {} frames (interactive {}, full {}, lossless {}; shared {}: tier "
+            "full {}, low {}, small {})",
+            cmd, frames_, levels_[0], levels_[1], levels_[2], shared_, tiers_[0], tiers_[1],
+            tiers_[2]);
+        if (!server_ms_.empty())
+            os << fmt::format("; server time p50 {:.1f} ms", summarize(server_ms_).p50);
+        os << "\n";
+        if (updates_ > 0) {
+            const Summary lat = summarize(tracker_.latencies());
+            os << fmt::format(
+                "tensorcast {}: {} updates; latency p50 {:.1f} ms, p95 {:.1f} ms, p99 {:.1f} ms\n",
+                cmd, updates_, lat.p50, lat.p95, lat.p99);
+        }
+        if (!opt_.out_dir.empty())
+            os << fmt::format("tensorcast {}: saved {} frame(s) in {}\n", cmd, saved_,
+                              opt_.out_dir);
+        os << "tensorcast " << cmd << ": " << session_.describe() << "\n";
+    }
+
+  private:
+    /// Whether this participant may change its view (camera) or the shared scene now; one note
+    /// when not.
+    bool may_change(bool camera_only) {
+        std::string why;
+        if (!scene_)
+            why = "the session's scene has no camera yet";
+        else if (detached_ && !camera_only)
+            why = "detached: only the camera is yours (the scene is the driver's)";
+        else if (!detached_ && !session_.driving())
+            why = opt_.request_floor && !had_floor_
+                      ? "waiting for the floor"
+                      : "not holding the floor (join with --request-floor to ask for it)";
+        if (why.empty())
+            return true;
+        if (!refused_) {
+            refused_ = true;
+            log("keys: " + why, true);
+        }
+        return false;
+    }
+
+    Connection& conn_;
+    JoinOptions opt_;
+    SessionState session_;
+    bool log_lines_;
+    bool detached_;
+    bool lossless_ = false;
+    std::optional<DriveScene> scene_;
+    json pending_;
+    std::uint64_t seq_ = 0;
+    std::uint64_t ctl_seq_ = 1000;
+    bool quit_ = false;
+    bool refused_ = false;
+    bool had_floor_ = false;
+    int bookmarks_ = 0;
+    std::vector<json> outbox_;
+    std::optional<Clock::time_point> last_update_;
+    LatencyTracker tracker_;
+    RateMeter rate_;
+    std::optional<double> last_latency_;
+    std::optional<protocol::FrameHeader> last_;
+    std::uint64_t frames_ = 0, shared_ = 0, updates_ = 0, saved_ = 0;
+    std::uint64_t levels_[3] = {0, 0, 0};
+    std::uint64_t tiers_[3] = {0, 0, 0};
+    std::vector<double> server_ms_;
+};
+
+/// What a refused session_join means, and what to do.
+Failure join_failure(const json& error, const std::string& id, const std::string& server,
+                     const protocol::Welcome& w) {
+    Failure f = server_failure(error);
+    const std::string code = error.value("code", "");
+    if (code == "unknown_session")
+        f.message += fmt::format(
+            "\n  No review session \"{}\" on {}. Check the id (the presenter's 'tensorcast drive "
+            "--share' prints it as 'session ID'); a session closes when everyone has left.",
+            id, server);
+    else if (code == "forbidden")
+        f.message += fmt::format("\n  Your token ({}, {}) does not allow it; ask for another.",
+                                 w.user, w.role);
+    else if (code == "limit_reached")
+        f.message += "\n  The session (or the server) is full; try again later.";
+    else if (code == "in_session")
+        f.message += "\n  This connection is in a session already.";
+    return f;
+}
+
+int join_or_watch(int argc, char** argv, bool watch) {
+    const std::string cmd = watch ? "watch" : "join";
+    ConnectOptions conn;
+    JoinOptions opt;
+    opt.watch = watch;
+    po::options_description opts(cmd + " options");
+    opts.add_options()("help,h", "show this help")("session", po::value(&opt.session),
+                                                   "the review session's id (required)")(
+        "tier", po::value(&opt.tier)->default_value(opt.tier),
+        "the frames' tier: full (as rendered), low (the same pixels, JPEG q50 4:2:0, for slow "
+        "links) or small (half the width and height)")(
+        "lossless", po::bool_switch(&opt.lossless),
+        "also a lossless PNG once the scene is still (needs a fast link)")(
+        "frames", po::value(&opt.frames), "stop after this many frames")(
+        "duration", po::value(&opt.duration_s), "stop after this many seconds")(
+        "out", po::value(&opt.out_dir),
+        "save every frame into this folder (default without a window: ./tensorcast-frames)")(
+        "pattern", po::value(&opt.pattern)->default_value(opt.pattern),
+        "file names of saved frames, numbered by frame (%05d: the frame number); the extension "
+        "picks the format: .png, .jpg, .tif, .exr")(
+        "no-window", po::bool_switch(&opt.no_window),
+        "do not open a window even where a display exists (save frames instead)");
+    if (!watch) {
+        opts.add_options()("request-floor", po::bool_switch(&opt.request_floor),
+                           "ask for the floor; once it is granted the keys drive the shared "
+                           "scene, as in tensorcast drive")(
+            "detach", po::bool_switch(&opt.detach),
+            "an own camera on the shared scene: drive's camera keys move this view only")(
+            "bookmark", po::value(&opt.bookmark),
+            "save a bookmark of the session's view under this name once joined")(
+            "max-rate", po::value(&opt.max_rate)->default_value(opt.max_rate),
+            "at most this many updates a second")(
+            "orbit-step", po::value(&opt.steps.orbit_deg)->default_value(opt.steps.orbit_deg),
+            "degrees per orbit key")("pan-step",
+                                     po::value(&opt.steps.pan)->default_value(opt.steps.pan),
+                                     "fraction of the view per pan key")(
+            "zoom-step", po::value(&opt.steps.zoom)->default_value(opt.steps.zoom),
+            "zoom factor per key");
+    }
+    add_connect_options(opts, conn);
+    po::variables_map vm;
+    try {
+        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
+        if (vm.count("help")) {
+            std::cout << "Usage: tensorcast " << cmd << " --session ID [options]\n\n";
+            if (watch) {
+                std::cout
+                    << "Watches a review session: the presenter's frames (each acknowledged), in\n"
+                       "a window where a display exists, else saved, numbered, into --out. Reads\n"
+                       "no keys; Ctrl-C (or --frames, --duration) ends it.\n";
+            } else {
+                std::cout
+                    << "Joins a review session (any token may join) and follows the presenter's\n"
+                       "frames (each acknowledged), in a window where a display exists, else\n"
+                       "saved, numbered, into --out. With --request-floor, once the floor is\n"
+                       "granted, the keys drive the shared scene as in 'tensorcast drive'; with\n"
+                       "--detach, drive's camera keys move this participant's own view. q quits.\n"
+                       "Keys piped into standard input are used one at a time, each once the\n"
+                       "frame of the one before has come (with --request-floor, once the floor\n"
+                       "is granted); the end of the input does not end the session:\n"
+                       "  printf 'ddq' | tensorcast join --session ID --request-floor\n";
+            }
+            std::cout
+                << "When standard output is not a terminal, one line goes there per frame and\n"
+                   "per event: participants joining and leaving, floor changes, pointers and\n"
+                   "annotations (as text), bookmarks; on a terminal a status line tells frames,\n"
+                   "fps, level, tier, the floor and (for your own updates) the latency. The\n"
+                   "summary at the end counts frames by level and tier.\n\n";
+            if (!watch)
+                std::cout << key_help() << "\n";
+            std::cout << opts << "\n"
+                      << connect_help() << "\n"
+                      << exit_codes_help() << cmd
+                      << " exits 0 when told to quit, after --frames or --duration, or when the\n"
+                         "server shuts down; 1 when --duration ends before --frames frames came;\n"
+                         "4 for an unknown session id or a role that may not join.\n";
+            return kExitOk;
+        }
+        po::notify(vm);
+    } catch (const po::error& e) {
+        return usage_error(cmd, e.what());
+    }
+    if (opt.session.empty())
+        return usage_error(cmd, "give the session's id: --session ID (drive --share prints it)");
+    if (opt.session.size() > 64)
+        return usage_error(cmd, "--session: a session id is 1 to 64 bytes");
+    const auto tier = protocol::tier_from_string(opt.tier);
+    if (!tier)
+        return usage_error(cmd, "--tier must be full, low or small");
+    if (opt.detach && opt.request_floor)
+        return usage_error(cmd,
+                           "--detach and --request-floor exclude each other (a detached "
+                           "participant cannot hold the floor)");
+    if (vm.count("frames") && opt.frames == 0)
+        return usage_error(cmd, "--frames must be at least 1");
+    if (vm.count("duration") && !(opt.duration_s > 0.0))
+        return usage_error(cmd, "--duration must be positive");
+    if (!(opt.max_rate > 0.0 && opt.max_rate <= 240.0))
+        return usage_error(cmd, "--max-rate must be in (0, 240]");
+    if (opt.bookmark.size() > 200)
+        return usage_error(cmd, "--bookmark: a name is at most 200 bytes");
+    if (auto p = numbered_path(opt.pattern, 1); !p)
+        return usage_error(cmd, "--pattern " + p.error());
+    else if (auto fmt_ok = format_for_path(*p); !fmt_ok)
+        return usage_error(cmd, "--pattern " + fmt_ok.error());
+
+    auto c = Connection::open(conn, cmd);
+    if (!c)
+        return report(cmd, c.error());
+    Connection& cn = **c;
+    if (auto ok = cn.send(protocol::to_json(protocol::SessionJoin{1, opt.session, *tier})); !ok)
+        return report(cmd, ok.error());
+    json session;
+    for (;;) {
+        auto m = cn.ws().read(cn.timeout());
+        if (!m)
+            return report(cmd, {kExitProtocol, "waiting for the session: " + m.error()});
+        if (m->binary)
+            continue;  // frames come after the session message
+        auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
+        const std::string type = j.is_object() ? j.value("type", "") : "";
+        if (type == "error")
+            return report(cmd, join_failure(j, opt.session, conn.server, cn.welcome()));
+        if (type == "session") {
+            session = std::move(j);
+            break;
+        }
+    }
+    handle_quit_signals();
+
+    const bool tty_in = !watch && ::isatty(STDIN_FILENO) != 0;
+    const bool tty_out = ::isatty(STDOUT_FILENO) != 0;
+    int width = 512, height = 512;
+    if (session.contains("scene") && session["scene"].is_object()) {
+        const json& vp = session["scene"].value("viewport", json::object());
+        width = vp.value("width", width);
+        height = vp.value("height", height);
+    }
+    std::unique_ptr<FrameWindow> window;
+    if (!opt.no_window) {
+        auto w =
+            FrameWindow::open(fmt::format("tensorcast {} {}", cmd, opt.session), width, height);
+        if (w) {
+            window = std::move(*w);
+        } else {
+            std::cerr << "tensorcast " << cmd << ": no window: " << w.error() << "\n";
+        }
+    }
+    if (!window && opt.out_dir.empty())
+        opt.out_dir = "tensorcast-frames";
+    if (!opt.out_dir.empty()) {
+        std::error_code ec;
+        fs::create_directories(opt.out_dir, ec);
+        if (ec)
+            return report(
+                cmd, {kExitOutput, fmt::format("cannot create {}: {}", opt.out_dir, ec.message())});
+        std::cerr << fmt::format("tensorcast {}: saving frames into {} as {}\n", cmd,
+                                 fs::absolute(opt.out_dir).string(), opt.pattern);
+    }
+    Joiner joiner(cn, opt, session, !tty_out);
+    joiner.log(
+        fmt::format("joined {}{}", joiner.session().describe(),
+                    session.value("rejoined", false) ? " (rejoined: your place was kept)" : ""),
+        true);
+    // The options' requests go out on the first turn of the loop.
+    if (opt.detach)
+        joiner.queue({{"type", "view"}, {"follow", false}, {"seq", 2}});
+    if (opt.lossless)
+        joiner.queue({{"type", "view"}, {"lossless", true}, {"seq", 3}});
+    if (opt.request_floor)
+        joiner.queue({{"type", "floor"}, {"action", "request"}, {"seq", 4}});
+    if (!opt.bookmark.empty())
+        joiner.save_bookmark(opt.bookmark);
+
+    std::unique_ptr<RawTerminal> raw;
+    if (tty_in) {
+        auto r = RawTerminal::enter(STDIN_FILENO);
+        if (r)
+            raw = std::move(*r);
+        std::cerr << key_help() << "\n";
+    }
+    KeyboardInput keyboard(STDIN_FILENO, !tty_in);
+
+    int rc = kExitOk;
+    bool shutting_down = false;
+    const auto start = Clock::now();
+    auto last_status = start;
+    while (g_quit_signal.load() == 0) {
+        const auto now = Clock::now();
+        if (!watch)
+            keyboard.poll(joiner);
+        if (window) {
+            WindowEvents ev = window->poll();
+            for (Action a : ev.actions) {
+                if (!watch || a == Action::quit)
+                    joiner.apply(a);
+            }
+            if (!watch && (ev.orbit_dx != 0.0 || ev.orbit_dy != 0.0))
+                joiner.apply_camera(orbit(joiner.camera(), ev.orbit_dx, ev.orbit_dy));
+            if (!watch && (ev.pan_dx != 0.0 || ev.pan_dy != 0.0))
+                joiner.apply_camera(pan(joiner.camera(), ev.pan_dx, ev.pan_dy));
+            if (!watch && ev.wheel != 0)
+                joiner.apply_camera(zoom(joiner.camera(), std::pow(opt.steps.zoom, ev.wheel)));
+            if (ev.closed)
+                break;
+        }
+        if (joiner.quit_requested())
+            break;
+        if (opt.frames > 0 && joiner.frames() >= opt.frames)
+            break;
+        if (opt.duration_s > 0.0 && now - start >= std::chrono::duration<double>(opt.duration_s)) {
+            if (opt.frames > 0 && joiner.frames() < opt.frames) {
+                std::cerr << fmt::format(
+                    "tensorcast {}: only {} of {} frame(s) came within --duration {}\n", cmd,
+                    joiner.frames(), opt.frames, opt.duration_s);
+                rc = kExitFailed;
+            }
+            break;
+        }
+        if (auto ok = joiner.flush(now); !ok) {
+            rc = report(cmd, ok.error());
+            break;
+        }
+        auto m = cn.ws().poll(std::chrono::milliseconds(5));
+        bool done = false;
+        while (m && *m) {
+            if ((*m)->binary) {
+                if (auto ok = joiner.frame(**m, window.get()); !ok) {
+                    rc = report(cmd, ok.error());
+                    done = true;
+                    break;
+                }
+                if (opt.frames > 0 && joiner.frames() >= opt.frames)
+                    break;
+            } else {
+                auto js = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
+                const std::string type = js.is_object() ? js.value("type", "") : "";
+                if (type == "error") {
+                    if (js.value("fatal", false)) {
+                        rc = report(cmd, server_failure(js));
+                        done = true;
+                        break;
+                    }
+                    joiner.log("the server answered: " + describe_error(js), true);
+                } else if (type == "shutdown") {
+                    joiner.log("the server is shutting down", true);
+                    shutting_down = true;
+                } else {
+                    joiner.session_message(js);
+                    if (joiner.session().left) {
+                        done = true;
+                        break;
+                    }
+                }
+            }
+            m = cn.ws().poll(std::chrono::milliseconds(0));
+        }
+        if (done)
+            break;
+        if (!m) {
+            if (!shutting_down)
+                rc = report(cmd, {kExitProtocol, "the connection was lost: " + m.error()});
+            break;
+        }
+        if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
+            last_status = now;
+            std::cout << "\r\x1b[K" << joiner.status(now) << std::flush;
+        }
+    }
+    if (tty_out)
+        std::cout << "\r\x1b[K" << joiner.status(Clock::now()) << "\n";
+    raw.reset();
+    window.reset();
+    if (!joiner.session().left)
+        (void)cn.send({{"type", "session_leave"}});
+    cn.ws().close();
+    joiner.summary(std::cerr, cmd);
+    return rc;
+}
+
+}  // namespace
+
+int join_main(int argc, char** argv) {
+    return join_or_watch(argc, argv, false);
+}
+
+int watch_main(int argc, char** argv) {
+    return join_or_watch(argc, argv, true);
+}
+
+}  // namespace tc::cli
