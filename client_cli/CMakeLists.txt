@@ -9,7 +9,8 @@ target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::header
 
 # The CLI's pure parts (script format and checks, statistics, frame files and numbering, drive's
 # actions and camera moves): no network, no terminal, no window; unit-tested under the sanitizers.
-add_library(tensorcast_cli_core STATIC drive_control.cpp frame_output.cpp script.cpp stats.cpp)
+add_library(tensorcast_cli_core STATIC drive_control.cpp frame_output.cpp script.cpp
+                                      session_events.cpp stats.cpp)
 target_include_directories(tensorcast_cli_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_cli_core PUBLIC tensorcast_core glm::glm
                                           PRIVATE PkgConfig::OpenImageIO)
@@ -23,6 +24,7 @@ add_executable(tensorcast
     cmd_bench.cpp
     cmd_datasets.cpp
     cmd_drive.cpp
+    cmd_join.cpp
     cmd_render.cpp
     cmd_script.cpp
     frame_window.cpp
@@ -43,3 +45,6 @@ add_library(tensorcast_spacemouse STATIC spacemouse.cpp spacemouse_usb.cpp)
 target_include_directories(tensorcast_spacemouse PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_spacemouse PUBLIC tensorcast_warnings tensorcast_protocol
                                                    PkgConfig::LibUSB)
+
+# drive --spacemouse.
+target_link_libraries(tensorcast PRIVATE tensorcast_spacemouse)
