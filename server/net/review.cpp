@@ -223,13 +223,16 @@ std::expected<Review::Joined, ProtocolError> Review::join(
         if (auto c = floor_.request(added.id))
             changes = std::move(*c);
     }
+    // The joiner hears of the session first; the others of the joiner (and of the floor, for
+    // a creator: its grant is in the state already).
+    member->review_send(text_of(state_json_locked(added.id, false, seq)));
     broadcast_locked(json{{"type", "participant"},
                           {"session", id_},
                           {"event", "joined"},
                           {"participant", participant_json(added)}},
                      added.id);
-    broadcast_floor_locked(changes);
-    member->review_send(text_of(state_json_locked(added.id, false, seq)));
+    if (!creator)
+        broadcast_floor_locked(changes);
     send_newest_locked(added);
     if (!job_ && !newest_[tier_index(Tier::full)])
         pump_locked();

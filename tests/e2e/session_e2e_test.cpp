@@ -60,7 +60,10 @@ TEST(SessionEndToEnd, AcknowledgedBookmarksSurviveAKilledServer) {
         ASSERT_TRUE(p->send_json({{"type", "hello"}, {"protocol", 1}}, 5s));
         ASSERT_EQ(next_json(*p)["type"], "welcome");
         ASSERT_TRUE(p->send_json({{"type", "session_create"}, {"dataset", "phantom"}}, 5s));
-        const json created = next_json(*p);
+        json created = next_json(*p);
+        while (created["type"] != "session" && created["type"] != "error" &&
+               created["type"] != "read failed")
+            created = next_json(*p);
         ASSERT_EQ(created["type"], "session") << created.dump();
         session = created["id"];
         // Each bookmark holds a different camera; the scene goes with it.
@@ -122,7 +125,9 @@ TEST(SessionEndToEnd, AcknowledgedBookmarksSurviveAKilledServer) {
     // A stored bookmark forks into a new session with its whole scene.
     const auto& [id, saved] = *acknowledged.rbegin();
     ASSERT_TRUE(c->send_json({{"type", "session_create"}, {"from_bookmark", id}}, 5s));
-    const json fork = next_json(*c);
+    json fork = next_json(*c);
+    while (fork["type"] != "session" && fork["type"] != "error" && fork["type"] != "read failed")
+        fork = next_json(*c);
     ASSERT_EQ(fork["type"], "session") << fork.dump();
     EXPECT_NE(fork["id"], session);
     EXPECT_EQ(fork["name"], saved.first);
