@@ -115,6 +115,18 @@ class SessionProtocol : public LoopbackProtocol {
                 return {f->header, std::vector<std::uint8_t>(f->payload.begin(), f->payload.end())};
         }
     }
+
+    /// The first frame showing state seq >= `seq` from the shared stream (`shared`) or from the
+    /// connection's own. Right after a `view` message, frames of the stream it left may still be
+    /// on the way (those the server sent before it handled the message: the rest of a quality
+    /// ladder, so a few), and they come first.
+    static Frame first_frame_of(client::WsClient& c, bool shared, std::uint64_t seq) {
+        Frame f = frame_showing(c, seq);
+        for (int i = 0; i < 10 && f.header.shared != shared; ++i)
+            f = frame_showing(c, seq);
+        return f;
+    }
+
     /// The presenter's own 40x40 view of the small phantom, then a session of it: returns the
     /// session message.
     static json create(client::WsClient& p, const char* token = kPresenter, json extra = {}) {
@@ -357,7 +369,7 @@ TEST_F(SessionProtocol, DetachedViewersHaveTheirOwnCameraUpToTheServersCap) {
     join(b, kViewerB, id);
 
     send(a, {{"type", "view"}, {"follow", false}, {"seq", 1}});
-    const Frame own = frame_showing(a, 0);
+    const Frame own = first_frame_of(a, false, 0);
     EXPECT_FALSE(own.header.shared);  // its own stream now
     const json changed = read_until(p, [](const json& j) {
         return j.value("type", "") == "participant" && j["event"] == "changed";
@@ -385,14 +397,17 @@ TEST_F(SessionProtocol, DetachedViewersHaveTheirOwnCameraUpToTheServersCap) {
     EXPECT_NE(own_a.payload, shared_p.payload);  // another camera
     // Following again: the shared frame at once, and the slot is free for b.
     send(a, {{"type", "view"}, {"follow", true}});
-    const Frame back = frame_showing(a, 7);
+    const Frame back = first_frame_of(a, true, 7);
     EXPECT_TRUE(back.header.shared);
-    EXPECT_EQ(back.payload, shared_p.payload);
+    // The newest shared frame: the one the driver got at that point of the quality ladder
+    // (the still frame follows the interactive one once the scene settles, so it may be either).
+    Frame same_p = shared_p;
+    for (int i = 0; i < 10 && same_p.header.level != back.header.level; ++i)
+        same_p = frame_showing(p, 7);
+    EXPECT_EQ(back.header.level, same_p.header.level);
+    EXPECT_EQ(back.payload, same_p.payload);
     send(b, {{"type", "view"}, {"follow", false}});
-    Frame fb = frame_showing(b, 7);
-    for (int i = 0; i < 10 && fb.header.shared; ++i)  // shared frames sent before it detached
-        fb = frame_showing(b, 7);
-    EXPECT_FALSE(fb.header.shared);
+    EXPECT_FALSE(first_frame_of(b, false, 7).header.shared);
     // The driver cannot detach.
     send(p, {{"type", "view"}, {"follow", false}});
     read_error(p, "floor_refused");
