@@ -4,8 +4,8 @@ find_package(OpenSSL REQUIRED)
 # The WebSocket client library (ws:// and wss://), used by the CLI and by the tests.
 add_library(tensorcast_client STATIC ws_client.cpp)
 target_include_directories(tensorcast_client PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
-target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings Boost::headers
-                                               nlohmann_json::nlohmann_json OpenSSL::SSL)
+target_link_libraries(tensorcast_client PUBLIC tensorcast_warnings tensorcast_transport
+                                               Boost::headers nlohmann_json::nlohmann_json OpenSSL::SSL)
 
 # The CLI's pure parts (script format and checks, statistics, frame files and numbering, drive's
 # actions and camera moves): no network, no terminal, no window; unit-tested under the sanitizers.

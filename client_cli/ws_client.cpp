@@ -7,18 +7,16 @@
 #include <cstdio>
 #include <cstring>
 #include <optional>
-#include <type_traits>
-#include <variant>
 
 #include <boost/asio/connect.hpp>
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/ip/address.hpp>
 #include <boost/asio/ip/tcp.hpp>
-#include <boost/asio/ssl.hpp>
+#include <boost/asio/ssl/context.hpp>
 #include <boost/beast/core.hpp>
-#include <boost/beast/ssl.hpp>
 #include <boost/beast/websocket.hpp>
-#include <boost/beast/websocket/ssl.hpp>
+
+#include "tensorcast/transport/any_stream.hpp"
 
 namespace tc::client {
 
@@ -76,8 +74,8 @@ std::expected<Url, std::string> parse_url(const std::string& text) {
 
 namespace {
 
-using PlainWs = websocket::stream<beast::tcp_stream>;
-using TlsWs = websocket::stream<beast::ssl_stream<beast::tcp_stream>>;
+/// ws:// or wss:// (one type: see any_stream.hpp).
+using Ws = websocket::stream<transport::AnyStream>;
 
 bool is_ip_address(const std::string& host) {
     beast::error_code ec;
@@ -91,29 +89,18 @@ struct WsClient::Impl {
     TlsOptions tls_options;
     asio::io_context io;
     std::optional<ssl::context> ssl_ctx;
-    std::variant<std::monostate, PlainWs, TlsWs> ws;
+    std::optional<Ws> ws;
     beast::flat_buffer buffer;
     bool reading = false;                                    // an async_read is outstanding
     std::optional<std::expected<Message, std::string>> got;  // its result, not yet taken
 
-    bool open() const { return ws.index() != 0; }
-
-    /// Calls f(stream) on the open stream (nothing when not connected).
-    template <class F>
-    void visit(F&& f) {
-        std::visit(
-            [&](auto& s) {
-                if constexpr (!std::is_same_v<std::decay_t<decltype(s)>, std::monostate>)
-                    f(s);
-            },
-            ws);
-    }
+    bool open() const { return ws.has_value(); }
 
     void close_socket() {
-        visit([](auto& s) {
+        if (ws) {
             beast::error_code ignored;
-            beast::get_lowest_layer(s).socket().close(ignored);
-        });
+            ws->next_layer().tcp().socket().close(ignored);
+        }
     }
 
     /// Runs the io_context until `done()` or the deadline. False on timeout.
@@ -143,26 +130,25 @@ struct WsClient::Impl {
             return;
         buffer.consume(buffer.size());
         reading = true;
-        visit([this](auto& s) {
-            s.async_read(buffer, [this, &s](beast::error_code ec, std::size_t) {
-                reading = false;
-                if (ec == websocket::error::closed) {
-                    const auto reason = s.reason();
-                    got = std::unexpected(fmt::format("the server closed the connection ({} {})",
-                                                      static_cast<int>(reason.code),
-                                                      std::string(reason.reason.c_str())));
-                } else if (ec) {
-                    got = std::unexpected(fmt::format("reading failed: {}", ec.message()));
-                } else {
-                    Message msg;
-                    msg.binary = s.got_binary();
-                    const auto data = buffer.data();
-                    msg.data.resize(data.size());
-                    asio::buffer_copy(asio::buffer(msg.data), data);
-                    buffer.consume(buffer.size());
-                    got = std::move(msg);
-                }
-            });
+        Ws& s = *ws;
+        s.async_read(buffer, [this, &s](beast::error_code ec, std::size_t) {
+            reading = false;
+            if (ec == websocket::error::closed) {
+                const auto reason = s.reason();
+                got = std::unexpected(fmt::format("the server closed the connection ({} {})",
+                                                  static_cast<int>(reason.code),
+                                                  std::string(reason.reason.c_str())));
+            } else if (ec) {
+                got = std::unexpected(fmt::format("reading failed: {}", ec.message()));
+            } else {
+                Message msg;
+                msg.binary = s.got_binary();
+                const auto data = buffer.data();
+                msg.data.resize(data.size());
+                asio::buffer_copy(asio::buffer(msg.data), data);
+                buffer.consume(buffer.size());
+                got = std::move(msg);
+            }
         });
     }
 
@@ -173,18 +159,17 @@ struct WsClient::Impl {
     }
 
     /// TCP connect, then (TLS) the TLS handshake, then the WebSocket handshake.
-    template <class Stream>
-    std::expected<void, std::string> connect(Stream& s, const Url& url,
+    std::expected<void, std::string> connect(Ws& s, const Url& url,
                                              const tcp::resolver::results_type& endpoints,
                                              std::chrono::milliseconds timeout) {
         beast::error_code ec;
         bool done = false;
         auto is_done = [&] { return done; };
-        beast::get_lowest_layer(s).async_connect(endpoints,
-                                                 [&](beast::error_code e, const tcp::endpoint&) {
-                                                     ec = e;
-                                                     done = true;
-                                                 });
+        s.next_layer().tcp().async_connect(endpoints,
+                                           [&](beast::error_code e, const tcp::endpoint&) {
+                                               ec = e;
+                                               done = true;
+                                           });
         if (!run_or_close(is_done, timeout)) {
             return std::unexpected(
                 fmt::format("connecting to {}:{} timed out", url.host, url.port));
@@ -193,13 +178,13 @@ struct WsClient::Impl {
             return std::unexpected(
                 fmt::format("cannot connect to {}:{}: {}", url.host, url.port, ec.message()));
         }
-        beast::get_lowest_layer(s).socket().set_option(tcp::no_delay(true), ec);
-        if constexpr (std::is_same_v<Stream, TlsWs>) {
+        s.next_layer().tcp().socket().set_option(tcp::no_delay(true), ec);
+        if (url.tls) {
             auto& tls = s.next_layer();
             if (!is_ip_address(url.host))  // SNI takes host names only
-                SSL_set_tlsext_host_name(tls.native_handle(), url.host.c_str());
+                SSL_set_tlsext_host_name(tls.tls_handle(), url.host.c_str());
             if (!tls_options.insecure)
-                tls.set_verify_callback(ssl::host_name_verification(url.host));
+                tls.verify_host_name(url.host);
             done = false;
             tls.async_handshake(ssl::stream_base::client, [&](beast::error_code e) {
                 ec = e;
@@ -211,7 +196,7 @@ struct WsClient::Impl {
             }
             if (ec) {
                 std::string why = ec.message();
-                const long verify = SSL_get_verify_result(tls.native_handle());
+                const long verify = SSL_get_verify_result(tls.tls_handle());
                 if (verify != X509_V_OK) {
                     why = fmt::format("the server's certificate is not trusted: {}",
                                       X509_verify_cert_error_string(verify));
@@ -248,7 +233,7 @@ std::expected<void, std::string> WsClient::connect(const Url& url,
                                                    std::chrono::milliseconds timeout) {
     auto& m = *impl_;
     close();
-    m.ws.emplace<std::monostate>();
+    m.ws.reset();
     m.got.reset();
     m.reading = false;
     tcp::resolver resolver(m.io);
@@ -259,7 +244,8 @@ std::expected<void, std::string> WsClient::connect(const Url& url,
     }
     std::expected<void, std::string> ok;
     if (!url.tls) {
-        ok = m.connect(m.ws.emplace<PlainWs>(m.io), url, endpoints, timeout);
+        ok = m.connect(m.ws.emplace(transport::AnyStream::plain(m.io.get_executor())), url,
+                       endpoints, timeout);
     } else {
         m.ssl_ctx.emplace(ssl::context::tls_client);
         SSL_CTX_set_min_proto_version(m.ssl_ctx->native_handle(), TLS1_2_VERSION);
@@ -289,10 +275,11 @@ std::expected<void, std::string> WsClient::connect(const Url& url,
                 }
             }
         }
-        ok = m.connect(m.ws.emplace<TlsWs>(m.io, *m.ssl_ctx), url, endpoints, timeout);
+        ok = m.connect(m.ws.emplace(transport::AnyStream::tls(m.io.get_executor(), *m.ssl_ctx)),
+                       url, endpoints, timeout);
     }
     if (!ok)
-        m.ws.emplace<std::monostate>();
+        m.ws.reset();
     return ok;
 }
 
@@ -303,12 +290,10 @@ std::expected<void, std::string> WsClient::write(bool text, const void* data, st
         return std::unexpected("not connected");
     beast::error_code ec;
     bool done = false;
-    m.visit([&](auto& s) {
-        s.text(text);
-        s.async_write(asio::buffer(data, size), [&](beast::error_code e, std::size_t) {
-            ec = e;
-            done = true;
-        });
+    m.ws->text(text);
+    m.ws->async_write(asio::buffer(data, size), [&](beast::error_code e, std::size_t) {
+        ec = e;
+        done = true;
     });
     if (!m.run_or_close([&] { return done; }, timeout))
         return std::unexpected("sending timed out");
@@ -365,29 +350,23 @@ std::expected<nlohmann::json, std::string> WsClient::read_json(std::chrono::mill
 }
 
 int WsClient::close_code() const {
-    int code = 0;
-    impl_->visit([&](auto& s) { code = static_cast<int>(s.reason().code); });
-    return code;
+    return impl_->ws ? static_cast<int>(impl_->ws->reason().code) : 0;
 }
 
 bool WsClient::tls() const {
-    return std::holds_alternative<TlsWs>(impl_->ws);
+    return impl_->ws && impl_->ws->next_layer().is_tls();
 }
 
 void WsClient::close() {
     auto& m = *impl_;
-    bool is_open = false;
-    m.visit([&](auto& s) { is_open = beast::get_lowest_layer(s).socket().is_open(); });
-    if (!is_open)
+    if (!m.ws || !m.ws->next_layer().tcp().socket().is_open())
         return;
     bool done = false;
-    m.visit([&](auto& s) {
-        s.async_close(websocket::close_code::normal, [&](beast::error_code) { done = true; });
-    });
+    m.ws->async_close(websocket::close_code::normal, [&](beast::error_code) { done = true; });
     // A pending read finishes with the close; wait for both (or give up after a second).
     m.run_or_close([&] { return done && !m.reading; }, std::chrono::milliseconds(1000));
     m.got.reset();
-    m.ws.emplace<std::monostate>();
+    m.ws.reset();
 }
 
 }  // namespace tc::client

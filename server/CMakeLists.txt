@@ -50,7 +50,8 @@ add_library(tensorcast_net STATIC
     net/review.cpp
     net/server.cpp)
 target_link_libraries(tensorcast_net
-    PUBLIC tensorcast_core Boost::headers OpenSSL::SSL OpenSSL::Crypto SQLite::SQLite3)
+    PUBLIC tensorcast_core tensorcast_transport Boost::headers OpenSSL::SSL OpenSSL::Crypto
+           SQLite::SQLite3)
 
 if(NOT TENSORCAST_SANITIZE)
     # tensorcast_gl: headless EGL, GL objects, programs, the GPU ray caster.

@@ -89,7 +89,7 @@ endif()
 # Protocol tests: the real WebSocket server over loopback with the CPU reference backend.
 tc_add_test(protocol_tests protocol
     SOURCES protocol/server_protocol_test.cpp protocol/stream_protocol_test.cpp
-        protocol/session_protocol_test.cpp
+        protocol/session_protocol_test.cpp protocol/tls_protocol_test.cpp
     LIBS tensorcast_net tensorcast_client)
 
 if(NOT TENSORCAST_SANITIZE)

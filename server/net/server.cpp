@@ -13,14 +13,12 @@
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/ip/tcp.hpp>
 #include <boost/asio/post.hpp>
-#include <boost/asio/ssl.hpp>
+#include <boost/asio/ssl/context.hpp>
 #include <boost/asio/steady_timer.hpp>
 #include <boost/asio/strand.hpp>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
-#include <boost/beast/ssl.hpp>
 #include <boost/beast/websocket.hpp>
-#include <boost/beast/websocket/ssl.hpp>
 
 #include "core/log.hpp"
 #include "net/auth.hpp"
@@ -32,6 +30,7 @@
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 #include "tensorcast/protocol/scene.hpp"
+#include "tensorcast/transport/any_stream.hpp"
 
 namespace tc {
 
@@ -123,22 +122,18 @@ void refresh_gauges(ServerShared& shared) {
     m->encode_queue.set(static_cast<double>(shared.renderer->queued_encodes()));
 }
 
-/// One client connection. `Stream` is beast::tcp_stream (ws://) or
-/// beast::ssl_stream<beast::tcp_stream> (wss://).
-template <class Stream>
+/// One client connection, ws:// or (with an ssl::context) wss://.
 class Session : public Connection,
                 public ReviewMember,
-                public std::enable_shared_from_this<Session<Stream>> {
-    static constexpr bool kTls = !std::is_same_v<Stream, beast::tcp_stream>;
-
+                public std::enable_shared_from_this<Session> {
   public:
-    /// `tls` is the ssl::context for a TLS session, nothing for a plain one.
-    template <class... Tls>
-    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared, Tls&... tls)
+    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared, ssl::context* tls)
         : shared_(std::move(shared)),
           config_(shared_->config),
           renderer_(*shared_->renderer),
-          ws_(std::move(socket), tls...),
+          ws_(tls ? transport::AnyStream::tls(std::move(socket), *tls)
+                  : transport::AnyStream::plain(std::move(socket))),
+          tls_(tls != nullptr),
           deadline_(ws_.get_executor()),
           settle_timer_(ws_.get_executor()),
           stall_timer_(ws_.get_executor()),
@@ -199,16 +194,16 @@ class Session : public Connection,
         beast::error_code ec;
         // Frames are latency-bound: no Nagle (a frame's last segment would wait for the peer's
         // delayed ACK, ~40 ms on Linux).
-        beast::get_lowest_layer(ws_).socket().set_option(tcp::no_delay(true), ec);
-        auto ep = beast::get_lowest_layer(ws_).socket().remote_endpoint(ec);
+        ws_.next_layer().tcp().socket().set_option(tcp::no_delay(true), ec);
+        auto ep = ws_.next_layer().tcp().socket().remote_endpoint(ec);
         peer_ = ec ? std::string("?") : fmt::format("{}:{}", ep.address().to_string(), ep.port());
     }
 
     // ---- HTTP and the upgrade ------------------------------------------------------------
 
     void start() {
-        beast::get_lowest_layer(ws_).expires_after(config_.http_timeout);
-        if constexpr (kTls) {
+        ws_.next_layer().tcp().expires_after(config_.http_timeout);
+        if (tls_) {
             ws_.next_layer().async_handshake(
                 ssl::stream_base::server,
                 beast::bind_front_handler(&Session::on_tls, this->shared_from_this()));
@@ -262,7 +257,7 @@ class Session : public Connection,
                     fmt::format("tensorcast speaks WebSocket at {}\n", protocol::kWebSocketPath));
             return;
         }
-        beast::get_lowest_layer(ws_).expires_never();
+        ws_.next_layer().tcp().expires_never();
         // Beast's server defaults, but with pings: a peer that vanished without a close (a
         // review participant that only watches sends nothing for minutes) is found by its
         // missing pong, so its place is kept and the floor released.
@@ -324,7 +319,7 @@ class Session : public Connection,
         http::async_write(ws_.next_layer(), *res,
                           [self = this->shared_from_this(), res](beast::error_code, std::size_t) {
                               beast::error_code ignored;
-                              beast::get_lowest_layer(self->ws_).socket().shutdown(
+                              self->ws_.next_layer().tcp().socket().shutdown(
                                   tcp::socket::shutdown_send, ignored);
                           });
     }
@@ -334,7 +329,7 @@ class Session : public Connection,
             log_debug("{}: WebSocket handshake: {}", peer_, ec.message());
             return;
         }
-        log_info("{}: connected{}", peer_, kTls ? " (TLS)" : "");
+        log_info("{}: connected{}", peer_, tls_ ? " (TLS)" : "");
         buffer_.consume(buffer_.size());
         parser_.reset();
         last_rx_ = Clock::now();
@@ -570,7 +565,7 @@ class Session : public Connection,
             c.features.push_back("bookmarks");
         if (accept_png_)
             c.features.push_back("lossless");
-        if (kTls)
+        if (tls_)
             c.features.push_back("tls");
         c.max_message_bytes = protocol::kMaxMessageBytes;
         c.max_frames_in_flight = static_cast<int>(config_.max_frames_in_flight);
@@ -1615,14 +1610,15 @@ class Session : public Connection,
         stall_timer_.cancel();
         vanish_from_review();
         beast::error_code ignored;
-        beast::get_lowest_layer(ws_).socket().shutdown(tcp::socket::shutdown_both, ignored);
-        beast::get_lowest_layer(ws_).close();
+        ws_.next_layer().tcp().socket().shutdown(tcp::socket::shutdown_both, ignored);
+        ws_.next_layer().tcp().close();
     }
 
     std::shared_ptr<ServerShared> shared_;
     const ServerConfig& config_;
     RenderService& renderer_;
-    websocket::stream<Stream> ws_;
+    websocket::stream<transport::AnyStream> ws_;
+    const bool tls_;  // wss://
     beast::flat_buffer buffer_;
     std::optional<http::request_parser<http::string_body>> parser_;
     std::string peer_;
@@ -1722,13 +1718,9 @@ struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
                          self->shared->connections.load());
                 beast::error_code ignored;
                 s.close(ignored);
-            } else if (self->shared->config.tls) {
-                auto c = std::make_shared<Session<beast::ssl_stream<beast::tcp_stream>>>(
-                    std::move(s), self->shared, *self->shared->config.tls);
-                self->shared->add(c);
-                c->run();
             } else {
-                auto c = std::make_shared<Session<beast::tcp_stream>>(std::move(s), self->shared);
+                auto c = std::make_shared<Session>(std::move(s), self->shared,
+                                                   self->shared->config.tls.get());
                 self->shared->add(c);
                 c->run();
             }
