@@ -13,6 +13,14 @@ option(TENSORCAST_SANITIZE
        OFF)
 option(TENSORCAST_BUILD_TESTS "Build the test suite" ON)
 option(TENSORCAST_BUILD_BENCHMARKS "Build the benchmarks" ON)
+option(TENSORCAST_TEST_PER_CASE
+       "ctest runs each GoogleTest case in its own process (off: each test binary as one test, as CI does)"
+       ON)
+option(TENSORCAST_GL_FREE_TESTS
+       "Build the tests that need no GL context (unit, numerics, protocol); CI builds them only under the sanitizers"
+       ON)
+option(TENSORCAST_PCH "Precompiled headers for the common third-party headers (cmake/precompiled_headers.cmake)"
+       OFF)
 option(TENSORCAST_FUZZ
        "Build only the libFuzzer targets (tests/fuzz; needs Clang: CXX=clang++-19 CC=clang-19)" OFF)
 if(TENSORCAST_FUZZ AND NOT CMAKE_CXX_COMPILER_ID MATCHES "Clang")
@@ -86,4 +94,9 @@ add_subdirectory(client_cli)
 if(TENSORCAST_BUILD_TESTS)
     enable_testing()
     add_subdirectory(tests)
+endif()
+
+if(TENSORCAST_PCH)
+    include(cmake/precompiled_headers.cmake)
+    tc_enable_precompiled_headers()
 endif()

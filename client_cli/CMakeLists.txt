@@ -48,3 +48,7 @@ target_link_libraries(tensorcast_spacemouse PUBLIC tensorcast_warnings tensorcas
 
 # drive --spacemouse.
 target_link_libraries(tensorcast PRIVATE tensorcast_spacemouse)
+if(TENSORCAST_SANITIZE)
+    # Not built by default under the sanitizers: only the e2e tests run it, and they need GL.
+    set_target_properties(tensorcast PROPERTIES EXCLUDE_FROM_ALL ON)
+endif()

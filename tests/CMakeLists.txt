@@ -1,6 +1,25 @@
 find_package(GTest REQUIRED)
 include(GoogleTest)
 
+# tc_register_gtest(TARGET LABELS): ctest runs a GoogleTest binary's test cases, each in its own
+# process (TENSORCAST_TEST_PER_CASE, the default), or the whole binary as one test. Starting a
+# test process costs about 0.4 s (the ~270 shared libraries OpenImageIO brings, and their static
+# initialisers; more under ASan), so deploy/test.sh runs whole binaries: ~40 s instead of ~140 s
+# for the tests under the sanitizers. A binary's output still names every case.
+set(TC_GTEST_ENVIRONMENT
+    "ASAN_OPTIONS=detect_leaks=1:strict_string_checks=1;UBSAN_OPTIONS=print_stacktrace=1")
+function(tc_register_gtest name labels)
+    if(TENSORCAST_TEST_PER_CASE)
+        gtest_discover_tests(${name}
+            PROPERTIES LABELS "${labels}" TIMEOUT 120 ENVIRONMENT "${TC_GTEST_ENVIRONMENT}"
+            DISCOVERY_TIMEOUT 60)
+    else()
+        add_test(NAME ${name} COMMAND ${name})
+        set_tests_properties(${name} PROPERTIES LABELS "${labels}" TIMEOUT 600
+                                                ENVIRONMENT "${TC_GTEST_ENVIRONMENT}")
+    endif()
+endfunction()
+
 # tc_add_test(NAME LABEL SOURCES... LIBS ...)
 function(tc_add_test name label)
     cmake_parse_arguments(T "" "" "SOURCES;LIBS" ${ARGN})
@@ -10,73 +29,96 @@ function(tc_add_test name label)
     target_compile_definitions(${name} PRIVATE
         TENSORCAST_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
         TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
-    gtest_discover_tests(${name}
-        PROPERTIES LABELS ${label} TIMEOUT 120
-            ENVIRONMENT "ASAN_OPTIONS=detect_leaks=1:strict_string_checks=1;UBSAN_OPTIONS=print_stacktrace=1"
-        DISCOVERY_TIMEOUT 60)
+    tc_register_gtest(${name} ${label})
 endfunction()
 
-# Unit tests: no GL context, no network. Built and run under ASan+UBSan too.
-tc_add_test(unit_tests unit
-    SOURCES
-        unit/camera_test.cpp
-        unit/cpu_raycast_test.cpp
-        unit/datasets_test.cpp
-        unit/dti_fit_test.cpp
-        unit/encoder_test.cpp
-        unit/frame_test.cpp
-        unit/nifti_io_test.cpp
-        unit/nrrd_io_test.cpp
-        unit/occupancy_test.cpp
-        unit/gl_objects_test.cpp
-        unit/log_test.cpp
-        unit/phantom_test.cpp
-        unit/protocol_test.cpp
-        unit/shader_source_test.cpp
-        unit/tensor_math_test.cpp
-        unit/volume_loader_test.cpp
-    LIBS tensorcast_core OpenGL::OpenGL)
+# The tests that need no GL context: unit, numerics, protocol (loopback, CPU reference backend),
+# the schemas. deploy/test.sh builds them only in its ASan + UBSan build and runs them there
+# (TENSORCAST_GL_FREE_TESTS=OFF in its optimized build, which has the GL and end-to-end tests).
+if(TENSORCAST_GL_FREE_TESTS)
+    # Unit tests: no GL context, no network. Built and run under ASan+UBSan too.
+    tc_add_test(unit_tests unit
+        SOURCES
+            unit/camera_test.cpp
+            unit/cpu_raycast_test.cpp
+            unit/datasets_test.cpp
+            unit/dti_fit_test.cpp
+            unit/encoder_test.cpp
+            unit/frame_test.cpp
+            unit/nifti_io_test.cpp
+            unit/nrrd_io_test.cpp
+            unit/occupancy_test.cpp
+            unit/gl_objects_test.cpp
+            unit/log_test.cpp
+            unit/phantom_test.cpp
+            unit/protocol_test.cpp
+            unit/shader_source_test.cpp
+            unit/tensor_math_test.cpp
+            unit/volume_loader_test.cpp
+        LIBS tensorcast_core OpenGL::OpenGL)
 
-# Unit tests of the server's network-side modules (tokens and roles, metrics, rate limits, floor
-# control, the bookmark store on SQLite): no GL context, no network. Built and run under ASan+UBSan too.
-tc_add_test(net_unit_tests unit
-    SOURCES
-        net/auth_test.cpp
-        net/bookmarks_test.cpp
-        net/floor_test.cpp
-        net/metrics_test.cpp
-        net/rate_limit_test.cpp
-    LIBS tensorcast_net)
+    # Unit tests of the server's network-side modules (tokens and roles, metrics, rate limits, floor
+    # control, the bookmark store on SQLite): no GL context, no network. Built and run under ASan+UBSan too.
+    tc_add_test(net_unit_tests unit
+        SOURCES
+            net/auth_test.cpp
+            net/bookmarks_test.cpp
+            net/floor_test.cpp
+            net/metrics_test.cpp
+            net/rate_limit_test.cpp
+        LIBS tensorcast_net)
 
-# The client's SpaceMouse support: report parsing, motion mapping, rate limiting and the
-# SpaceMouse class over a scripted HID source; no device needed. Built and run under ASan+UBSan
-# too.
-tc_add_test(spacemouse_tests unit
-    SOURCES unit/spacemouse_test.cpp
-    LIBS tensorcast_spacemouse)
+    # The client's SpaceMouse support: report parsing, motion mapping, rate limiting and the
+    # SpaceMouse class over a scripted HID source; no device needed. Built and run under ASan+UBSan
+    # too.
+    tc_add_test(spacemouse_tests unit
+        SOURCES unit/spacemouse_test.cpp
+        LIBS tensorcast_spacemouse)
 
-# Unit tests of the client's pure parts (script format and checks, statistics, frame files,
-# drive's controls): no network. Built and run under ASan+UBSan too.
-tc_add_test(client_unit_tests unit
-    SOURCES
-        unit/client_drive_test.cpp
-        unit/client_output_test.cpp
-        unit/client_script_test.cpp
-        unit/client_session_test.cpp
-        unit/client_stats_test.cpp
-    LIBS tensorcast_cli_core)
+    # Unit tests of the client's pure parts (script format and checks, statistics, frame files,
+    # drive's controls): no network. Built and run under ASan+UBSan too.
+    tc_add_test(client_unit_tests unit
+        SOURCES
+            unit/client_drive_test.cpp
+            unit/client_output_test.cpp
+            unit/client_script_test.cpp
+            unit/client_session_test.cpp
+            unit/client_stats_test.cpp
+        LIBS tensorcast_cli_core)
 
-# deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
-# it with openssl.
-add_test(NAME make_dev_cert
-         COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/make_dev_cert_test.sh"
-                 "${PROJECT_SOURCE_DIR}/deploy/make-dev-cert.sh")
-set_tests_properties(make_dev_cert PROPERTIES LABELS unit TIMEOUT 60)
+    # deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
+    # it with openssl.
+    add_test(NAME make_dev_cert
+             COMMAND bash "${CMAKE_CURRENT_SOURCE_DIR}/deploy/make_dev_cert_test.sh"
+                     "${PROJECT_SOURCE_DIR}/deploy/make-dev-cert.sh")
+    set_tests_properties(make_dev_cert PROPERTIES LABELS unit TIMEOUT 60)
 
-# Tensor numerics at the extremes (CPU float and double; the GPU probe joins later).
-tc_add_test(numerics_tests numerics
-    SOURCES numerics/solver_test.cpp
-    LIBS tensorcast_core)
+    # Tensor numerics at the extremes (CPU float and double; the GPU probe joins later).
+    tc_add_test(numerics_tests numerics
+        SOURCES numerics/solver_test.cpp
+        LIBS tensorcast_core)
+    # Protocol tests: the real WebSocket server over loopback with the CPU reference backend.
+    tc_add_test(protocol_tests protocol
+        SOURCES protocol/server_protocol_test.cpp protocol/stream_protocol_test.cpp
+            protocol/session_protocol_test.cpp protocol/tls_protocol_test.cpp
+        LIBS tensorcast_net tensorcast_client)
+    # The published JSON Schemas (protocol/*.schema.json) against the C++ validators: scene_check
+    # runs documents through scene_from_json and parse_client_message, schema_test.py through the
+    # schemas (Debian's python3 with python3-jsonschema; skipped when jsonschema is missing).
+    add_executable(scene_check protocol/scene_check.cpp)
+    target_link_libraries(scene_check PRIVATE tensorcast_protocol)
+    find_program(TC_SCHEMA_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+    if(TC_SCHEMA_PYTHON)
+        add_test(NAME schema_agreement
+                 COMMAND ${TC_SCHEMA_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/protocol/schema_test.py
+                         --scene-check $<TARGET_FILE:scene_check>
+                         --protocol-dir ${PROJECT_SOURCE_DIR}/protocol)
+        set_tests_properties(schema_agreement PROPERTIES LABELS protocol TIMEOUT 120
+                                                         SKIP_RETURN_CODE 77)
+    else()
+        message(STATUS "schema_agreement: no /usr/bin/python3, the test is not registered")
+    endif()
+endif()
 
 if(TENSORCAST_BUILD_BENCHMARKS)
     find_package(benchmark REQUIRED)
@@ -85,12 +127,6 @@ if(TENSORCAST_BUILD_BENCHMARKS)
     add_test(NAME numerics_bench_smoke COMMAND numerics_bench --benchmark_min_time=0.01)
     set_tests_properties(numerics_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
 endif()
-
-# Protocol tests: the real WebSocket server over loopback with the CPU reference backend.
-tc_add_test(protocol_tests protocol
-    SOURCES protocol/server_protocol_test.cpp protocol/stream_protocol_test.cpp
-        protocol/session_protocol_test.cpp protocol/tls_protocol_test.cpp
-    LIBS tensorcast_net tensorcast_client)
 
 if(NOT TENSORCAST_SANITIZE)
     # GL tests on the headless EGL context (llvmpipe in CI).
@@ -102,8 +138,7 @@ if(NOT TENSORCAST_SANITIZE)
     add_executable(gpu_numerics_tests gl/gpu_numerics_test.cpp)
     target_link_libraries(gpu_numerics_tests PRIVATE tensorcast_gl GTest::gtest GTest::gtest_main)
     target_include_directories(gpu_numerics_tests PRIVATE "${CMAKE_CURRENT_SOURCE_DIR}")
-    gtest_discover_tests(gpu_numerics_tests PROPERTIES LABELS "gl;numerics" TIMEOUT 120
-        DISCOVERY_TIMEOUT 60)
+    tc_register_gtest(gpu_numerics_tests "gl;numerics")
 
     # End to end: the real binaries on a free loopback port.
     tc_add_test(e2e_tests e2e
@@ -123,6 +158,11 @@ if(NOT TENSORCAST_SANITIZE)
         TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>"
         TENSORCAST_CLIENT_BIN="$<TARGET_FILE:tensorcast>")
     add_dependencies(client_e2e_tests tensorcast-server tensorcast)
+    if(NOT TENSORCAST_TEST_PER_CASE)
+        # The longest whole binaries first, so that ctest -j overlaps them with the rest.
+        set_tests_properties(client_e2e_tests PROPERTIES COST 40)
+        set_tests_properties(e2e_tests PROPERTIES COST 20)
+    endif()
 
     # The Python example client (protocol/examples/tensorcast_client.py) against the real server:
     # wss:// with a dev certificate and a token, then ws:// --open. Skips without websockets.
@@ -186,21 +226,4 @@ if(NOT TENSORCAST_SANITIZE)
         add_test(NAME session_bench_smoke COMMAND session_bench --smoke)
         set_tests_properties(session_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
     endif()
-endif()
-
-# The published JSON Schemas (protocol/*.schema.json) against the C++ validators: scene_check
-# runs documents through scene_from_json and parse_client_message, schema_test.py through the
-# schemas (Debian's python3 with python3-jsonschema; skipped when jsonschema is missing).
-add_executable(scene_check protocol/scene_check.cpp)
-target_link_libraries(scene_check PRIVATE tensorcast_protocol)
-find_program(TC_SCHEMA_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
-if(TC_SCHEMA_PYTHON)
-    add_test(NAME schema_agreement
-             COMMAND ${TC_SCHEMA_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/protocol/schema_test.py
-                     --scene-check $<TARGET_FILE:scene_check>
-                     --protocol-dir ${PROJECT_SOURCE_DIR}/protocol)
-    set_tests_properties(schema_agreement PROPERTIES LABELS protocol TIMEOUT 120
-                                                     SKIP_RETURN_CODE 77)
-else()
-    message(STATUS "schema_agreement: no /usr/bin/python3, the test is not registered")
 endif()

@@ -5,13 +5,21 @@
 #   TENSORCAST_FUZZ_BUILD_DIR   build folder (default build-fuzz)
 #   TENSORCAST_FUZZ_SECONDS     seconds per target (default 20)
 #   TENSORCAST_FUZZ_TARGETS     which targets (default: all three)
+#   TENSORCAST_FUZZ_JOBS        targets fuzzed at the same time (default: the number of cores;
+#                               each libFuzzer process is single-threaded, so each still has a
+#                               core to itself for its whole time)
+# With --build-only it configures and builds the targets and stops (deploy/test.sh builds them
+# alongside its other builds, then runs this script again for the fuzzing).
 # Reproduce a finding: build-fuzz/tests/fuzz/<target> <artifact file>
 set -euo pipefail
+build_only=0
+[[ ${1:-} == --build-only ]] && build_only=1
 cd "$(dirname "$0")/../.."
 root=$PWD
 build=${TENSORCAST_FUZZ_BUILD_DIR:-build-fuzz}
 seconds=${TENSORCAST_FUZZ_SECONDS:-20}
 read -r -a targets <<<"${TENSORCAST_FUZZ_TARGETS:-fuzz_nifti_header fuzz_nrrd_header fuzz_gradients}"
+parallel=${TENSORCAST_FUZZ_JOBS:-$(nproc)}
 
 echo "fuzz: configuring $build (clang 19)"
 CC=clang-19 CXX=clang++-19 cmake -S . -B "$build" -G Ninja -DTENSORCAST_FUZZ=ON \
@@ -19,6 +27,7 @@ CC=clang-19 CXX=clang++-19 cmake -S . -B "$build" -G Ninja -DTENSORCAST_FUZZ=ON 
     { cat "$build.configure.log"; exit 1; }
 rm -f "$build.configure.log"
 cmake --build "$build" --target "${targets[@]}"
+[[ $build_only -eq 1 ]] && exit 0
 
 scratch=$(mktemp -d "${TMPDIR:-/tmp}/tensorcast-fuzz.XXXXXX")
 echo "fuzz: scratch folder $scratch (corpora, logs, artifacts; kept on failure)"
@@ -36,12 +45,12 @@ if [[ -s tests/fuzz/lsan.supp ]]; then
     export LSAN_OPTIONS=${LSAN_OPTIONS:-suppressions=$root/tests/fuzz/lsan.supp:print_suppressions=0}
 fi
 
-status=0
-summary=()
-for t in "${targets[@]}"; do
-    corpus="$scratch/$t/corpus"
-    artifacts="$scratch/$t/artifacts/"
-    log="$scratch/$t/log.txt"
+# fuzz_one TARGET: one libFuzzer run; writes "exit-status seconds" to $scratch/TARGET/result.
+# (Always returns 0: the caller reads the result, and a failing background job must not end the
+# script under set -e.)
+fuzz_one() {
+    local t=$1 ext rc=0 start
+    local corpus="$scratch/$t/corpus" artifacts="$scratch/$t/artifacts/" log="$scratch/$t/log.txt"
     mkdir -p "$corpus" "$artifacts"
     cp tests/fuzz/corpus/"$t"/* "$corpus"/
     # Past findings (tests/fuzz/crashes/) join the corpus, so every run replays them first.
@@ -49,14 +58,32 @@ for t in "${targets[@]}"; do
         fuzz_nifti_header) ext=nii ;; fuzz_nrrd_header) ext=nrrd ;; *) ext=txt ;;
     esac
     cp tests/fuzz/crashes/*."$ext" "$corpus"/ 2>/dev/null || true
-    args=(-max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -max_len=4096
-          -print_final_stats=1 -artifact_prefix="$artifacts")
+    local args=(-max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -max_len=4096
+                -print_final_stats=1 -artifact_prefix="$artifacts")
     [[ -f tests/fuzz/$t.dict ]] && args+=(-dict="tests/fuzz/$t.dict")
-    echo "== fuzz: $t for ${seconds} s"
-    rc=0
     start=$SECONDS
     TMPDIR="$scratch/$t" "$build/tests/fuzz/$t" "${args[@]}" "$corpus" >"$log" 2>&1 || rc=$?
-    elapsed=$((SECONDS - start))
+    echo "$rc $((SECONDS - start))" >"$scratch/$t/result"
+    return 0
+}
+
+# Up to $parallel targets at a time, each for the full $seconds.
+for t in "${targets[@]}"; do
+    while [[ $(jobs -rp | wc -l) -ge $parallel ]]; do
+        wait -n || true
+    done
+    echo "== fuzz: $t for ${seconds} s"
+    fuzz_one "$t" &
+done
+wait
+
+status=0
+summary=()
+for t in "${targets[@]}"; do
+    artifacts="$scratch/$t/artifacts/"
+    log="$scratch/$t/log.txt"
+    rc=1 elapsed=?
+    [[ -s $scratch/$t/result ]] && read -r rc elapsed <"$scratch/$t/result"
     # (|| true: a run that fails at once prints no coverage line, and that must still be
     # reported below rather than end the script under pipefail.)
     runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1 || true)
@@ -65,6 +92,7 @@ for t in "${targets[@]}"; do
     line="$t: ${runs:-?} runs in $elapsed s (${rate:-?}/s), cov ${cov:-?}"
     if [[ $rc -ne 0 ]]; then
         status=1
+        echo "-- $t: last lines of $log"
         tail -n 60 "$log"
         found=$(ls "$artifacts" 2>/dev/null | sed "s|^|$artifacts|" | tr '\n' ' ')
         # Replay each reproducer once with full (slow-unwound) allocation stacks: Teem and
