@@ -4,9 +4,12 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <filesystem>
 #include <fstream>
 #include <iostream>
 #include <sstream>
+
+#include "frame_output.hpp"
 
 namespace tc::cli {
 
@@ -285,6 +288,20 @@ std::string describe_quality(const protocol::FrameHeader& h) {
     if (h.level == protocol::Level::lossless && h.lossless)
         return what;
     return fmt::format("{} {}", protocol::to_string(h.level), what);
+}
+
+std::expected<std::string, Failure> save_numbered_frame(const std::string& out_dir,
+                                                        const std::string& pattern,
+                                                        std::uint64_t number,
+                                                        std::span<const std::uint8_t> payload,
+                                                        protocol::Encoding encoding) {
+    auto name = numbered_path(pattern, number);
+    if (!name)
+        return std::unexpected(Failure{kExitUsage, name.error()});
+    std::string path = (std::filesystem::path(out_dir) / *name).string();
+    if (auto ok = save_frame(payload, encoding, path); !ok)
+        return std::unexpected(Failure{kExitOutput, ok.error()});
+    return path;
 }
 
 }  // namespace tc::cli

@@ -8,6 +8,7 @@
 #include <expected>
 #include <memory>
 #include <optional>
+#include <span>
 #include <string>
 #include <string_view>
 
@@ -36,6 +37,15 @@ struct Failure {
     int code = kExitFailed;
     std::string message;
 };
+
+/// Saves a frame's payload as OUT_DIR/NAME, NAME the `pattern` numbered with `number`
+/// (frame_output.hpp): the path written. A bad pattern is a usage failure, a failed write an
+/// output failure.
+std::expected<std::string, Failure> save_numbered_frame(const std::string& out_dir,
+                                                        const std::string& pattern,
+                                                        std::uint64_t number,
+                                                        std::span<const std::uint8_t> payload,
+                                                        protocol::Encoding encoding);
 
 /// Prints "tensorcast COMMAND: message" to stderr and returns the code.
 int report(std::string_view command, const Failure& f);

@@ -212,14 +212,12 @@ class Joiner final : public DriveControl {
         }
         std::string saved;
         if (!opt_.out_dir.empty()) {
-            auto name = numbered_path(opt_.pattern, h.frame_number);
-            if (!name)
-                return std::unexpected(Failure{kExitUsage, name.error()});
-            const std::string path = (fs::path(opt_.out_dir) / *name).string();
-            if (auto ok = save_frame(f->payload, h.encoding, path); !ok)
-                return std::unexpected(Failure{kExitOutput, ok.error()});
+            auto path = save_numbered_frame(opt_.out_dir, opt_.pattern, h.frame_number, f->payload,
+                                            h.encoding);
+            if (!path)
+                return std::unexpected(path.error());
             ++saved_;
-            saved = ", saved " + path;
+            saved = ", saved " + *path;
         }
         log(
             fmt::format("frame {}: {} {}x{}, {}, state seq {}, latency {}, fps {:.1f}, server "

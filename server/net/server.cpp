@@ -133,7 +133,6 @@ class Session : public Connection,
           renderer_(*shared_->renderer),
           ws_(tls ? transport::AnyStream::tls(std::move(socket), *tls)
                   : transport::AnyStream::plain(std::move(socket))),
-          tls_(tls != nullptr),
           deadline_(ws_.get_executor()),
           settle_timer_(ws_.get_executor()),
           stall_timer_(ws_.get_executor()),
@@ -203,7 +202,7 @@ class Session : public Connection,
 
     void start() {
         ws_.next_layer().tcp().expires_after(config_.http_timeout);
-        if (tls_) {
+        if (ws_.next_layer().is_tls()) {
             ws_.next_layer().async_handshake(
                 ssl::stream_base::server,
                 beast::bind_front_handler(&Session::on_tls, this->shared_from_this()));
@@ -329,7 +328,7 @@ class Session : public Connection,
             log_debug("{}: WebSocket handshake: {}", peer_, ec.message());
             return;
         }
-        log_info("{}: connected{}", peer_, tls_ ? " (TLS)" : "");
+        log_info("{}: connected{}", peer_, ws_.next_layer().is_tls() ? " (TLS)" : "");
         buffer_.consume(buffer_.size());
         parser_.reset();
         last_rx_ = Clock::now();
@@ -565,7 +564,7 @@ class Session : public Connection,
             c.features.push_back("bookmarks");
         if (accept_png_)
             c.features.push_back("lossless");
-        if (tls_)
+        if (ws_.next_layer().is_tls())
             c.features.push_back("tls");
         c.max_message_bytes = protocol::kMaxMessageBytes;
         c.max_frames_in_flight = static_cast<int>(config_.max_frames_in_flight);
@@ -1618,7 +1617,6 @@ class Session : public Connection,
     const ServerConfig& config_;
     RenderService& renderer_;
     websocket::stream<transport::AnyStream> ws_;
-    const bool tls_;  // wss://
     beast::flat_buffer buffer_;
     std::optional<http::request_parser<http::string_body>> parser_;
     std::string peer_;

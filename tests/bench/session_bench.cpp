@@ -73,6 +73,8 @@
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 
+#include "bench_support.hpp"
+
 namespace {
 
 namespace asio = boost::asio;
@@ -82,10 +84,7 @@ using json = nlohmann::json;
 using Clock = std::chrono::steady_clock;
 using asio::use_awaitable;
 using tc::protocol::Level;
-
-double ms_between(Clock::time_point a, Clock::time_point b) {
-    return std::chrono::duration<double, std::milli>(b - a).count();
-}
+using namespace tc::bench;
 
 double cpu_seconds(clockid_t id) {
     timespec ts{};
@@ -115,55 +114,6 @@ struct Options {
     int rounds = 3;      // every run this many times, interleaved; the table shows medians
     bool trace = false;  // a line per run phase on stderr
 };
-
-// ---- statistics ----
-
-double quantile(std::vector<double> v, double q) {
-    if (v.empty())
-        return NAN;
-    std::sort(v.begin(), v.end());
-    const double pos = q * static_cast<double>(v.size() - 1);
-    const auto i = static_cast<std::size_t>(pos);
-    const double f = pos - static_cast<double>(i);
-    return i + 1 < v.size() ? v[i] * (1 - f) + v[i + 1] * f : v[i];
-}
-double median(const std::vector<double>& v) {
-    return quantile(v, 0.5);
-}
-double mean(const std::vector<double>& v) {
-    if (v.empty())
-        return NAN;
-    double s = 0;
-    for (double x : v)
-        s += x;
-    return s / static_cast<double>(v.size());
-}
-double max_of(const std::vector<double>& v) {
-    return v.empty() ? NAN : *std::max_element(v.begin(), v.end());
-}
-
-// ---- the camera orbit ----
-
-struct Vec3 {
-    double x = 0, y = 0, z = 0;
-};
-Vec3 vec3(const json& j) {
-    return {j.at(0).get<double>(), j.at(1).get<double>(), j.at(2).get<double>()};
-}
-json to_json(const Vec3& v) {
-    return json::array({v.x, v.y, v.z});
-}
-
-/// Rotates v about the unit axis k by angle a (Rodrigues).
-Vec3 rotate(const Vec3& v, Vec3 k, double a) {
-    const double n = std::sqrt(k.x * k.x + k.y * k.y + k.z * k.z);
-    k = {k.x / n, k.y / n, k.z / n};
-    const double c = std::cos(a), s = std::sin(a);
-    const double d = k.x * v.x + k.y * v.y + k.z * v.z;
-    const Vec3 cr{k.y * v.z - k.z * v.y, k.z * v.x - k.x * v.z, k.x * v.y - k.y * v.x};
-    return {v.x * c + cr.x * s + k.x * d * (1 - c), v.y * c + cr.y * s + k.y * d * (1 - c),
-            v.z * c + cr.z * s + k.z * d * (1 - c)};
-}
 
 // ---- the clients ----
 
@@ -756,10 +706,6 @@ Row summarise(const RunData& d) {
         r.p95_after_median = median(p95_after);
     }
     return r;
-}
-
-std::string fmt_num(double v, int prec = 1) {
-    return std::isnan(v) ? std::string("-") : fmt::format("{:.{}f}", v, prec);
 }
 
 std::string table(const std::vector<Row>& rows) {

@@ -31,23 +31,6 @@ using nlohmann::json;
 
 const std::string kCli = TENSORCAST_CLIENT_BIN;
 
-struct TempDir {
-    explicit TempDir(const std::string& name) : path(temp_path(name)) {
-        fs::remove_all(path);
-        fs::create_directories(path);
-    }
-    ~TempDir() { fs::remove_all(path); }
-    std::string operator/(const std::string& f) const { return (fs::path(path) / f).string(); }
-    std::string path;
-};
-
-std::size_t count(const std::string& text, const std::string& what) {
-    std::size_t n = 0;
-    for (auto p = text.find(what); p != std::string::npos; p = text.find(what, p + 1))
-        ++n;
-    return n;
-}
-
 std::vector<std::string> files_in(const std::string& dir) {
     std::vector<std::string> files;
     if (!fs::exists(dir))

@@ -32,26 +32,8 @@ using nlohmann::json;
 const std::string kCli = TENSORCAST_CLIENT_BIN;
 const std::string kExample = TENSORCAST_SOURCE_DIR "/client_cli/examples/phantom.jsonl";
 
-/// A fresh temporary folder, removed at the end of the test.
-struct TempDir {
-    explicit TempDir(const std::string& name) : path(temp_path(name)) {
-        fs::remove_all(path);
-        fs::create_directories(path);
-    }
-    ~TempDir() { fs::remove_all(path); }
-    std::string operator/(const std::string& f) const { return (fs::path(path) / f).string(); }
-    std::string path;
-};
-
 void write_file(const std::string& path, const std::string& text) {
     std::ofstream(path) << text;
-}
-
-std::size_t count(const std::string& text, const std::string& what) {
-    std::size_t n = 0;
-    for (auto p = text.find(what); p != std::string::npos; p = text.find(what, p + 1))
-        ++n;
-    return n;
 }
 
 /// The output's lines that start with `prefix`.

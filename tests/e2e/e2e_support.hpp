@@ -138,4 +138,25 @@ inline std::string temp_path(const std::string& name) {
         .string();
 }
 
+/// A fresh temporary folder, removed at the end of the test.
+struct TempDir {
+    explicit TempDir(const std::string& name) : path(temp_path(name)) {
+        std::filesystem::remove_all(path);
+        std::filesystem::create_directories(path);
+    }
+    ~TempDir() { std::filesystem::remove_all(path); }
+    std::string operator/(const std::string& f) const {
+        return (std::filesystem::path(path) / f).string();
+    }
+    std::string path;
+};
+
+/// How often `what` occurs in `text` (overlaps counted).
+inline std::size_t count(const std::string& text, const std::string& what) {
+    std::size_t n = 0;
+    for (auto p = text.find(what); p != std::string::npos; p = text.find(what, p + 1))
+        ++n;
+    return n;
+}
+
 }  // namespace tc::e2e
