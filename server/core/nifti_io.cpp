@@ -1,12 +1,16 @@
 #include "core/nifti_io.hpp"
 
 #include <fmt/format.h>
+#include <algorithm>
+#include <cctype>
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <limits>
 #include <memory>
+#include <optional>
+#include <utility>
 
 #include <nifti2_io.h>
 
@@ -76,6 +80,8 @@ const char* xform_name(int code) {
             return "Talairach";
         case NIFTI_XFORM_MNI_152:
             return "MNI-152";
+        case NIFTI_XFORM_TEMPLATE_OTHER:
+            return "template";
         default:
             return "other";
     }
@@ -103,6 +109,212 @@ struct Header {
     Image nim;
 };
 
+struct FreeC {
+    void operator()(void* p) const { std::free(p); }
+};
+
+/// Bytes as they can be printed in a message: printable ASCII as is, the rest as \xNN.
+std::string escaped(const unsigned char* p, std::size_t n) {
+    std::string out;
+    for (std::size_t i = 0; i < n; ++i) {
+        if (p[i] >= 0x20 && p[i] < 0x7f && p[i] != '"' && p[i] != '\\')
+            out += static_cast<char>(p[i]);
+        else
+            out += fmt::format("\\x{:02x}", p[i]);
+    }
+    return out;
+}
+std::string escaped(const char* p, std::size_t n) {
+    return escaped(reinterpret_cast<const unsigned char*>(p), n);
+}
+
+/// The magic NIfTI-`version` needs in a single file (n+1, n+2) or a .hdr/.img pair (ni1, ni2).
+std::string expected_magic(int version, bool single) {
+    const char m1[4] = {'n', single ? '+' : 'i', '1', '\0'};
+    const char m2[8] = {'n', single ? '+' : 'i', '2', '\0', '\r', '\n', '\032', '\n'};
+    return version == 2 ? escaped(m2, 8) : escaped(m1, 4);
+}
+
+/// A single-file name (.nii, .nii.gz), as nifticlib sees the extension; else a .hdr/.img pair.
+bool single_file_name(const std::string& path) {
+    const char* ext = nifti_find_file_extension(path.c_str());
+    std::string e = ext ? ext : "";
+    std::transform(e.begin(), e.end(), e.begin(),
+                   [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
+    return e == ".nii" || e == ".nii.gz";
+}
+
+/// The header fields nifticlib's nifti_image_read replaces or drops without a word (pixdim 0
+/// or not finite becomes 1, a negative dim 1, a qfac other than -1 becomes 1, a negative
+/// transform code 0), as the file holds them (byte-swapped to this machine's order).
+struct RawFields {
+    std::int64_t dim[8]{};
+    double pixdim[8]{};
+    int qform_code = 0, sform_code = 0;
+};
+
+template <class H>
+RawFields raw_fields(const H& hdr) {
+    RawFields f;
+    for (int i = 0; i < 8; ++i) {
+        f.dim[i] = static_cast<std::int64_t>(hdr.dim[i]);
+        f.pixdim[i] = static_cast<double>(hdr.pixdim[i]);
+    }
+    f.qform_code = hdr.qform_code;
+    f.sform_code = hdr.sform_code;
+    return f;
+}
+
+/// Reads the magic and decides what the file is before nifticlib interprets it: a single file
+/// (.nii, .nii.gz) must carry a NIfTI magic, since nifticlib reads a 348-byte header without
+/// one as ANALYZE 7.5 (no orientation, sform and qform dropped); only a .hdr/.img pair may be
+/// ANALYZE. Returns the NIfTI version (0: ANALYZE 7.5, 1, 2) and the raw fields.
+std::expected<std::pair<int, RawFields>, std::string> check_magic(const std::string& path,
+                                                                  bool single) {
+    {
+        // An ASCII header (nifticlib's own extension) would come back below as a converted
+        // NIfTI-2 one, with a magic of its making: say what it is instead.
+        std::unique_ptr<char, FreeC> hname(nifti_findhdrname(path.c_str()));
+        char start[12] = {};
+        if (hname) {
+            znzFile fp = znzopen(hname.get(), "rb", nifti_is_gzfile(hname.get()));
+            if (!znz_isnull(fp)) {
+                const std::size_t got = znzread(start, 1, sizeof start, fp);
+                znzclose(fp);
+                if (got == sizeof start && std::memcmp(start, "<nifti_image", 12) == 0)
+                    return std::unexpected(fmt::format("{}: ASCII NIfTI is not supported", path));
+            }
+        }
+    }
+    int nver = -1;
+    std::unique_ptr<void, FreeC> raw(nifti_read_header(path.c_str(), &nver, 0));
+    if (!raw) {
+        return std::unexpected(fmt::format(
+            "{}: not a readable NIfTI-1/2 header (the file is shorter than a header, cannot be "
+            "opened, or is a .img without its .hdr)",
+            path));
+    }
+    const auto* bytes = static_cast<const unsigned char*>(raw.get());
+    std::int32_t size = 0, swapped = 0;
+    std::memcpy(&size, bytes, 4);
+    swapped = size;
+    nifti_swap_4bytes(1, &swapped);
+    const bool n1 = size == 348 || swapped == 348;
+    const bool n2 = size == 540 || swapped == 540;
+    if (!n1 && !n2) {
+        return std::unexpected(fmt::format(
+            "{}: not a NIfTI-1/2 header: sizeof_hdr is {} (348 for NIfTI-1 and ANALYZE 7.5, 540 "
+            "for NIfTI-2), magic \"{}\"",
+            path, size, escaped(bytes + 344, 4)));
+    }
+    const std::string magic = n2 ? escaped(bytes + 4, 8) : escaped(bytes + 344, 4);
+    const char* kind = single ? "a single-file NIfTI (.nii)" : "a .hdr/.img pair";
+    if (nver < 0) {
+        return std::unexpected(fmt::format(
+            "{}: not a NIfTI-{} header: magic \"{}\" (sizeof_hdr {}); {} needs \"{}\"", path,
+            n2 ? 2 : 1, magic, n2 ? 540 : 348, kind, expected_magic(n2 ? 2 : 1, single)));
+    }
+    if (nver == 0 && single) {
+        return std::unexpected(fmt::format(
+            "{}: not a NIfTI file: magic \"{}\" where a .nii needs \"{}\" (NIfTI-1) or \"{}\" "
+            "(NIfTI-2); refused rather than read as ANALYZE 7.5 without its orientation (an "
+            "ANALYZE image is a .hdr/.img pair)",
+            path, magic, expected_magic(1, true), expected_magic(2, true)));
+    }
+    if (nver > 0 && single && bytes[n2 ? 5 : 345] != '+') {
+        return std::unexpected(
+            fmt::format("{}: magic \"{}\" is a .hdr/.img pair's, but this is {} (it needs \"{}\")",
+                        path, magic, kind, expected_magic(nver, true)));
+    }
+    int swap = 0;
+    if (nver == 2) {
+        // The 64-bit dims are checked before anything loops over them (see open_header).
+        if (nifti_hdr2_looks_good(static_cast<const nifti_2_header*>(raw.get())) == 0) {
+            return std::unexpected(fmt::format(
+                "{}: not a valid NIfTI-2 header (dimensions outside 1-7 or invalid sizes)", path));
+        }
+        std::unique_ptr<nifti_2_header, FreeC> h(nifti_read_n2_hdr(path.c_str(), &swap, 0));
+        if (!h)
+            return std::unexpected(fmt::format("{}: not a readable NIfTI-2 header", path));
+        return std::pair{nver, raw_fields(*h)};
+    }
+    std::unique_ptr<nifti_1_header, FreeC> h(nifti_read_n1_hdr(path.c_str(), &swap, 0));
+    if (!h)
+        return std::unexpected(fmt::format("{}: not a readable NIfTI-1 header", path));
+    return std::pair{nver, raw_fields(*h)};
+}
+
+/// What the file says about its placement, checked: transform codes in range, a qfac of +-1,
+/// voxel sizes finite and positive. What only matters to a transform that is not used is a
+/// warning; what changes the geometry used is a refusal.
+std::optional<std::string> check_geometry(const std::string& path, int nver, const RawFields& f,
+                                          int ndim, std::vector<std::string>& warnings) {
+    const bool analyze = nver == 0;
+    if (!analyze) {
+        for (const auto& [name, code] :
+             {std::pair{"sform_code", f.sform_code}, std::pair{"qform_code", f.qform_code}}) {
+            if (code < NIFTI_XFORM_UNKNOWN || code > NIFTI_XFORM_TEMPLATE_OTHER) {
+                return fmt::format(
+                    "{}: {} {} is not a NIfTI transform code (0 unknown, 1 scanner, 2 aligned, "
+                    "3 Talairach, 4 MNI-152, 5 template)",
+                    path, name, code);
+            }
+        }
+    }
+    const bool sform = !analyze && f.sform_code > 0;
+    const bool qform = !analyze && !sform && f.qform_code > 0;
+    if (!analyze && f.qform_code > 0) {
+        const double qfac = f.pixdim[0];
+        if (qfac != 1.0 && qfac != -1.0) {
+            if (sform) {
+                warnings.push_back(fmt::format(
+                    "{}: pixdim[0] (qfac, the qform's handedness) is {}, not 1 or -1: the qform "
+                    "is invalid (not used: the sform places the volume)",
+                    path, qfac));
+            } else if (qfac == 0.0) {
+                warnings.push_back(fmt::format(
+                    "{}: pixdim[0] (qfac, the qform's handedness) is 0, which the standard says "
+                    "should not occur; taken as 1 (a right-handed qform)",
+                    path));
+            } else {
+                return fmt::format(
+                    "{}: pixdim[0] (qfac, the qform's handedness) is {}, not 1 or -1: the "
+                    "qform's orientation is undefined",
+                    path, qfac);
+            }
+        }
+    }
+    for (int a = 1; a <= std::min(ndim, 3); ++a) {
+        const double d = f.pixdim[a];
+        if (std::isfinite(d) && d > 0.0)
+            continue;
+        if (sform) {
+            warnings.push_back(fmt::format(
+                "{}: pixdim[{}] (the voxel size along axis {}) is {} (not used: the sform places "
+                "the volume)",
+                path, a, a - 1, d));
+        } else {
+            return fmt::format(
+                "{}: pixdim[{}] (the voxel size along axis {}) is {}: voxel sizes must be finite "
+                "and positive{}",
+                path, a, a - 1, d,
+                qform ? " (the qform scales by them)" : " (they alone place this volume)");
+        }
+    }
+    if (analyze) {
+        warnings.push_back(fmt::format(
+            "{}: ANALYZE 7.5 (no NIfTI magic): it has no orientation; placed by its voxel sizes "
+            "alone, the voxel axes taken as RAS (left and right may be swapped)",
+            path));
+    } else if (!sform && !qform) {
+        warnings.push_back(fmt::format(
+            "{}: qform_code and sform_code are both 0: the file has no orientation; placed by "
+            "its voxel sizes alone, the voxel axes taken as RAS (left and right may be swapped)",
+            path));
+    }
+    return std::nullopt;
+}
+
 std::expected<Header, std::string> open_header(const std::string& path, const ReadLimits& limits) {
     std::error_code ec;
     if (!std::filesystem::is_regular_file(path, ec)) {
@@ -112,23 +324,18 @@ std::expected<Header, std::string> open_header(const std::string& path, const Re
     // nifticlib 3.0.1's nifti_image_read does not check a NIfTI-2 header's 64-bit dim[0] before
     // using it as the bound of a loop over the 8-entry dim array (nifti_convert_n2hdr2nim:
     // "for (ii = 2; ii <= nhdr.dim[0]; ii++)"), writing past it on the stack; its own
-    // nifti_hdr2_looks_good does check, so a NIfTI-2 header goes through that first.
-    int nver = 0;
-    {
-        void* raw = nifti_read_header(path.c_str(), &nver, 0);
-        const bool bad = raw != nullptr && nver == 2 &&
-                         nifti_hdr2_looks_good(static_cast<const nifti_2_header*>(raw)) == 0;
-        std::free(raw);
-        if (bad) {
-            return std::unexpected(fmt::format(
-                "{}: not a valid NIfTI-2 header (dimensions outside 1-7 or invalid sizes)", path));
-        }
-    }
+    // nifti_hdr2_looks_good does check, so check_magic puts a NIfTI-2 header through that first.
+    const bool single = single_file_name(path);
+    auto magic = check_magic(path, single);
+    if (!magic)
+        return std::unexpected(magic.error());
+    const int nver = magic->first;
+    const RawFields& raw = magic->second;
     Image nim(nifti_image_read(path.c_str(), 0));
     if (!nim) {
         return std::unexpected(fmt::format(
-            "{}: not a readable NIfTI-1/2 header (wrong magic, a corrupt or truncated file, or "
-            "invalid dimensions)",
+            "{}: not a readable NIfTI-1/2 header (a corrupt or truncated file, or invalid "
+            "dimensions)",
             path));
     }
     VolumeHeader h;
@@ -137,17 +344,17 @@ std::expected<Header, std::string> open_header(const std::string& path, const Re
         return std::unexpected(fmt::format("{}: ASCII NIfTI is not supported", path));
     }
     // nifti_type reads back as NIfTI-1 for NIfTI-2 files; the header version does not.
-    h.format = nver == 2                                ? "NIfTI-2"
-               : nim->nifti_type == NIFTI_FTYPE_ANALYZE ? "ANALYZE-7.5"
-                                                        : "NIfTI-1";
+    h.format = nver == 2 ? "NIfTI-2" : nver == 0 ? "ANALYZE 7.5" : "NIfTI-1";
     const std::int64_t ndim = nim->dim[0];
     if (ndim < 1 || ndim > 7) {
         return std::unexpected(fmt::format("{}: {} dimensions (dim[0]) is not 1-7", path, ndim));
     }
+    // The sizes as the file holds them: nifticlib makes those below 1 (past dim[1]) 1.
     for (int a = 1; a <= ndim; ++a) {
-        if (nim->dim[a] < 1) {
-            return std::unexpected(fmt::format("{}: dimension {} has size {} (must be at least 1)",
-                                               path, a, nim->dim[a]));
+        const std::int64_t size = std::min<std::int64_t>(raw.dim[a], nim->dim[a]);
+        if (size < 1) {
+            return std::unexpected(fmt::format(
+                "{}: dimension {} (dim[{}]) has size {} (must be at least 1)", path, a, a, size));
         }
     }
     auto dim = [&](int a) { return a <= ndim ? static_cast<std::int64_t>(nim->dim[a]) : 1; };
@@ -187,6 +394,8 @@ std::expected<Header, std::string> open_header(const std::string& path, const Re
     }
     h.datatype = tn;
     h.data_bytes = values * static_cast<std::uint64_t>(nim->nbyper);
+    if (auto bad = check_geometry(path, nver, raw, static_cast<int>(ndim), h.warnings))
+        return std::unexpected(*bad);
     h.voxel_mm = {nim->dx, nim->dy, nim->dz};
     if (nim->sform_code > 0) {
         h.voxel_to_world = to_glm(nim->sto_xyz);
@@ -200,7 +409,8 @@ std::expected<Header, std::string> open_header(const std::string& path, const Re
             const double d = std::abs(h.voxel_mm[a]);
             h.voxel_to_world[a][a] = d > 0 && std::isfinite(d) ? d : 1.0;
         }
-        h.transform_source = "voxel sizes only (no sform or qform)";
+        h.transform_source = nver == 0 ? "voxel sizes only (ANALYZE 7.5: no orientation)"
+                                       : "voxel sizes only (no sform or qform)";
     }
     if (!finite_affine(h.voxel_to_world) ||
         !(std::abs(glm::determinant(glm::dmat3(h.voxel_to_world))) > 1e-12)) {
@@ -444,6 +654,11 @@ std::expected<void, std::string> write_nifti_volume(const std::string& path,
             break;
         default:
             break;
+    }
+    if (o.analyze) {
+        if (single_file_name(path))
+            return std::unexpected(fmt::format("{}: ANALYZE 7.5 needs a .hdr/.img name", path));
+        nim->nifti_type = NIFTI_FTYPE_ANALYZE;  // kept by nifti_set_filenames for a pair
     }
     if (nifti_set_filenames(nim.get(), path.c_str(), 0, 1) != 0) {
         return std::unexpected(fmt::format("{}: not a valid NIfTI file name", path));

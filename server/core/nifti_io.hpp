@@ -49,6 +49,7 @@ struct NiftiWriteOptions {
     int qform_code = 1;                   // the qform too, unless qform_to_world is set
     std::optional<glm::dmat4> qform_to_world;
     bool nifti2 = false;
+    bool analyze = false;  // an ANALYZE 7.5 pair (no magic, no sform or qform); needs .hdr/.img
     std::string description;
 };
 std::expected<void, std::string> write_nifti_volume(const std::string& path,

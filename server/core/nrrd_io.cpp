@@ -171,10 +171,12 @@ const char* unsupported_type_name(int type) {
     }
 }
 
-/// Sign flips taking coordinates of a named NRRD space to RAS, and how to describe that space.
+/// Sign flips taking coordinates of a named NRRD space to RAS, how to describe that space, and,
+/// for a space that is not anatomical (or not named), what is assumed about it.
 struct SpaceToRas {
     glm::dvec3 flip{1.0};
     std::string description;
+    std::string assumption;  // empty for the anatomical spaces
 };
 
 SpaceToRas space_to_ras(int space) {
@@ -183,29 +185,31 @@ SpaceToRas space_to_ras(int space) {
     switch (space) {
         case nrrdSpaceRightAnteriorSuperior:
         case nrrdSpaceRightAnteriorSuperiorTime:
-            return {{1, 1, 1}, name};
+            return {{1, 1, 1}, name, {}};
         case nrrdSpaceLeftAnteriorSuperior:
         case nrrdSpaceLeftAnteriorSuperiorTime:
-            return {{-1, 1, 1}, name + " -> RAS"};
+            return {{-1, 1, 1}, name + " -> RAS", {}};
         case nrrdSpaceLeftPosteriorSuperior:
         case nrrdSpaceLeftPosteriorSuperiorTime:
-            return {{-1, -1, 1}, name + " -> RAS"};
+            return {{-1, -1, 1}, name + " -> RAS", {}};
         // Teem (nrrdEnums.h): scanner-xyz coincides with left-posterior-superior for a patient
         // lying in the usual position.
         case nrrdSpaceScannerXYZ:
         case nrrdSpaceScannerXYZTime:
-            return {{-1, -1, 1}, name + ", taken as left-posterior-superior -> RAS"};
+            return {{-1, -1, 1},
+                    name + ", taken as left-posterior-superior -> RAS",
+                    "taken as left-posterior-superior (a patient lying head first and supine)"};
         case nrrdSpace3DLeftHanded:
         case nrrdSpace3DLeftHandedTime:
-            return {{-1, 1, 1}, name + ", x flipped -> RAS"};
+            return {{-1, 1, 1}, name + ", x flipped -> RAS", "x flipped, then taken as RAS"};
         case nrrdSpaceRightDown:
-            return {{1, -1, 1}, name + ", y flipped -> RAS"};
+            return {{1, -1, 1}, name + ", y flipped -> RAS", "y flipped, then taken as RAS"};
         case nrrdSpaceRightUp:
         case nrrdSpace3DRightHanded:
         case nrrdSpace3DRightHandedTime:
-            return {{1, 1, 1}, name + ", taken as RAS"};
+            return {{1, 1, 1}, name + ", taken as RAS", "taken as RAS"};
         default:
-            return {{1, 1, 1}, "unnamed space, taken as RAS"};
+            return {{1, 1, 1}, "unnamed space, taken as RAS", "taken as RAS"};
     }
 }
 
@@ -505,11 +509,21 @@ std::expected<Layout, std::string> interpret(const std::string& path, const Nrrd
             other.insert(other.begin(), 0u);
         }
     }
+    if (has_space && spatial.empty())
+        return fail(fmt::format(
+            "it has a space ({}) but no axis has a vector in \"space directions\" (missing, or "
+            "all \"none\"): its orientation is unknown",
+            n->space == nrrdSpaceUnknown
+                ? fmt::format("\"space dimension\" {}", n->spaceDim)
+                : fmt::format("\"space: {}\"", airEnumStr(nrrdSpace, n->space))));
     if (spatial.size() < 2 || spatial.size() > 3 || other.size() > 1)
         return fail(fmt::format(
             "{} spatial and {} other axes ({}); expected 3 spatial axes (or 2 for one slice) and "
-            "at most one component axis",
-            spatial.size(), other.size(), axis_sizes(n)));
+            "at most one component axis{}",
+            spatial.size(), other.size(), axis_sizes(n),
+            has_space ? " (with a \"space\", the spatial axes are those given a vector in "
+                        "\"space directions\")"
+                      : ""));
 
     h.spatial_ndim = static_cast<int>(spatial.size());
     for (std::size_t k = 0; k < spatial.size(); ++k) {
@@ -590,6 +604,20 @@ std::expected<Layout, std::string> interpret(const std::string& path, const Nrrd
         m[3] = glm::dvec4(origin, 1.0);
         h.transform_source = fmt::format("space directions ({}){}", s2r.description,
                                          origin_known ? "" : ", no space origin");
+        if (!s2r.assumption.empty()) {
+            h.warnings.push_back(
+                n->space == nrrdSpaceUnknown
+                    ? fmt::format("{}: \"space dimension\" {} without a named \"space\": its "
+                                  "axes are {} (left and right may be swapped)",
+                                  path, n->spaceDim, s2r.assumption)
+                    : fmt::format("{}: space \"{}\" is not an anatomical space: {} (left and "
+                                  "right may be swapped)",
+                                  path, airEnumStr(nrrdSpace, n->space), s2r.assumption));
+        }
+        if (!origin_known) {
+            h.warnings.push_back(fmt::format(
+                "{}: no \"space origin\": the first voxel is placed at the world origin", path));
+        }
 
         // Measurement frame: copied as stored (see the top of the file), then to RAS:
         // M_ras = diag(flip) * M_file.
@@ -638,6 +666,10 @@ std::expected<Layout, std::string> interpret(const std::string& path, const Nrrd
         }
         h.transform_source = any ? "axis spacings (no space; identity orientation)"
                                  : "none (no space or spacings; unit voxels)";
+        h.warnings.push_back(fmt::format(
+            "{}: no \"space\" and no \"space directions\": the file has no orientation; placed "
+            "by {}, the axes taken as RAS (left and right may be swapped)",
+            path, any ? "its axis spacings" : "1 mm voxels (it has no spacings either)"));
     }
     h.voxel_to_world = m;
     bool finite = true;

@@ -33,7 +33,7 @@ using ProgressFn = std::function<void(double fraction)>;
 
 struct VolumeHeader {
     std::string path;
-    std::string format;    // "NIfTI-1", "NIfTI-2", "NRRD"
+    std::string format;    // "NIfTI-1", "NIfTI-2", "ANALYZE 7.5" (a .hdr/.img pair), "NRRD"
     std::string datatype;  // "uint8", "int16", "uint16", "int32", "float32", "float64", ...
     std::array<std::int64_t, 3> dims{1, 1, 1};  // spatial axes x y z (i j k)
     /// Values per voxel: NIfTI dims t*u (4-D series, 5-D vectors), NRRD's non-spatial axis.
@@ -54,6 +54,10 @@ struct VolumeHeader {
     double scl_slope = 1.0, scl_inter = 0.0;  // applied to the data (NIfTI; 1 and 0 for NRRD)
     /// The bytes of raw data the header promises (voxels x components x bytes per value).
     std::uint64_t data_bytes = 0;
+    /// What the reader had to assume to place the volume (no orientation in the file, a field
+    /// the standard says to read one way when it holds another, ...): loadable, but to be told.
+    /// Each starts with the file name; the loader passes them on as load warnings.
+    std::vector<std::string> warnings;
 
     std::uint64_t voxels() const {
         return static_cast<std::uint64_t>(dims[0]) * static_cast<std::uint64_t>(dims[1]) *

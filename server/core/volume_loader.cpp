@@ -45,6 +45,11 @@ bool is_identity(const glm::dmat3& m) {
     return true;
 }
 
+/// The reader's warnings about a file (no orientation, fields it had to assume), passed on.
+void take_warnings(const VolumeHeader& h, LoadReport& report) {
+    report.warnings.insert(report.warnings.end(), h.warnings.begin(), h.warnings.end());
+}
+
 Grid grid_of(const VolumeHeader& h) {
     Grid g;
     g.dims = {static_cast<int>(h.dims[0]), static_cast<int>(h.dims[1]),
@@ -100,6 +105,7 @@ std::expected<std::vector<unsigned char>, std::string> read_mask(const std::stri
     if (!m)
         return std::unexpected(m.error());
     const auto& h = m->header;
+    take_warnings(h, report);
     if (h.components != 1) {
         return std::unexpected(fmt::format("{}: a mask must be one 3-D volume, this has {} volumes",
                                            path, h.components));
@@ -311,6 +317,7 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
         how = interpret_tensor_header(h, s.layout, s.frame);
         if (!how)
             return std::unexpected(how.error());
+        take_warnings(h, report);
         out.grid = grid_of(h);
         const glm::dmat3 m = frame_to_world(h.voxel_to_world, how->frame,
                                             h.measurement_frame.value_or(glm::dmat3(1.0)));
@@ -382,6 +389,7 @@ std::expected<TensorVolume, std::string> load_tensor_volume(const TensorSource& 
             return std::unexpected(raw.error());
         read_progress(1.0);
         const auto& h = raw->header;
+        take_warnings(h, report);
         if (static_cast<std::size_t>(h.components) != table->bvals.size()) {
             return std::unexpected(fmt::format("{}: {} volumes, but {} and {} list {} gradients",
                                                s.dwi, h.components, s.bval, s.bvec,
@@ -450,6 +458,7 @@ std::expected<ScalarVolume, std::string> load_scalar_volume(const std::string& p
     if (!raw)
         return std::unexpected(raw.error());
     read_progress(1.0);
+    take_warnings(raw->header, report);
     ScalarVolume v;
     v.grid = grid_of(raw->header);
     v.values = std::move(raw->data);

@@ -75,7 +75,7 @@ using StageProgress = std::function<void(std::string_view stage, double fraction
 
 struct LoadReport {
     std::vector<std::string> notes;       // what was decided (layout, frame, fit)
-    std::vector<std::string> warnings;    // suspicious but loadable
+    std::vector<std::string> warnings;    // suspicious but loadable (the readers' included)
     std::uint64_t non_finite_voxels = 0;  // loaded, counted, made empty space
 };
 

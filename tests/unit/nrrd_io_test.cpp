@@ -100,6 +100,7 @@ TEST_F(NrrdIo, ScalarRoundTrip) {
         }
         EXPECT_DOUBLE_EQ(back->header.voxel_mm.z, glm::length(glm::dvec3(0.01, -0.02, 3.3)));
         EXPECT_NE(back->header.transform_source.find("right-anterior-superior"), std::string::npos);
+        EXPECT_TRUE(back->header.warnings.empty()) << back->header.warnings.front();
     }
     EXPECT_TRUE(fs::exists(path("scalar.raw")));  // the .nhdr's data file
 }
@@ -454,6 +455,104 @@ TEST_F(NrrdIo, DetachedDataTooShort) {
                "data file: d.raw\n");
     auto h = read_nrrd_header(p, {});
     EXPECT_NRRD_ERROR(h, p, "data file \"d.raw\" holds only 7 bytes");
+}
+
+// ----- orientation fields missing or not anatomical (issue 15) --------------------------------
+
+/// The warning among `w` that contains `part`, or "".
+std::string warning_with(const std::vector<std::string>& w, const std::string& part) {
+    for (const auto& x : w) {
+        if (x.find(part) != std::string::npos)
+            return x;
+    }
+    return {};
+}
+
+// Expects a warning that names the file and says `phrase`.
+#define EXPECT_NRRD_WARNING(header, file, phrase)                                   \
+    do {                                                                            \
+        const std::string w_ = warning_with((header).warnings, phrase);             \
+        EXPECT_FALSE(w_.empty()) << "no warning with \"" << (phrase) << "\" among " \
+                                 << (header).warnings.size();                       \
+        EXPECT_EQ(w_.rfind(std::string(file) + ": ", 0), 0u) << w_;                 \
+    } while (0)
+
+const std::string kEightBytes = "\n" + std::string(8, '\x01');
+const std::string kGrid = "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n";
+
+TEST_F(NrrdIo, NoSpaceIsAWarningOfNoOrientation) {
+    const std::string spaced = path("spacings.nrrd"), bare = path("bare.nrrd");
+    write_file(spaced, kGrid + "spacings: 0.5 2 3\n" + kEightBytes);
+    write_file(bare, kGrid + kEightBytes);
+    auto s = read_nrrd_volume(spaced, {});
+    ASSERT_TRUE(s) << s.error();
+    EXPECT_EQ(s->header.voxel_to_world[2][2], 3.0);
+    EXPECT_NRRD_WARNING(s->header, spaced, "no \"space\" and no \"space directions\"");
+    EXPECT_NRRD_WARNING(s->header, spaced, "no orientation");
+    EXPECT_NRRD_WARNING(s->header, spaced, "axis spacings");
+    auto b = read_nrrd_header(bare, {});
+    ASSERT_TRUE(b) << b.error();
+    EXPECT_NRRD_WARNING(*b, bare, "no orientation");
+    EXPECT_NRRD_WARNING(*b, bare, "1 mm voxels");
+}
+
+TEST_F(NrrdIo, SpaceDimensionWithoutANamedSpaceIsAWarning) {
+    const std::string p = path("unnamed.nrrd");
+    write_file(p, kGrid +
+                      "space dimension: 3\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n"
+                      "space origin: (0,0,0)\n" +
+                      kEightBytes);
+    auto h = read_nrrd_header(p, {});
+    ASSERT_TRUE(h) << h.error();
+    EXPECT_NRRD_WARNING(*h, p, "\"space dimension\" 3 without a named \"space\"");
+    EXPECT_NRRD_WARNING(*h, p, "taken as RAS");
+}
+
+TEST_F(NrrdIo, NonAnatomicalSpaceIsAWarning) {
+    for (const std::string space : {"3D-right-handed", "3D-left-handed", "scanner-xyz"}) {
+        SCOPED_TRACE(space);
+        const std::string p = path(space + ".nrrd");
+        write_file(p, kGrid + "space: " + space +
+                          "\nspace directions: (1,0,0) (0,1,0) (0,0,1)\nspace origin: (0,0,0)\n" +
+                          kEightBytes);
+        auto h = read_nrrd_header(p, {});
+        ASSERT_TRUE(h) << h.error();
+        EXPECT_NRRD_WARNING(*h, p, "space \"" + space + "\" is not an anatomical space");
+    }
+    // The anatomical ones are not.
+    const std::string lps = path("lps.nrrd");
+    write_file(lps, kGrid +
+                        "space: LPS\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n"
+                        "space origin: (0,0,0)\n" +
+                        kEightBytes);
+    auto h = read_nrrd_header(lps, {});
+    ASSERT_TRUE(h) << h.error();
+    EXPECT_TRUE(h->warnings.empty()) << h->warnings.front();
+}
+
+TEST_F(NrrdIo, MissingSpaceOriginIsAWarning) {
+    const std::string p = path("no_origin.nrrd");
+    write_file(p, kGrid + "space: RAS\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n" + kEightBytes);
+    auto h = read_nrrd_header(p, {});
+    ASSERT_TRUE(h) << h.error();
+    EXPECT_EQ(h->voxel_to_world[3], glm::dvec4(0, 0, 0, 1));
+    EXPECT_NRRD_WARNING(*h, p, "no \"space origin\"");
+}
+
+TEST_F(NrrdIo, UnknownSpaceIsRefused) {
+    const std::string p = path("sideways.nrrd");
+    write_file(
+        p, kGrid + "space: sideways\nspace directions: (1,0,0) (0,1,0) (0,0,1)\n" + kEightBytes);
+    auto h = read_nrrd_header(p, {});
+    EXPECT_NRRD_ERROR(h, p, "space");
+    EXPECT_NE(h.error().find("sideways"), std::string::npos) << h.error();
+}
+
+TEST_F(NrrdIo, SpaceWithoutSpaceDirectionsIsRefused) {
+    const std::string p = path("no_directions.nrrd");
+    write_file(p, kGrid + "space: RAS\nspace origin: (0,0,0)\n" + kEightBytes);
+    auto h = read_nrrd_header(p, {});
+    EXPECT_NRRD_ERROR(h, p, "space directions");
 }
 
 }  // namespace

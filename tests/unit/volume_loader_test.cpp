@@ -1028,6 +1028,51 @@ TEST_F(VolumeLoader, TensorFileWithFiveVolumesIsRefused) {
     }
 }
 
+TEST_F(VolumeLoader, HeaderWarningsReachTheLoadReport) {
+    // No orientation: qform_code and sform_code 0. Loadable, but the load says so.
+    NiftiWriteOptions none;
+    none.sform_code = 0;
+    none.qform_code = 0;
+    const std::string mri = nifti(
+        "mri.nii", raw_volume({5, 4, 3}, 1, glm::dmat4(1.0), std::vector<float>(60, 1)), none);
+    LoadReport report;
+    auto v = load_scalar_volume(mri, {}, {}, report);
+    ASSERT_TRUE(v) << v.error();
+    ASSERT_EQ(report.warnings.size(), 1u);
+    EXPECT_THAT(report.warnings[0], AllOf(HasSubstr(mri + ": "), HasSubstr("no orientation"),
+                                          HasSubstr("qform_code and sform_code are both 0")));
+
+    // Tensors in an ANALYZE 7.5 pair, with an unoriented mask.
+    const Field f;
+    NiftiWriteOptions analyze;
+    analyze.analyze = true;
+    const std::string tensors =
+        nifti("dt.hdr", raw_volume(f.dims, 6, f.a, mrtrix_order(f.truth)), analyze);
+    const std::string mask =
+        nifti("mask.nii", raw_volume(f.dims, 1, f.a, std::vector<float>(f.voxels(), 1.0f)), none);
+    TensorSource s;
+    s.tensor = tensors;
+    s.layout = TensorLayout::mrtrix;
+    s.mask = mask;
+    auto t = load(s);
+    ASSERT_TRUE(t) << t.error();
+    EXPECT_THAT(report_.warnings,
+                ::testing::Contains(AllOf(HasSubstr(tensors + ": "), HasSubstr("ANALYZE 7.5"),
+                                          HasSubstr("no orientation"))));
+    EXPECT_THAT(report_.warnings,
+                ::testing::Contains(AllOf(HasSubstr(mask + ": "), HasSubstr("both 0"))));
+
+    // A corrupted magic is no warning but a refusal, through the loader too.
+    const std::string flipped = small_scalar("flipped.nii");
+    auto bytes = read_bytes(flipped);
+    std::memcpy(&bytes[344], "n+\0\0", 4);
+    write_bytes(flipped, bytes);
+    LoadReport r2;
+    auto bad = load_scalar_volume(flipped, {}, {}, r2);
+    ASSERT_FALSE(bad);
+    EXPECT_THAT(bad.error(), AllOf(HasSubstr(flipped), HasSubstr("magic \"n+\\x00\\x00\"")));
+}
+
 TEST_F(VolumeLoader, NonFiniteTensorVoxelsBecomeZeroAndAreCounted) {
     const Field f;
     const std::size_t n = f.voxels();
