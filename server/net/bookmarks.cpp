@@ -10,14 +10,18 @@
 #include <exception>
 #include <filesystem>
 #include <future>
+#include <iterator>
 #include <limits>
 #include <mutex>
 #include <string_view>
 #include <system_error>
 #include <thread>
+#include <type_traits>
+#include <unordered_map>
 #include <utility>
 
 #include "core/log.hpp"
+#include "net/rate_limit.hpp"
 
 namespace tc {
 namespace {
@@ -45,6 +49,9 @@ constexpr const char* kMigrations[] = {
     "CREATE INDEX bookmarks_by_session ON bookmarks (session, created_at_ms);"
     "CREATE INDEX bookmarks_by_dataset ON bookmarks (dataset, created_at_ms);"
     "PRAGMA user_version = 1;",
+    // 1 -> 2: the per-user quota counts a user's bookmarks at every save.
+    "CREATE INDEX bookmarks_by_creator ON bookmarks (created_by);"
+    "PRAGMA user_version = 2;",
 };
 constexpr std::int64_t kSchemaVersion = std::size(kMigrations);
 
@@ -102,6 +109,22 @@ std::int64_t now_ms() {
         .count();
 }
 
+/// Users' save rates kept in memory before the full buckets (the same as none) are dropped.
+constexpr std::size_t kMaxRateBuckets = 4096;
+
+BookmarkError storage_error(std::string message) {
+    return BookmarkError{BookmarkErrorKind::storage, std::move(message), {}};
+}
+
+/// A job's error from an exception's text: a storage error for a save.
+template <class E>
+E error_from(std::string message) {
+    if constexpr (std::is_same_v<E, BookmarkError>)
+        return storage_error(std::move(message));
+    else
+        return message;
+}
+
 std::expected<void, std::string> validate(const Bookmark& b) {
     if (b.name.empty())
         return std::unexpected(std::string("bookmark name is empty"));
@@ -122,9 +145,20 @@ std::expected<void, std::string> validate(const Bookmark& b) {
 
 struct BookmarkStore::Impl {
     std::string path;
+    BookmarkLimits limits;
     Db db;  // declared before the statements, so that they are finalized first
     Stmt begin, commit, rollback, insert, select_id, delete_id, integrity;
     Stmt list_all, list_session, list_dataset, list_both;
+    Stmt count_user, count_session;
+
+    /// The users' save rates (BookmarkLimits::rate_per_s), taken on the callers' threads.
+    std::mutex rate_mutex;
+    std::unordered_map<std::string, TokenBucket> rates;
+
+    /// Set (on the store thread) once the file at `path` is no longer the one the connection
+    /// writes: every later save is refused with `gone_message`.
+    bool file_gone = false;
+    std::string gone_message;
 
     mutable std::mutex mutex;
     std::condition_variable wake;
@@ -211,6 +245,10 @@ struct BookmarkStore::Impl {
             log_warn("bookmark store {}: journal_mode is {}, not wal", path, got);
         if (auto ok = exec_script("PRAGMA synchronous = FULL", "cannot set synchronous=FULL"); !ok)
             return ok;
+        if (limits.max_db_bytes > 0) {
+            if (auto ok = cap_size(); !ok)
+                return ok;
+        }
         // Create or migrate under a write lock, so that two processes opening one new file do
         // not both create the schema.
         if (auto ok = exec_script("BEGIN IMMEDIATE", "cannot begin the schema transaction"); !ok)
@@ -221,6 +259,25 @@ struct BookmarkStore::Impl {
         if (!ok && !sqlite3_get_autocommit(db.get()))
             sqlite3_exec(db.get(), "ROLLBACK", nullptr, nullptr, nullptr);  // keep the first error
         return ok;
+    }
+
+    /// PRAGMA max_page_count from BookmarkLimits::max_db_bytes (per connection, not stored).
+    std::expected<void, std::string> cap_size() {
+        auto page = query_int("PRAGMA page_size");
+        if (!page)
+            return std::unexpected(page.error());
+        const auto pages = std::max<std::uint64_t>(
+            1, limits.max_db_bytes / static_cast<std::uint64_t>(std::max<std::int64_t>(*page, 1)));
+        const std::string sql = fmt::format("PRAGMA max_page_count = {}", pages);
+        auto got = query_int(sql.c_str());
+        if (!got)
+            return std::unexpected(got.error());
+        if (static_cast<std::uint64_t>(*got) > pages)
+            log_warn(
+                "bookmark store {}: the database has {} pages of {} bytes, more than the cap "
+                "of {} bytes: saves that need a new page fail as on a full disk",
+                path, *got, *page, limits.max_db_bytes);
+        return {};
     }
 
     std::expected<void, std::string> check_identity() {
@@ -268,8 +325,8 @@ struct BookmarkStore::Impl {
                 fmt::format("cannot migrate the schema from version {} to {}", v, v + 1);
             if (auto ok = exec_script(kMigrations[v], what); !ok)
                 return ok;
-            log_info("bookmark store {}: schema version {} {}", path, v + 1,
-                     v == 0 ? "created" : "migrated to");
+            log_info("bookmark store {}: schema {} version {}", path,
+                     v == 0 ? "created at" : "migrated to", v + 1);
         }
         return {};
     }
@@ -290,6 +347,9 @@ struct BookmarkStore::Impl {
             {&list_session, kColumns + ("WHERE session = ?2 " + order)},
             {&list_dataset, kColumns + ("WHERE dataset = ?3 " + order)},
             {&list_both, kColumns + ("WHERE session = ?2 AND dataset = ?3 " + order)},
+            // Index-only counts (bookmarks_by_creator, bookmarks_by_session).
+            {&count_user, "SELECT count(*) FROM bookmarks WHERE created_by = ?1"},
+            {&count_session, "SELECT count(*) FROM bookmarks WHERE session = ?1"},
         };
         for (const auto& [stmt, sql] : all) {
             auto s = prepare(sql);
@@ -300,26 +360,128 @@ struct BookmarkStore::Impl {
         return {};
     }
 
+    /// Notices, once, that the file at `path` is no longer the one this connection writes
+    /// (removed, or another file renamed over it): what it writes from then on would be lost at
+    /// the next start, so saves are refused from then on, and what it holds is first copied to
+    /// PATH.rescued-<unix ms>. One stat(2) (SQLITE_FCNTL_HAS_MOVED); nothing for ":memory:".
+    void check_file() {
+        if (file_gone)
+            return;
+        int moved = 0;
+        if (sqlite3_file_control(db.get(), "main", SQLITE_FCNTL_HAS_MOVED, &moved) != SQLITE_OK ||
+            moved == 0)
+            return;
+        file_gone = true;
+        const std::string rescue = fmt::format("{}.rescued-{}", path, now_ms());
+        gone_message = fmt::format(
+            "bookmark store {}: the database file was removed or replaced while the server ran; "
+            "saves are refused until the server restarts ({})",
+            path, rescue_to(rescue));
+        log_error("{}", gone_message);
+        // The WAL still has its name, PATH-wal, and sqlite does not checkpoint a moved file at
+        // close: left as it is, its frames would be replayed into whatever file is at PATH at
+        // the next start (a new empty one, or the replacement), mixing two databases. Emptied
+        // into the file this connection has open, it is harmless.
+        sqlite3_stmt* raw = nullptr;
+        if (sqlite3_prepare_v2(db.get(), "PRAGMA wal_checkpoint(TRUNCATE)", -1, &raw, nullptr) ==
+            SQLITE_OK) {
+            Stmt ckpt(raw);
+            const int rc = sqlite3_step(ckpt.get());
+            if (rc != SQLITE_ROW && rc != SQLITE_DONE)
+                log_error("{}", fail("cannot empty the WAL of the removed file"));
+            else if (rc == SQLITE_ROW && sqlite3_column_int(ckpt.get(), 0) != 0)
+                log_error(
+                    "bookmark store {}: the WAL of the removed file could not be emptied "
+                    "(busy); remove {}-wal before the next start",
+                    path, path);
+        }
+    }
+
+    /// Copies the database as this connection sees it to a new file `to` (VACUUM INTO, which
+    /// never overwrites); says what it did.
+    std::string rescue_to(const std::string& to) {
+        std::error_code ec;
+        const std::filesystem::path parent = std::filesystem::path(to).parent_path();
+        if (!parent.empty())
+            std::filesystem::create_directories(parent, ec);
+        auto s = prepare("VACUUM INTO ?1");
+        if (!s)
+            return fmt::format("copying its bookmarks to {} failed: {}", to, s.error());
+        if (auto ok = bind_text(s->get(), 1, to); !ok)
+            return fmt::format("copying its bookmarks to {} failed: {}", to, ok.error());
+        if (auto ok = exec(s->get(), "cannot copy the database"); !ok)
+            return fmt::format("copying its bookmarks to {} failed: {}", to, ok.error());
+        return fmt::format("the bookmarks it held were copied to {}", to);
+    }
+
+    /// count(*) of `s` with ?1 bound to `key`.
+    std::expected<std::int64_t, std::string> count(sqlite3_stmt* s, const std::string& key) {
+        StmtUse use(s);
+        if (auto ok = bind_text(s, 1, key); !ok)
+            return std::unexpected(ok.error());
+        if (sqlite3_step(s) != SQLITE_ROW)
+            return std::unexpected(fail("cannot count bookmarks"));
+        return sqlite3_column_int64(s, 0);
+    }
+
+    /// The per-user and per-session quotas, inside the save's transaction.
+    std::expected<void, BookmarkError> check_quota(const Bookmark& b) {
+        const struct {
+            std::size_t limit;
+            sqlite3_stmt* stmt;
+            const std::string& key;
+            const char* of;
+            const char* option;
+        } quotas[] = {
+            {limits.per_user, count_user.get(), b.created_by, "user", "bookmarks-per-user"},
+            {limits.per_session, count_session.get(), b.session, "session",
+             "bookmarks-per-session"},
+        };
+        for (const auto& q : quotas) {
+            if (q.limit == 0)
+                continue;
+            auto n = count(q.stmt, q.key);
+            if (!n)
+                return std::unexpected(storage_error(n.error()));
+            if (static_cast<std::uint64_t>(*n) >= q.limit)
+                return std::unexpected(BookmarkError{
+                    BookmarkErrorKind::limit,
+                    fmt::format("{} \"{}\" has {} bookmarks, the server's limit per {} ({} {})",
+                                q.of, q.key, *n, q.of, q.option, q.limit),
+                    {}});
+        }
+        return {};
+    }
+
     // The jobs, on the store thread.
 
-    std::expected<Bookmark, std::string> do_save(Bookmark b) {
+    std::expected<Bookmark, BookmarkError> do_save(Bookmark b) {
         if (auto ok = validate(b); !ok)
-            return std::unexpected(ok.error());
+            return std::unexpected(BookmarkError{BookmarkErrorKind::invalid, ok.error(), {}});
+        check_file();
+        if (file_gone)
+            return std::unexpected(storage_error(gone_message));
         if (b.created_at_ms == 0)
             b.created_at_ms = now_ms();
         if (auto ok = exec(begin.get(), "cannot begin the transaction"); !ok)
-            return std::unexpected(ok.error());
-        auto ok = insert_row(b);
-        if (ok)
-            ok = exec(commit.get(), "cannot commit");
+            return std::unexpected(storage_error(ok.error()));
+        auto ok = check_quota(b);
+        if (ok) {
+            if (auto inserted = insert_row(b); !inserted)
+                ok = std::unexpected(storage_error(inserted.error()));
+        }
+        if (ok) {
+            if (auto committed = exec(commit.get(), "cannot commit"); !committed)
+                ok = std::unexpected(storage_error(committed.error()));
+        }
         if (!ok) {
             // A failed COMMIT may leave the transaction open (SQLITE_BUSY), or sqlite may have
-            // rolled it back already.
+            // rolled it back already (SQLITE_FULL, an I/O error).
             if (!sqlite3_get_autocommit(db.get())) {
                 if (auto rolled = exec(rollback.get(), "cannot roll back"); !rolled)
                     log_error("{}", rolled.error());
             }
-            return std::unexpected(ok.error());
+            return std::unexpected(std::move(ok.error()));
         }
         return b;
     }
@@ -340,6 +502,7 @@ struct BookmarkStore::Impl {
     }
 
     std::expected<std::vector<Bookmark>, std::string> do_list(const BookmarkQuery& q) {
+        check_file();  // reads go on from the file the connection has open
         sqlite3_stmt* s = q.session && q.dataset ? list_both.get()
                           : q.session            ? list_session.get()
                           : q.dataset            ? list_dataset.get()
@@ -367,6 +530,7 @@ struct BookmarkStore::Impl {
     }
 
     std::expected<std::optional<Bookmark>, std::string> do_get(std::int64_t id) {
+        check_file();
         sqlite3_stmt* s = select_id.get();
         StmtUse use(s);
         if (auto ok = bind_int(s, 1, id); !ok)
@@ -380,6 +544,9 @@ struct BookmarkStore::Impl {
     }
 
     std::expected<bool, std::string> do_remove(std::int64_t id) {
+        check_file();
+        if (file_gone)
+            return std::unexpected(gone_message);
         sqlite3_stmt* s = delete_id.get();
         StmtUse use(s);
         if (auto ok = bind_int(s, 1, id); !ok)
@@ -407,12 +574,15 @@ struct BookmarkStore::Impl {
     /// Runs `f`, turning an exception (only std::bad_alloc is expected) into an error.
     template <class F>
     auto guarded(F&& f) -> decltype(f()) {
+        using E = typename decltype(f())::error_type;
         try {
             return f();
         } catch (const std::exception& e) {
-            return std::unexpected(fmt::format("bookmark store {}: {}", path, e.what()));
+            return std::unexpected(
+                error_from<E>(fmt::format("bookmark store {}: {}", path, e.what())));
         } catch (...) {
-            return std::unexpected(fmt::format("bookmark store {}: unknown exception", path));
+            return std::unexpected(
+                error_from<E>(fmt::format("bookmark store {}: unknown exception", path)));
         }
     }
 
@@ -436,8 +606,17 @@ struct BookmarkStore::Impl {
             {
                 std::unique_lock lock(mutex);
                 wake.wait(lock, [&] { return stopping || !jobs.empty(); });
-                if (jobs.empty())
-                    return;  // stopping, and everything queued has run
+                if (jobs.empty()) {
+                    // Stopping, and everything queued has run. A file removed since the last
+                    // job is noticed (and its contents rescued) before the connection closes.
+                    lock.unlock();
+                    try {
+                        check_file();
+                    } catch (...) {
+                        log_error("bookmark store {}: checking the file at close threw", path);
+                    }
+                    return;
+                }
                 job = std::move(jobs.front());
                 jobs.pop_front();
             }
@@ -468,12 +647,17 @@ BookmarkStore::~BookmarkStore() {
 }
 
 std::expected<std::unique_ptr<BookmarkStore>, std::string> BookmarkStore::open(
-    const std::string& path) {
+    const std::string& path, BookmarkLimits limits) {
     if (path.empty())
         return std::unexpected(std::string("bookmark store: no path given"));
+    if (!(limits.rate_per_s >= 0) || !(limits.burst >= 0))
+        return std::unexpected(
+            fmt::format("bookmark store {}: the save rate ({}) and burst ({}) must not be negative",
+                        path, limits.rate_per_s, limits.burst));
     try {
         auto impl = std::make_unique<Impl>();
         impl->path = path;
+        impl->limits = limits;
         if (path != ":memory:") {
             const std::filesystem::path parent = std::filesystem::path(path).parent_path();
             std::error_code ec;
@@ -507,6 +691,36 @@ const std::string& BookmarkStore::path() const {
     return impl_->path;
 }
 
+const BookmarkLimits& BookmarkStore::limits() const {
+    return impl_->limits;
+}
+
+std::optional<BookmarkError> BookmarkStore::take_rate(const std::string& user) {
+    const BookmarkLimits& l = impl_->limits;
+    if (l.rate_per_s <= 0)
+        return std::nullopt;
+    const double burst = std::max(l.burst, 1.0);
+    const auto now = TokenBucket::Clock::now();
+    std::lock_guard lock(impl_->rate_mutex);
+    auto& rates = impl_->rates;
+    if (rates.size() >= kMaxRateBuckets && !rates.contains(user)) {
+        // A full bucket is the same as none.
+        for (auto it = rates.begin(); it != rates.end();)
+            it = it->second.available(now) >= burst ? rates.erase(it) : std::next(it);
+    }
+    auto it = rates.try_emplace(user, l.rate_per_s, burst, now).first;
+    if (it->second.try_take(now))
+        return std::nullopt;
+    const auto wait = std::chrono::ceil<std::chrono::milliseconds>(it->second.time_until(now));
+    return BookmarkError{
+        BookmarkErrorKind::rate,
+        fmt::format("user \"{}\" saves bookmarks faster than the server's limit of {:g} a "
+                    "second, {:g} at once (bookmark-rate {:g}, bookmark-burst {:g}); the next save "
+                    "is allowed in {:.1f} s",
+                    user, l.rate_per_s, burst, l.rate_per_s, burst, wait.count() / 1000.0),
+        wait};
+}
+
 std::size_t BookmarkStore::queued() const {
     std::lock_guard lock(impl_->mutex);
     return impl_->jobs.size();
@@ -522,6 +736,14 @@ void BookmarkStore::post(std::function<void()> job) {
 
 void BookmarkStore::save(Bookmark b, SaveDone done) {
     Impl* p = impl_.get();
+    if (auto refused = take_rate(b.created_by)) {
+        // Answered on the store thread like any other result, in queue order; nothing is
+        // written.
+        post([p, e = std::move(*refused), done = std::move(done)]() mutable {
+            p->deliver("save", done, std::expected<Bookmark, BookmarkError>(std::unexpected(e)));
+        });
+        return;
+    }
     post([p, b = std::move(b), done = std::move(done)]() mutable {
         p->deliver("save", done, p->guarded([&] { return p->do_save(std::move(b)); }));
     });
@@ -558,9 +780,11 @@ R BookmarkStore::run_sync(std::function<R()> work) {
     return ready.get();
 }
 
-std::expected<Bookmark, std::string> BookmarkStore::save_sync(Bookmark b) {
+std::expected<Bookmark, BookmarkError> BookmarkStore::save_sync(Bookmark b) {
     Impl* p = impl_.get();
-    return run_sync<std::expected<Bookmark, std::string>>(
+    if (auto refused = take_rate(b.created_by))
+        return std::unexpected(std::move(*refused));
+    return run_sync<std::expected<Bookmark, BookmarkError>>(
         [p, &b] { return p->guarded([&] { return p->do_save(std::move(b)); }); });
 }
 

@@ -660,14 +660,27 @@ std::expected<void, ProtocolError> Review::save_bookmark(ParticipantId id,
         Lock l(self->mutex_);
         Participant* who = self->find_locked(id);
         if (!r) {
-            log_error("session {}: saving a bookmark failed: {}", self->id_, r.error());
-            if (who) {
-                json e = protocol::to_json(ProtocolError{ErrorCode::storage_failed,
-                                                         "saving the bookmark failed: " + r.error(),
-                                                         seq,
-                                                         {}});
-                self->send_to(*who, text_of(e));
+            ProtocolError e{ErrorCode::storage_failed, r.error().message, seq, {}};
+            switch (r.error().kind) {
+                case BookmarkErrorKind::rate:  // a flood would flood the log too
+                    e.code = ErrorCode::rate_limited;
+                    log_debug("session {}: bookmark refused: {}", self->id_, e.message);
+                    break;
+                case BookmarkErrorKind::limit:
+                    e.code = ErrorCode::limit_reached;
+                    log_info("session {}: bookmark refused: {}", self->id_, e.message);
+                    break;
+                case BookmarkErrorKind::invalid:
+                    e.code = ErrorCode::bad_field;
+                    log_warn("session {}: bookmark refused: {}", self->id_, e.message);
+                    break;
+                case BookmarkErrorKind::storage:
+                    e.message = "saving the bookmark failed: " + e.message;
+                    log_error("session {}: {}", self->id_, e.message);
+                    break;
             }
+            if (who)
+                self->send_to(*who, text_of(protocol::to_json(e)));
             return;
         }
         json j{{"type", "bookmark"}, {"session", self->id_}, {"bookmark", bookmark_json(*r)}};

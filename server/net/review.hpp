@@ -86,7 +86,8 @@ class Review : public std::enable_shared_from_this<Review> {
   public:
     struct Deps {
         RenderService* renderer = nullptr;
-        BookmarkStore* bookmarks = nullptr;     // null: bookmarks are refused (storage_failed)
+        /// Null: bookmarks are refused (storage_failed). Its BookmarkLimits bound the saves.
+        BookmarkStore* bookmarks = nullptr;
         boost::asio::any_io_executor executor;  // for the review's timers
         std::shared_ptr<DetachedBudget> detached;
         /// Called (with no review lock held) once the review has closed.
@@ -142,6 +143,9 @@ class Review : public std::enable_shared_from_this<Review> {
     std::expected<void, protocol::ProtocolError> remove_annotation(
         ParticipantId id, const protocol::AnnotationRemove& a);
     /// Saves the scene as it is now; the `bookmark` reply goes out once the store committed.
+    /// Any participant may save (viewers too), within the store's BookmarkLimits, per user (the
+    /// token's name) and per session: over the rate `rate_limited`, over a quota
+    /// `limit_reached`, a database fault `storage_failed`; each names the limit or the fault.
     std::expected<void, protocol::ProtocolError> save_bookmark(ParticipantId id,
                                                                const protocol::BookmarkSave& b);
     /// The driver restores a bookmark of this session's dataset (fetched from the store).

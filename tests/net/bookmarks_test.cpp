@@ -1,13 +1,18 @@
 #include "net/bookmarks.hpp"
 
+#include <fcntl.h>
 #include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <poll.h>
 #include <signal.h>
 #include <sqlite3.h>
+#include <sys/ioctl.h>
+#include <sys/mount.h>
 #include <sys/types.h>
 #include <sys/wait.h>
 #include <unistd.h>
+
+#include <linux/fs.h>  // after sys/mount.h, whose MS_ flags it would otherwise redefine
 
 #include <algorithm>
 #include <atomic>
@@ -15,6 +20,7 @@
 #include <chrono>
 #include <climits>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <future>
@@ -43,9 +49,15 @@ void PrintTo(const Bookmark& b, std::ostream* os) {
         << " created_by=" << b.created_by << " created_at_ms=" << b.created_at_ms << "}";
 }
 
+std::ostream& operator<<(std::ostream& os, const BookmarkError& e) {
+    static constexpr const char* kKinds[] = {"invalid", "limit", "rate", "storage"};
+    return os << kKinds[static_cast<int>(e.kind)] << ": " << e.message;
+}
+
 namespace {
 
 namespace fs = std::filesystem;
+using namespace std::chrono_literals;
 
 /// A fresh directory under the system's temporary one, removed with everything in it.
 class TempDir {
@@ -87,8 +99,8 @@ class RawDb {
             ADD_FAILURE() << sql << ": " << (err ? err : "?");
         sqlite3_free(err);
     }
-    /// The first column of every row, joined by newlines.
-    std::string text(const char* sql) {
+    /// Column `col` of every row, joined by newlines.
+    std::string text(const char* sql, int col = 0) {
         sqlite3_stmt* s = nullptr;
         if (sqlite3_prepare_v2(db_, sql, -1, &s, nullptr) != SQLITE_OK) {
             ADD_FAILURE() << sql << ": " << sqlite3_errmsg(db_);
@@ -99,7 +111,7 @@ class RawDb {
         while ((rc = sqlite3_step(s)) == SQLITE_ROW) {
             if (!out.empty())
                 out += '\n';
-            const unsigned char* t = sqlite3_column_text(s, 0);
+            const unsigned char* t = sqlite3_column_text(s, col);
             out += t ? reinterpret_cast<const char*>(t) : "";
         }
         if (rc != SQLITE_DONE)
@@ -231,8 +243,8 @@ TEST(BookmarkStore, AsyncFormsRunCallbacksOnTheStoreThread) {
     ASSERT_TRUE(store);
     const auto caller = std::this_thread::get_id();
 
-    std::promise<std::pair<std::expected<Bookmark, std::string>, std::thread::id>> saved;
-    store->save(make("s", "d", "async"), [&](std::expected<Bookmark, std::string> r) {
+    std::promise<std::pair<std::expected<Bookmark, BookmarkError>, std::thread::id>> saved;
+    store->save(make("s", "d", "async"), [&](std::expected<Bookmark, BookmarkError> r) {
         saved.set_value({std::move(r), std::this_thread::get_id()});
     });
     auto [b, save_thread] = saved.get_future().get();
@@ -338,7 +350,7 @@ TEST(BookmarkStore, PersistsAcrossCloseAndReopen) {
     {
         RawDb raw(path);
         EXPECT_EQ(raw.text("PRAGMA journal_mode"), "wal");
-        EXPECT_EQ(raw.text("PRAGMA user_version"), "1");
+        EXPECT_EQ(raw.text("PRAGMA user_version"), "2");
         EXPECT_EQ(raw.text("PRAGMA application_id"), "1413694029");
     }
     auto store = open_or_fail(path);
@@ -465,7 +477,8 @@ TEST(BookmarkStore, ValidatesSaves) {
     auto refused = [&](Bookmark b, const std::string& word) {
         auto r = store->save_sync(std::move(b));
         ASSERT_FALSE(r) << "saved " << r->name;
-        EXPECT_NE(r.error().find(word), std::string::npos) << r.error();
+        EXPECT_EQ(r.error().kind, BookmarkErrorKind::invalid) << r.error();
+        EXPECT_NE(r.error().message.find(word), std::string::npos) << r.error();
     };
     refused(make("s", "d", ""), "name");
     refused(make("s", "d", std::string(kBookmarkNameMaxBytes + 1, 'n')), "name");
@@ -514,7 +527,7 @@ TEST(BookmarkStore, SyncCallFromACallbackRunsInline) {
     auto store = open_or_fail(":memory:");
     ASSERT_TRUE(store);
     std::promise<std::expected<std::optional<Bookmark>, std::string>> got;
-    store->save(make("s", "d", "inline"), [&](std::expected<Bookmark, std::string> r) {
+    store->save(make("s", "d", "inline"), [&](std::expected<Bookmark, BookmarkError> r) {
         got.set_value(store->get_sync(r ? r->id : -1));  // would deadlock if it queued
     });
     auto g = got.get_future().get();
@@ -543,14 +556,14 @@ TEST(BookmarkStore, ConcurrentSavesGetDistinctIdsAndAllArePresent) {
                     if (r)
                         saved.push_back(*r);
                     else
-                        errors.push_back(r.error());
+                        errors.push_back(r.error().message);
                 } else {
-                    store->save(std::move(b), [&](std::expected<Bookmark, std::string> r) {
+                    store->save(std::move(b), [&](std::expected<Bookmark, BookmarkError> r) {
                         std::lock_guard lock(m);
                         if (r)
                             saved.push_back(*r);
                         else
-                            errors.push_back(r.error());
+                            errors.push_back(r.error().message);
                     });
                 }
             }
@@ -579,6 +592,564 @@ TEST(BookmarkStore, ConcurrentSavesGetDistinctIdsAndAllArePresent) {
         ASSERT_TRUE(mine);
         EXPECT_EQ(mine->size(), std::size_t{kEach});
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Quotas and the save rate (BookmarkLimits).
+
+/// save_sync, failing the test on an error.
+Bookmark saved_or_fail(BookmarkStore& store, Bookmark b) {
+    auto r = store.save_sync(std::move(b));
+    EXPECT_TRUE(r) << r.error();
+    return r ? *r : Bookmark{};
+}
+
+Bookmark by(Bookmark b, std::string user) {
+    b.created_by = std::move(user);
+    return b;
+}
+
+TEST(BookmarkStore, LimitsAreNoneByDefaultAndTheServersAreDocumented) {
+    auto store = open_or_fail(":memory:");
+    ASSERT_TRUE(store);
+    EXPECT_EQ(store->limits().per_user, 0u);
+    EXPECT_EQ(store->limits().per_session, 0u);
+    EXPECT_EQ(store->limits().rate_per_s, 0.0);
+    EXPECT_EQ(store->limits().max_db_bytes, 0u);
+    // README.md and PROTOCOL.md give these (tensorcast-server serve's defaults).
+    const BookmarkLimits d = BookmarkLimits::server_defaults();
+    EXPECT_EQ(d.per_user, 1000u);
+    EXPECT_EQ(d.per_session, 500u);
+    EXPECT_EQ(d.rate_per_s, 1.0);
+    EXPECT_EQ(d.burst, 10.0);
+    EXPECT_EQ(d.max_db_bytes, 0u);
+    BookmarkLimits bad;
+    bad.rate_per_s = -1;
+    auto refused = BookmarkStore::open(":memory:", bad);
+    ASSERT_FALSE(refused);
+    EXPECT_NE(refused.error().find("rate"), std::string::npos) << refused.error();
+}
+
+TEST(BookmarkStore, PerUserQuotaIsCountedFromTheDatabaseAcrossRestarts) {
+    TempDir dir;
+    const std::string path = dir.file("b.db");
+    BookmarkLimits limits;
+    limits.per_user = 3;
+    std::int64_t first = 0;
+    {
+        auto s = BookmarkStore::open(path, limits);
+        ASSERT_TRUE(s) << s.error();
+        auto& store = *s;
+        // Over two sessions: the quota is per user, whatever the session.
+        for (const char* session : {"s1", "s1", "s2"}) {
+            auto b = store->save_sync(make(session, "d", "lee"));
+            ASSERT_TRUE(b) << b.error();
+            if (first == 0)
+                first = b->id;
+        }
+        auto r = store->save_sync(make("s3", "d", "one too many"));
+        ASSERT_FALSE(r);
+        EXPECT_EQ(r.error().kind, BookmarkErrorKind::limit) << r.error();
+        for (const char* word :
+             {"\"dr-lee\"", "has 3 bookmarks", "per user", "bookmarks-per-user 3"})
+            EXPECT_NE(r.error().message.find(word), std::string::npos) << word << ": " << r.error();
+        // Another user is not affected.
+        auto park = store->save_sync(by(make("s3", "d", "park"), "dr-park"));
+        EXPECT_TRUE(park) << park.error();
+        // The async form answers the same, through its callback.
+        std::promise<std::expected<Bookmark, BookmarkError>> got;
+        store->save(make("s3", "d", "async"), [&](auto res) { got.set_value(std::move(res)); });
+        auto a = got.get_future().get();
+        ASSERT_FALSE(a);
+        EXPECT_EQ(a.error().kind, BookmarkErrorKind::limit);
+    }
+    {
+        RawDb raw(path);
+        EXPECT_EQ(raw.text("SELECT count(*) FROM bookmarks WHERE created_by = 'dr-lee'"), "3");
+    }
+    // After a restart the count comes from the database.
+    auto s = BookmarkStore::open(path, limits);
+    ASSERT_TRUE(s) << s.error();
+    auto& store = *s;
+    auto again = store->save_sync(make("s9", "d", "after restart"));
+    ASSERT_FALSE(again);
+    EXPECT_EQ(again.error().kind, BookmarkErrorKind::limit) << again.error();
+    // Removing one makes room for one.
+    ASSERT_EQ(store->remove_sync(first), true);
+    EXPECT_TRUE(store->save_sync(make("s9", "d", "room again")));
+    auto full = store->save_sync(make("s9", "d", "full again"));
+    ASSERT_FALSE(full);
+    EXPECT_EQ(full.error().kind, BookmarkErrorKind::limit);
+}
+
+TEST(BookmarkStore, PerSessionQuotaCountsEveryUser) {
+    BookmarkLimits limits;
+    limits.per_session = 2;
+    auto s = BookmarkStore::open(":memory:", limits);
+    ASSERT_TRUE(s) << s.error();
+    auto& store = *s;
+    ASSERT_TRUE(store->save_sync(make("s1", "d", "a")));
+    ASSERT_TRUE(store->save_sync(by(make("s1", "d", "b"), "dr-park")));
+    auto r = store->save_sync(by(make("s1", "d", "c"), "dr-kim"));
+    ASSERT_FALSE(r);
+    EXPECT_EQ(r.error().kind, BookmarkErrorKind::limit);
+    for (const char* word : {"session \"s1\"", "has 2 bookmarks", "bookmarks-per-session 2"})
+        EXPECT_NE(r.error().message.find(word), std::string::npos) << word << ": " << r.error();
+    EXPECT_TRUE(store->save_sync(by(make("s2", "d", "c"), "dr-kim")));  // another session
+    auto all = store->list_sync({});
+    ASSERT_TRUE(all);
+    EXPECT_EQ(all->size(), 3u);  // the refused one left nothing
+}
+
+TEST(BookmarkStore, SaveRateIsPerUserAndRefusesBeforeAnythingIsWritten) {
+    BookmarkLimits limits;
+    limits.rate_per_s = 1;
+    limits.burst = 3;
+    auto s = BookmarkStore::open(":memory:", limits);
+    ASSERT_TRUE(s) << s.error();
+    auto& store = *s;
+    for (int i = 0; i < 3; ++i)
+        ASSERT_TRUE(store->save_sync(make("s", "d", fmt::format("burst {}", i))));
+    auto r = store->save_sync(make("s", "d", "too fast"));
+    ASSERT_FALSE(r);
+    EXPECT_EQ(r.error().kind, BookmarkErrorKind::rate) << r.error();
+    for (const char* word : {"\"dr-lee\"", "bookmark-rate 1", "bookmark-burst 3", "allowed in"})
+        EXPECT_NE(r.error().message.find(word), std::string::npos) << word << ": " << r.error();
+    EXPECT_GT(r.error().retry_after.count(), 0);
+    EXPECT_LE(r.error().retry_after.count(), 1000);
+    // The async form: refused through the callback, on the store thread.
+    std::promise<std::pair<std::expected<Bookmark, BookmarkError>, std::thread::id>> got;
+    store->save(make("s", "d", "async too fast"), [&](auto res) {
+        got.set_value({std::move(res), std::this_thread::get_id()});
+    });
+    auto [a, thread] = got.get_future().get();
+    ASSERT_FALSE(a);
+    EXPECT_EQ(a.error().kind, BookmarkErrorKind::rate);
+    EXPECT_NE(thread, std::this_thread::get_id());
+    // Per user: another has its own burst.
+    for (int i = 0; i < 3; ++i)
+        EXPECT_TRUE(store->save_sync(by(make("s", "d", fmt::format("park {}", i)), "dr-park")));
+    auto all = store->list_sync({});
+    ASSERT_TRUE(all);
+    EXPECT_EQ(all->size(), 6u);
+    // Once the rate has refilled one, the next is allowed.
+    std::this_thread::sleep_for(r.error().retry_after + 50ms);
+    EXPECT_TRUE(store->save_sync(make("s", "d", "later")));
+}
+
+TEST(BookmarkStore, MigratesAVersion1DatabaseAndCountsThroughIndexes) {
+    TempDir dir;
+    const std::string path = dir.file("v1.db");
+    {
+        RawDb raw(path);
+        raw.exec("PRAGMA journal_mode = WAL");
+        raw.exec(
+            "PRAGMA application_id = 1413694029;"
+            "CREATE TABLE bookmarks (id INTEGER PRIMARY KEY AUTOINCREMENT, session TEXT NOT NULL,"
+            " dataset TEXT NOT NULL, name TEXT NOT NULL, scene_json TEXT NOT NULL,"
+            " created_by TEXT NOT NULL, created_at_ms INTEGER NOT NULL);"
+            "CREATE INDEX bookmarks_by_time ON bookmarks (created_at_ms);"
+            "CREATE INDEX bookmarks_by_session ON bookmarks (session, created_at_ms);"
+            "CREATE INDEX bookmarks_by_dataset ON bookmarks (dataset, created_at_ms);"
+            "PRAGMA user_version = 1;"
+            "INSERT INTO bookmarks (session, dataset, name, scene_json, created_by, created_at_ms)"
+            " VALUES ('s', 'd', 'old', '{}', 'dr-lee', 5);");
+    }
+    BookmarkLimits limits;
+    limits.per_user = 2;
+    {
+        auto s = BookmarkStore::open(path, limits);
+        ASSERT_TRUE(s) << s.error();
+        EXPECT_TRUE((*s)->save_sync(make("s", "d", "new")));
+        auto r = (*s)->save_sync(make("s", "d", "third"));  // the old one counts
+        ASSERT_FALSE(r);
+        EXPECT_EQ(r.error().kind, BookmarkErrorKind::limit);
+    }
+    RawDb raw(path);
+    EXPECT_EQ(raw.text("PRAGMA user_version"), "2");
+    EXPECT_EQ(raw.text("SELECT name FROM bookmarks ORDER BY id"), "old\nnew");
+    // Both counts read an index only, however many bookmarks there are.
+    EXPECT_NE(
+        raw.text("EXPLAIN QUERY PLAN SELECT count(*) FROM bookmarks WHERE created_by = 'x'", 3)
+            .find("COVERING INDEX bookmarks_by_creator"),
+        std::string::npos);
+    EXPECT_NE(raw.text("EXPLAIN QUERY PLAN SELECT count(*) FROM bookmarks WHERE session = 'x'", 3)
+                  .find("COVERING INDEX bookmarks_by_session"),
+              std::string::npos);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Faults of the database: a full file system, a file removed, replaced or made unwritable while
+// the store runs. Each: the save at hand fails (storage), what was acknowledged before stays and
+// is readable, and the store goes on.
+
+/// A scene of about `bytes` bytes (several pages: each save takes real room).
+std::string scene_of(std::size_t bytes, int seed) {
+    std::string pad(bytes, 'a');
+    for (std::size_t i = 0; i < pad.size(); ++i)
+        pad[i] = static_cast<char>('a' + (i * 7 + static_cast<std::size_t>(seed)) % 26);
+    return fmt::format(R"({{"seed":{},"pad":"{}"}})", seed, pad);
+}
+
+/// Saves bookmarks of ~24 KB until one fails (at most `max`); returns the acknowledged ones and
+/// the failure.
+std::pair<std::vector<Bookmark>, std::optional<BookmarkError>> fill(BookmarkStore& store, int max) {
+    std::vector<Bookmark> acked;
+    for (int i = 0; i < max; ++i) {
+        Bookmark b = make("s", "d", fmt::format("fill {}", i));
+        b.scene_json = scene_of(24 * 1024, i);
+        auto r = store.save_sync(b);
+        if (!r)
+            return {std::move(acked), r.error()};
+        acked.push_back(*r);
+    }
+    return {std::move(acked), std::nullopt};
+}
+
+/// Every acknowledged bookmark is there, whole.
+void expect_all_there(BookmarkStore& store, const std::vector<Bookmark>& acked) {
+    for (const Bookmark& b : acked)
+        EXPECT_EQ(found(store, b.id), std::optional<Bookmark>(b)) << b.name;
+}
+
+/// A tmpfs of `bytes` on `dir` (root only: mount(2) needs CAP_SYS_ADMIN), unmounted when it
+/// goes.
+class SmallTmpfs {
+  public:
+    SmallTmpfs(const fs::path& dir, std::size_t bytes) : dir_(dir) {
+        fs::create_directories(dir_);
+        const std::string opts = fmt::format("size={},mode=0700", bytes);
+        if (::mount("tmpfs", dir_.c_str(), "tmpfs", MS_NOSUID | MS_NODEV, opts.c_str()) == 0)
+            mounted_ = true;
+        else
+            error_ = std::strerror(errno);
+    }
+    ~SmallTmpfs() {
+        if (mounted_)
+            ::umount2(dir_.c_str(), MNT_DETACH);
+    }
+    SmallTmpfs(const SmallTmpfs&) = delete;
+    SmallTmpfs& operator=(const SmallTmpfs&) = delete;
+    bool mounted() const { return mounted_; }
+    const std::string& error() const { return error_; }
+    std::string file(const std::string& name) const { return (dir_ / name).string(); }
+
+  private:
+    fs::path dir_;
+    bool mounted_ = false;
+    std::string error_;
+};
+
+TEST(BookmarkStore, FullFileSystemFailsTheSaveKeepsTheRestAndRecovers) {
+    // A real ENOSPC: a 1 MiB tmpfs, filled by the bookmarks themselves. Where mount(2) is not
+    // allowed (not root), FullDatabaseCapFailsTheSave... covers the same path through SQLite's
+    // PRAGMA max_page_count, which fails with the same SQLITE_FULL.
+    TempDir dir;
+    SmallTmpfs small(dir.path() / "small", 1024 * 1024);
+    if (!small.mounted())
+        GTEST_SKIP() << "cannot mount a tmpfs here (" << small.error()
+                     << "); FullDatabaseCapFailsTheSaveKeepsTheRestAndRecovers covers the path";
+    const std::string path = small.file("bookmarks.db");
+    const std::string filler = small.file("filler");
+    {
+        std::ofstream f(filler, std::ios::binary);
+        const std::string block(64 * 1024, 'f');
+        for (int i = 0; i < 3; ++i)
+            f << block;
+        ASSERT_TRUE(f.good());
+    }
+    std::vector<Bookmark> acked;
+    {
+        auto store = open_or_fail(path);
+        ASSERT_TRUE(store);
+        auto [saved, failure] = fill(*store, 200);
+        acked = std::move(saved);
+        ASSERT_TRUE(failure) << "a 1 MiB file system held " << acked.size() << " saves of 24 KB";
+        EXPECT_GT(acked.size(), 3u);
+        EXPECT_EQ(failure->kind, BookmarkErrorKind::storage) << *failure;
+        EXPECT_NE(failure->message.find("full"), std::string::npos) << *failure;
+        EXPECT_NE(failure->message.find(path), std::string::npos) << *failure;
+        // Reads go on; nothing acknowledged is lost; the failed one left nothing.
+        expect_all_there(*store, acked);
+        auto all = store->list_sync({.limit = 1000});
+        ASSERT_TRUE(all) << all.error();
+        EXPECT_EQ(all->size(), acked.size());
+        // Room again: the store saves again, without a restart.
+        fs::remove(filler);
+        Bookmark b = make("s", "d", "after the disk was freed");
+        b.scene_json = scene_of(24 * 1024, 999);
+        auto again = store->save_sync(b);
+        ASSERT_TRUE(again) << again.error();
+        acked.push_back(*again);
+        EXPECT_EQ(store->integrity_check_sync(), "ok");
+    }
+    auto store = open_or_fail(path);
+    ASSERT_TRUE(store);
+    EXPECT_EQ(store->integrity_check_sync(), "ok");
+    expect_all_there(*store, acked);
+}
+
+TEST(BookmarkStore, FullDatabaseCapFailsTheSaveKeepsTheRestAndRecovers) {
+    // BookmarkLimits::max_db_bytes (PRAGMA max_page_count): SQLITE_FULL as from a full disk,
+    // without root.
+    TempDir dir;
+    const std::string path = dir.file("b.db");
+    BookmarkLimits capped;
+    capped.max_db_bytes = 256 * 1024;
+    std::vector<Bookmark> acked;
+    {
+        auto s = BookmarkStore::open(path, capped);
+        ASSERT_TRUE(s) << s.error();
+        auto& store = *s;
+        auto [saved, failure] = fill(*store, 200);
+        acked = std::move(saved);
+        ASSERT_TRUE(failure) << "a 256 KiB cap held " << acked.size() << " saves of 24 KB";
+        EXPECT_GT(acked.size(), 3u);
+        EXPECT_LT(acked.size(), 11u);
+        EXPECT_EQ(failure->kind, BookmarkErrorKind::storage) << *failure;
+        EXPECT_NE(failure->message.find("full"), std::string::npos) << *failure;
+        expect_all_there(*store, acked);
+        // Removing two makes room for one, on the same connection.
+        ASSERT_EQ(store->remove_sync(acked[0].id), true);
+        ASSERT_EQ(store->remove_sync(acked[1].id), true);
+        acked.erase(acked.begin(), acked.begin() + 2);
+        Bookmark b = make("s", "d", "in the freed pages");
+        b.scene_json = scene_of(24 * 1024, 999);
+        auto again = store->save_sync(b);
+        ASSERT_TRUE(again) << again.error();
+        acked.push_back(*again);
+    }
+    auto store = open_or_fail(path);  // no cap
+    ASSERT_TRUE(store);
+    EXPECT_EQ(store->integrity_check_sync(), "ok");
+    expect_all_there(*store, acked);
+    auto all = store->list_sync({.limit = 1000});
+    ASSERT_TRUE(all);
+    EXPECT_EQ(all->size(), acked.size());
+}
+
+/// The files in `dir` whose names start with `prefix`.
+std::vector<fs::path> files_starting(const fs::path& dir, const std::string& prefix) {
+    std::vector<fs::path> out;
+    for (const auto& e : fs::directory_iterator(dir))
+        if (e.path().filename().string().starts_with(prefix))
+            out.push_back(e.path());
+    return out;
+}
+
+TEST(BookmarkStore, FileRemovedOrReplacedWhileRunningRefusesSavesAndRescuesTheBookmarks) {
+    for (const bool replace : {false, true}) {
+        SCOPED_TRACE(replace ? "replaced by another database" : "removed");
+        TempDir dir;
+        const std::string path = dir.file("b.db");
+        std::vector<Bookmark> acked;
+        {
+            auto store = open_or_fail(path);
+            ASSERT_TRUE(store);
+            for (int i = 0; i < 3; ++i) {
+                auto b = store->save_sync(make("s", "d", fmt::format("kept {}", i)));
+                ASSERT_TRUE(b) << b.error();
+                acked.push_back(*b);
+            }
+            // The -wal and -shm files stay, as after `rm bookmarks.db`.
+            if (replace) {
+                const std::string other = dir.file("other.db");
+                {
+                    auto o = open_or_fail(other);
+                    ASSERT_TRUE(o);
+                    ASSERT_TRUE(o->save_sync(make("x", "d", "the other one")));
+                }
+                fs::rename(other, path);
+            } else {
+                fs::remove(path);
+            }
+            // Saves would go to an inode that is gone at the next start: refused, for good.
+            for (int i = 0; i < 2; ++i) {
+                auto r = store->save_sync(make("s", "d", "lost?"));
+                ASSERT_FALSE(r) << "saved into a removed file";
+                EXPECT_EQ(r.error().kind, BookmarkErrorKind::storage);
+                for (const char* word :
+                     {"removed or replaced", "until the server restarts", "copied to"})
+                    EXPECT_NE(r.error().message.find(word), std::string::npos)
+                        << word << ": " << r.error();
+            }
+            auto removed = store->remove_sync(acked[0].id);
+            EXPECT_FALSE(removed);
+            // Reads go on, from the file the store has open.
+            expect_all_there(*store, acked);
+            auto all = store->list_sync({});
+            ASSERT_TRUE(all);
+            EXPECT_EQ(all->size(), acked.size());
+        }
+        // What was acknowledged is in the rescued copy.
+        const auto rescued = files_starting(dir.path(), "b.db.rescued-");
+        ASSERT_EQ(rescued.size(), 1u);
+        {
+            auto store = open_or_fail(rescued[0].string());
+            ASSERT_TRUE(store);
+            EXPECT_EQ(store->integrity_check_sync(), "ok");
+            expect_all_there(*store, acked);
+            auto all = store->list_sync({});
+            ASSERT_TRUE(all);
+            EXPECT_EQ(all->size(), acked.size());
+        }
+        if (replace) {
+            auto store = open_or_fail(path);  // the replacement is untouched
+            ASSERT_TRUE(store);
+            auto all = store->list_sync({});
+            ASSERT_TRUE(all);
+            EXPECT_EQ(names(*all), std::vector<std::string>{"the other one"});
+        } else {
+            EXPECT_FALSE(fs::exists(path)) << "the store made a new file at the path";
+        }
+        // The old WAL (still named PATH-wal) was emptied: a restart sees the file at the path
+        // alone, not the old frames replayed over it.
+        if (fs::exists(path + "-wal")) {
+            EXPECT_EQ(fs::file_size(path + "-wal"), 0u);
+        }
+        if (!replace) {
+            auto store = open_or_fail(path);
+            ASSERT_TRUE(store);
+            EXPECT_EQ(store->integrity_check_sync(), "ok");
+            auto all = store->list_sync({});
+            ASSERT_TRUE(all);
+            EXPECT_TRUE(all->empty()) << all->size() << " bookmarks in a new file";
+        }
+    }
+}
+
+TEST(BookmarkStore, FileRemovedThenClosedIsRescuedAtClose) {
+    TempDir dir;
+    const std::string path = dir.file("b.db");
+    std::vector<Bookmark> acked;
+    {
+        auto store = open_or_fail(path);
+        ASSERT_TRUE(store);
+        for (int i = 0; i < 2; ++i)
+            acked.push_back(saved_or_fail(*store, make("s", "d", fmt::format("kept {}", i))));
+        fs::remove(path);
+    }  // no job after the removal: the close notices it
+    const auto rescued = files_starting(dir.path(), "b.db.rescued-");
+    ASSERT_EQ(rescued.size(), 1u);
+    auto store = open_or_fail(rescued[0].string());
+    ASSERT_TRUE(store);
+    expect_all_there(*store, acked);
+}
+
+/// chattr +i on files (FS_IMMUTABLE_FL: no write, even through a descriptor already open, even
+/// for root), cleared again when it goes.
+class Immutable {
+  public:
+    explicit Immutable(std::vector<std::string> paths) {
+        for (auto& p : paths) {
+            if (auto err = set(p, true)) {
+                error_ = p + ": " + *err;
+                break;
+            }
+            set_.push_back(std::move(p));
+        }
+    }
+    ~Immutable() { clear(); }
+    Immutable(const Immutable&) = delete;
+    Immutable& operator=(const Immutable&) = delete;
+    bool ok() const { return error_.empty(); }
+    const std::string& error() const { return error_; }
+    void clear() {
+        for (const auto& p : set_)
+            EXPECT_EQ(set(p, false), std::nullopt) << p;
+        set_.clear();
+    }
+
+  private:
+    static std::optional<std::string> set(const std::string& path, bool on) {
+        const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+        if (fd < 0)
+            return std::string(std::strerror(errno));
+        std::optional<std::string> err;
+        int flags = 0;
+        if (ioctl(fd, FS_IOC_GETFLAGS, &flags) != 0) {
+            err = std::string("FS_IOC_GETFLAGS: ") + std::strerror(errno);
+        } else {
+            flags = on ? (flags | FS_IMMUTABLE_FL) : (flags & ~FS_IMMUTABLE_FL);
+            if (ioctl(fd, FS_IOC_SETFLAGS, &flags) != 0)
+                err = std::string("FS_IOC_SETFLAGS: ") + std::strerror(errno);
+        }
+        ::close(fd);
+        return err;
+    }
+    std::vector<std::string> set_;
+    std::string error_;
+};
+
+TEST(BookmarkStore, FileMadeUnwritableWhileRunningFailsSavesAndReadsGoOn) {
+    // chmod does not stop a process that has the file open (ChmodWhileRunning... below), and a
+    // read-only remount is refused by the kernel while a file is open for writing. What does
+    // stop the writes of a running store is the immutable flag (chattr +i): every write fails
+    // with EPERM, for root too, as it would on a disk that turned read-only under I/O errors.
+    TempDir dir;
+    const std::string path = dir.file("b.db");
+    auto store = open_or_fail(path);
+    ASSERT_TRUE(store);
+    std::vector<Bookmark> acked;
+    for (int i = 0; i < 3; ++i)
+        acked.push_back(saved_or_fail(*store, make("s", "d", fmt::format("kept {}", i))));
+    {
+        Immutable frozen({path, path + "-wal"});
+        if (!frozen.ok())
+            GTEST_SKIP() << "cannot set the immutable flag here (" << frozen.error()
+                         << "): it needs CAP_LINUX_IMMUTABLE and a file system with the flag";
+        for (int i = 0; i < 2; ++i) {
+            auto r = store->save_sync(make("s", "d", "refused"));
+            ASSERT_FALSE(r) << "saved into an immutable file";
+            EXPECT_EQ(r.error().kind, BookmarkErrorKind::storage) << r.error();
+            EXPECT_NE(r.error().message.find("I/O"), std::string::npos) << r.error();
+        }
+        expect_all_there(*store, acked);
+        auto all = store->list_sync({});
+        ASSERT_TRUE(all) << all.error();
+        EXPECT_EQ(all->size(), acked.size());
+    }
+    // Writable again: saves go on without a restart.
+    auto again = store->save_sync(make("s", "d", "after"));
+    ASSERT_TRUE(again) << again.error();
+    acked.push_back(*again);
+    store.reset();
+    store = open_or_fail(path);
+    ASSERT_TRUE(store);
+    EXPECT_EQ(store->integrity_check_sync(), "ok");
+    expect_all_there(*store, acked);
+    auto all = store->list_sync({});
+    ASSERT_TRUE(all);
+    EXPECT_EQ(all->size(), acked.size());
+}
+
+TEST(BookmarkStore, ChmodWhileRunningDoesNotStopSavesAndTheyStayDurable) {
+    // What really happens (for root and any other user): the store's descriptors were opened
+    // for writing, and permissions are checked at open(2) only. So saves go on, and what they
+    // acknowledge is on disk.
+    TempDir dir;
+    const std::string path = dir.file("b.db");
+    std::vector<Bookmark> acked;
+    {
+        auto store = open_or_fail(path);
+        ASSERT_TRUE(store);
+        acked.push_back(saved_or_fail(*store, make("s", "d", "before")));
+        for (const std::string& p : {path, path + "-wal", path + "-shm"})
+            fs::permissions(p,
+                            fs::perms::owner_read | fs::perms::group_read | fs::perms::others_read);
+        fs::permissions(dir.path(), fs::perms::owner_read | fs::perms::owner_exec);
+        for (int i = 0; i < 2; ++i) {
+            auto b = store->save_sync(make("s", "d", fmt::format("after chmod {}", i)));
+            ASSERT_TRUE(b) << b.error();
+            acked.push_back(*b);
+        }
+        fs::permissions(dir.path(), fs::perms::owner_all);
+    }
+    fs::permissions(path, fs::perms::owner_read | fs::perms::owner_write);
+    auto store = open_or_fail(path);
+    ASSERT_TRUE(store);
+    EXPECT_EQ(store->integrity_check_sync(), "ok");
+    expect_all_there(*store, acked);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -615,7 +1186,7 @@ Bookmark crash_bookmark(std::int64_t index) {
     for (std::int64_t i = first_index;; ++i) {
         while ((*store)->queued() > 4)
             std::this_thread::yield();
-        (*store)->save(crash_bookmark(i), [fd, i](std::expected<Bookmark, std::string> r) {
+        (*store)->save(crash_bookmark(i), [fd, i](std::expected<Bookmark, BookmarkError> r) {
             if (!r)
                 _exit(4);
             const Ack a{r->id, i};

@@ -633,5 +633,133 @@ TEST_F(SessionProtocol, BookmarksAreSavedListedRestoredAndForked) {
     read_error(q, "in_session");
 }
 
+// ---- bookmarks: quotas, rate, a full database (PROTOCOL.md, bookmark_save) ------------------
+
+/// `c` with a new in-memory bookmark store that has `limits`.
+ServerConfig with_bookmark_limits(ServerConfig c, const BookmarkLimits& limits) {
+    auto db = BookmarkStore::open(":memory:", limits);
+    EXPECT_TRUE(db) << db.error();
+    if (db)
+        c.bookmarks = std::move(*db);
+    return c;
+}
+
+bool mentions(const json& error, const std::string& word) {
+    return error.value("message", "").find(word) != std::string::npos;
+}
+
+TEST_F(SessionProtocol, BookmarkQuotasAreRefusedNamingTheLimitAndViewersCountToo) {
+    BookmarkLimits limits;
+    limits.per_user = 2;
+    limits.per_session = 3;
+    auto& s = server(with_bookmark_limits(session_config(), limits));
+    auto& p = connect(s);
+    const std::string id = create(p)["id"];
+    auto& a = connect(s);
+    join(a, kViewerA, id);
+    // Reads until the reply to the save with `seq`: its `bookmark`, or an error.
+    auto save = [&](client::WsClient& c, const std::string& name, int seq) {
+        send(c, {{"type", "bookmark_save"}, {"name", name}, {"seq", seq}});
+        return read_until(c, [&](const json& j) {
+            const std::string t = j.value("type", "");
+            return (t == "bookmark" && j.value("seq", -1) == seq) || t == "error";
+        });
+    };
+    // A viewer may save, within its user's quota.
+    EXPECT_EQ(save(a, "lee 0", 10)["type"], "bookmark");
+    EXPECT_EQ(save(a, "lee 1", 11)["type"], "bookmark");
+    const json user_full = save(a, "lee 2", 12);
+    EXPECT_EQ(user_full.value("code", ""), "limit_reached") << user_full.dump();
+    EXPECT_EQ(user_full["seq"], 12);
+    EXPECT_FALSE(user_full["fatal"]);
+    EXPECT_TRUE(mentions(user_full, "bookmarks-per-user 2")) << user_full.dump();
+    EXPECT_TRUE(mentions(user_full, "dr-lee")) << user_full.dump();
+    // Another user has room, but the session holds 3 at most.
+    EXPECT_EQ(save(p, "chen 0", 20)["type"], "bookmark");
+    const json session_full = save(p, "chen 1", 21);
+    EXPECT_EQ(session_full.value("code", ""), "limit_reached") << session_full.dump();
+    EXPECT_EQ(session_full["seq"], 21);
+    EXPECT_TRUE(mentions(session_full, "bookmarks-per-session 3")) << session_full.dump();
+    // The refused saves were stored nowhere; both connections go on.
+    send(a, {{"type", "bookmark_list"}, {"seq", 13}});
+    const json list = read_type(a, "bookmarks");
+    EXPECT_EQ(list["seq"], 13);
+    EXPECT_EQ(list["items"].size(), 3u);
+}
+
+TEST_F(SessionProtocol, BookmarkRateIsPerUserAndRefusedAsRateLimited) {
+    BookmarkLimits limits;
+    limits.rate_per_s = 0.01;  // no refill within the test
+    limits.burst = 2;
+    auto& s = server(with_bookmark_limits(session_config(), limits));
+    auto& p = connect(s);
+    const std::string id = create(p)["id"];
+    auto& a = connect(s);
+    join(a, kViewerA, id);
+    auto save = [&](client::WsClient& c, const std::string& name, int seq) {
+        send(c, {{"type", "bookmark_save"}, {"name", name}, {"seq", seq}});
+        return read_until(c, [&](const json& j) {
+            const std::string t = j.value("type", "");
+            return (t == "bookmark" && j.value("seq", -1) == seq) || t == "error";
+        });
+    };
+    EXPECT_EQ(save(p, "a", 10)["type"], "bookmark");
+    EXPECT_EQ(save(p, "b", 11)["type"], "bookmark");
+    const json fast = save(p, "c", 12);
+    EXPECT_EQ(fast.value("code", ""), "rate_limited") << fast.dump();
+    EXPECT_EQ(fast["seq"], 12);
+    EXPECT_FALSE(fast["fatal"]);
+    EXPECT_TRUE(mentions(fast, "bookmark-rate 0.01")) << fast.dump();
+    EXPECT_TRUE(mentions(fast, "bookmark-burst 2")) << fast.dump();
+    // Per user: the viewer has its own.
+    EXPECT_EQ(save(a, "lee", 20)["type"], "bookmark");
+    send(p, {{"type", "bookmark_list"}, {"seq", 13}});
+    EXPECT_EQ(read_type(p, "bookmarks")["items"].size(), 3u);
+}
+
+TEST_F(SessionProtocol, FullBookmarkDatabaseAnswersStorageFailedAndTheServerGoesOn) {
+    // A 40 KiB cap on the database (PRAGMA max_page_count): SQLITE_FULL, as from a full disk.
+    BookmarkLimits limits;
+    limits.max_db_bytes = 40 * 1024;
+    auto& s = server(with_bookmark_limits(session_config(), limits));
+    auto& p = connect(s);
+    const std::string id = create(p)["id"];
+    auto& a = connect(s);
+    join(a, kViewerA, id);
+    std::vector<json> acked;
+    json failure;
+    // Long names make each row take room.
+    const std::string pad(180, 'x');
+    for (int seq = 10; seq < 400 && failure.is_null(); ++seq) {
+        send(p,
+             {{"type", "bookmark_save"}, {"name", fmt::format("{} {}", seq, pad)}, {"seq", seq}});
+        json r = read_until(p, [&](const json& j) {
+            const std::string t = j.value("type", "");
+            return (t == "bookmark" && j.value("seq", -1) == seq) || t == "error";
+        });
+        if (r.value("type", "") == "bookmark")
+            acked.push_back(r["bookmark"]);
+        else
+            failure = r;
+    }
+    ASSERT_FALSE(failure.is_null()) << acked.size() << " saves fit in 40 KiB";
+    EXPECT_GT(acked.size(), 0u);
+    EXPECT_EQ(failure.value("code", ""), "storage_failed") << failure.dump();
+    EXPECT_FALSE(failure["fatal"]);
+    EXPECT_TRUE(failure.contains("seq")) << failure.dump();
+    EXPECT_TRUE(mentions(failure, "full")) << failure.dump();
+    // Everything acknowledged is listed; the viewer was told of each of those and of no other.
+    send(a, {{"type", "bookmark_list"}, {"seq", 5}});
+    const json list = read_type(a, "bookmarks");
+    ASSERT_EQ(list["items"].size(), acked.size());
+    for (std::size_t i = 0; i < acked.size(); ++i)
+        EXPECT_EQ(list["items"][acked.size() - 1 - i]["id"], acked[i]["id"]);  // newest first
+    // The session goes on: an annotation round trip, and the driver still drives.
+    send(p, {{"type", "annotate"}, {"screen", {0.5, 0.5}}, {"label", "still here"}, {"seq", 900}});
+    EXPECT_EQ(read_type(p, "annotation")["seq"], 900);
+    send(p, {{"type", "update"}, {"seq", 901}, {"scene", {{"camera", camera_at(1.1)}}}});
+    EXPECT_EQ(frame_showing(a, 901).header.state_seq, 901u);
+}
+
 }  // namespace
 }  // namespace tc
