@@ -95,11 +95,19 @@ int serve(int argc, char** argv) {
     std::string tokens_file, tls_cert, tls_key, log_format = "text", audit_file;
     std::string interactive_preset = "interactive", interactive_subsampling = "420";
     std::string readback = "auto";
+    long program_cache = static_cast<long>(tc::gl::ProgramCacheLimits{}.max_programs);
+    double program_cache_mb = static_cast<double>(tc::gl::ProgramCacheLimits{}.max_bytes >> 20);
     tc::ServerConfig cfg;
     int settle_ms = static_cast<int>(cfg.settle.count());
-    double hello_timeout_s = 10, idle_timeout_s = 300, shutdown_grace_s = 5;
+    double hello_timeout_s = 5, idle_timeout_s = 300, shutdown_grace_s = 5, http_timeout_s = 5;
+    double gsamples_viewer = cfg.max_frame_samples_viewer / 1e9,
+           gsamples_presenter = cfg.max_frame_samples_presenter / 1e9,
+           gsamples_admin = cfg.max_frame_samples_admin / 1e9,
+           tile_msamples = cfg.tile_samples / 1e6;
     unsigned encoder_threads = 0;
     std::string bookmarks_db = default_bookmarks_db();
+    tc::BookmarkLimits bookmark_limits = tc::BookmarkLimits::server_defaults();
+    double bookmarks_db_max_mb = 0;
     double rejoin_grace_s = 30, stall_timeout_s = 15;
     po::options_description opts("serve options");
     opts.add_options()("help,h", "show this help")(
@@ -119,6 +127,11 @@ int serve(int argc, char** argv) {
                       "whose quality.precision names the other gets it on first use")(
         "mri-format", po::value(&mri_format)->default_value(mri_format),
         "MRI textures: unorm8 (1 byte/voxel), unorm16 (2) or float32 (4)")(
+        "program-cache", po::value(&program_cache)->default_value(program_cache),
+        "shader program variants (one per feature combination) kept compiled; beyond it the least "
+        "recently used is deleted")(
+        "program-cache-mb", po::value(&program_cache_mb)->default_value(program_cache_mb),
+        "memory for the kept program variants (llvmpipe: about 4.3 MB each)")(
         "log-level", po::value(&log_level)->default_value(log_level), "debug, info, warn or error")(
         "log-format", po::value(&log_format)->default_value(log_format),
         "text or json (one object per line)")(
@@ -152,6 +165,28 @@ int serve(int argc, char** argv) {
         "messages a connection may send at once beyond the rate")(
         "hello-timeout-s", po::value(&hello_timeout_s)->default_value(hello_timeout_s),
         "close a connection that has not said hello after this long")(
+        "max-frame-gsamples-viewer", po::value(&gsamples_viewer)->default_value(gsamples_viewer),
+        "the most one frame of a viewer may cost, in 10^9 ray samples (pixels x samples along "
+        "the tensor grid's diagonal); 0: no limit")(
+        "max-frame-gsamples-presenter",
+        po::value(&gsamples_presenter)->default_value(gsamples_presenter),
+        "the same for a presenter")("max-frame-gsamples-admin",
+                                    po::value(&gsamples_admin)->default_value(gsamples_admin),
+                                    "the same for an admin (and every client of an --open server)")(
+        "tile-msamples", po::value(&tile_msamples)->default_value(tile_msamples),
+        "frames over this many 10^6 ray samples are rendered in bands of about that cost, "
+        "between other clients' frames (0: every frame whole)")(
+        "http-timeout-s", po::value(&http_timeout_s)->default_value(http_timeout_s),
+        "close a connection whose TLS handshake and HTTP request (up to the WebSocket upgrade) "
+        "take longer")("max-connections",
+                       po::value(&cfg.max_connections)->default_value(cfg.max_connections),
+                       "WebSocket connections at once; an upgrade beyond them gets HTTP 503")(
+        "max-pending", po::value(&cfg.max_pending)->default_value(cfg.max_pending),
+        "connections not yet authenticated (before a valid hello); beyond them the oldest is "
+        "closed to make room")(
+        "max-pending-per-address",
+        po::value(&cfg.max_pending_per_address)->default_value(cfg.max_pending_per_address),
+        "connections not yet authenticated from one address; beyond them a new one is closed")(
         "idle-timeout-s", po::value(&idle_timeout_s)->default_value(idle_timeout_s),
         "close a connection that has sent nothing for this long")(
         "shutdown-grace-s", po::value(&shutdown_grace_s)->default_value(shutdown_grace_s),
@@ -164,6 +199,21 @@ int serve(int argc, char** argv) {
         "close a client whose stream frame waits this long for its ack (not_reading)")(
         "bookmarks-db", po::value(&bookmarks_db)->default_value(bookmarks_db),
         "SQLite file keeping review-session bookmarks (:memory: keeps none past the process)")(
+        "bookmarks-db-max-mb", po::value(&bookmarks_db_max_mb)->default_value(bookmarks_db_max_mb),
+        "cap on the bookmark database's size: beyond it a save fails as on a full disk "
+        "(storage_failed); 0: none")(
+        "bookmarks-per-user",
+        po::value(&bookmark_limits.per_user)->default_value(bookmark_limits.per_user),
+        "bookmarks kept per user (the token's name; an open server's clients are all one user, "
+        "anonymous), counted in the database; 0: no limit")(
+        "bookmarks-per-session",
+        po::value(&bookmark_limits.per_session)->default_value(bookmark_limits.per_session),
+        "bookmarks kept per review session, all users together; 0: no limit")(
+        "bookmark-rate",
+        po::value(&bookmark_limits.rate_per_s)->default_value(bookmark_limits.rate_per_s),
+        "bookmark saves per second per user, sustained; 0: no limit")(
+        "bookmark-burst", po::value(&bookmark_limits.burst)->default_value(bookmark_limits.burst),
+        "bookmark saves a user may make at once beyond --bookmark-rate")(
         "max-sessions", po::value(&cfg.max_sessions)->default_value(cfg.max_sessions),
         "review sessions open at once")(
         "max-participants", po::value(&cfg.max_participants)->default_value(cfg.max_participants),
@@ -303,7 +353,8 @@ int serve(int argc, char** argv) {
         std::cerr << "tensorcast-server serve: --rate-limit and --rate-burst must be >= 1\n";
         return kExitUsage;
     }
-    if (!(hello_timeout_s > 0) || !(idle_timeout_s > 0) || !(shutdown_grace_s >= 0)) {
+    if (!(hello_timeout_s > 0) || !(idle_timeout_s > 0) || !(shutdown_grace_s >= 0) ||
+        !(http_timeout_s > 0)) {
         std::cerr << "tensorcast-server serve: timeouts must be positive\n";
         return kExitUsage;
     }
@@ -311,6 +362,23 @@ int serve(int argc, char** argv) {
         return std::chrono::milliseconds(static_cast<long long>(s * 1000.0));
     };
     cfg.hello_timeout = to_ms(hello_timeout_s);
+    cfg.http_timeout = to_ms(http_timeout_s);
+    if (!(gsamples_viewer >= 0) || !(gsamples_presenter >= 0) || !(gsamples_admin >= 0) ||
+        !(tile_msamples >= 0)) {
+        std::cerr << "tensorcast-server serve: --max-frame-gsamples-* and --tile-msamples must be "
+                     ">= 0\n";
+        return kExitUsage;
+    }
+    cfg.max_frame_samples_viewer = gsamples_viewer * 1e9;
+    cfg.max_frame_samples_presenter = gsamples_presenter * 1e9;
+    cfg.max_frame_samples_admin = gsamples_admin * 1e9;
+    cfg.tile_samples = tile_msamples * 1e6;
+    if (cfg.max_connections < 1 || cfg.max_pending < 1 || cfg.max_pending_per_address < 1 ||
+        cfg.max_pending_per_address > cfg.max_pending) {
+        std::cerr << "tensorcast-server serve: --max-connections and --max-pending must be >= 1, "
+                     "--max-pending-per-address in 1..--max-pending\n";
+        return kExitUsage;
+    }
     cfg.idle_timeout = to_ms(idle_timeout_s);
     if (!(stall_timeout_s > 0) || !(rejoin_grace_s >= 0) || rejoin_grace_s > 86400) {
         std::cerr << "tensorcast-server serve: --stall-timeout-s must be positive and "
@@ -330,14 +398,26 @@ int serve(int argc, char** argv) {
         std::cerr << "tensorcast-server serve: tier JPEG qualities must be in 1..100\n";
         return kExitUsage;
     }
+    if (!(bookmark_limits.rate_per_s >= 0) || !(bookmark_limits.burst >= 0) ||
+        (bookmark_limits.rate_per_s > 0 && bookmark_limits.burst < 1) ||
+        !(bookmarks_db_max_mb >= 0) || bookmarks_db_max_mb > 1e9) {
+        std::cerr << "tensorcast-server serve: --bookmark-rate must be >= 0, --bookmark-burst >= 1 "
+                     "(when there is a rate), --bookmarks-db-max-mb in 0..1e9\n";
+        return kExitUsage;
+    }
+    bookmark_limits.max_db_bytes = static_cast<std::uint64_t>(bookmarks_db_max_mb * 1024 * 1024);
     {
-        auto db = tc::BookmarkStore::open(bookmarks_db);
+        auto db = tc::BookmarkStore::open(bookmarks_db, bookmark_limits);
         if (!db) {
             std::cerr << "tensorcast-server serve: --bookmarks-db: " << db.error() << "\n";
             return kExitData;
         }
         cfg.bookmarks = std::move(*db);
-        tc::log_info("bookmarks: {}", bookmarks_db);
+        tc::log_info(
+            "bookmarks: {} (at most {} per user, {} per session, {:g} saves a second per "
+            "user, {:g} at once; 0: no limit)",
+            bookmarks_db, bookmark_limits.per_user, bookmark_limits.per_session,
+            bookmark_limits.rate_per_s, bookmark_limits.burst);
     }
     if (encoder_threads > 64) {
         std::cerr << "tensorcast-server serve: --encoder-threads must be in 0..64\n";
@@ -378,6 +458,13 @@ int serve(int argc, char** argv) {
         std::cerr << "tensorcast-server serve: --readback must be auto, sync or pbo\n";
         return kExitUsage;
     }
+    if (program_cache < 1 || !(program_cache_mb >= 1)) {
+        std::cerr
+            << "tensorcast-server serve: --program-cache and --program-cache-mb must be >= 1\n";
+        return kExitUsage;
+    }
+    gpu.renderer.program_cache = {static_cast<std::size_t>(program_cache),
+                                  static_cast<std::uint64_t>(program_cache_mb * 1048576.0)};
     tc::StoreOptions store_options;
     store_options.cpu_budget_bytes = static_cast<std::uint64_t>(cpu_budget_mb * 1048576.0);
     store_options.keep_unused_s = keep_unused_s;
@@ -476,8 +563,9 @@ int info(int argc, char** argv) {
                      "Prints what each volume file is: format, data type, dimensions, voxel size,\n"
                      "the voxel-to-world transform and where it came from, the world box, the\n"
                      "tensor layout that would be detected, the value range and the number of\n"
-                     "NaN/Inf values. Reads NIfTI-1/2 (.nii, .nii.gz, .hdr/.img) and NRRD\n"
-                     "(.nrrd, .nhdr). Exit status 5 when any file cannot be read.\n";
+                     "NaN/Inf values, and the warnings a load would give (no orientation, ...).\n"
+                     "Reads NIfTI-1/2 (.nii, .nii.gz, .hdr/.img), ANALYZE 7.5 (.hdr/.img) and\n"
+                     "NRRD (.nrrd, .nhdr). Exit status 5 when any file cannot be read.\n";
         return argc < 2 ? kExitUsage : kExitOk;
     }
     int status = kExitOk;
@@ -542,6 +630,8 @@ int info(int argc, char** argv) {
         std::cout << "  content      " << kind << "\n";
         std::cout << fmt::format("  values       {:.6g} .. {:.6g}; {} NaN/Inf of {}\n", stats.min,
                                  stats.max, stats.non_finite, v->data.size());
+        for (const auto& w : h.warnings)
+            std::cout << "  warning      " << w << "\n";
     }
     return status;
 }

@@ -101,6 +101,8 @@ if(TENSORCAST_GL_FREE_TESTS)
     tc_add_test(protocol_tests protocol
         SOURCES protocol/server_protocol_test.cpp protocol/stream_protocol_test.cpp
             protocol/session_protocol_test.cpp protocol/tls_protocol_test.cpp
+            protocol/hardening_protocol_test.cpp protocol/fairness_protocol_test.cpp
+            protocol/robustness_protocol_test.cpp
         LIBS tensorcast_net tensorcast_client)
     # The published JSON Schemas (protocol/*.schema.json) against the C++ validators: scene_check
     # runs documents through scene_from_json and parse_client_message, schema_test.py through the
@@ -132,6 +134,8 @@ if(NOT TENSORCAST_SANITIZE)
     # GL tests on the headless EGL context (llvmpipe in CI).
     tc_add_test(gl_tests gl
         SOURCES gl/gl_render_test.cpp gl/gl_features_test.cpp gl/gl_readback_test.cpp
+            gl/gl_tiles_test.cpp
+            gl/gl_program_cache_test.cpp
         LIBS tensorcast_gl)
 
     # The GLSL tensor math on the GPU through the probe: both a GL and a numerics test.
@@ -142,7 +146,7 @@ if(NOT TENSORCAST_SANITIZE)
 
     # End to end: the real binaries on a free loopback port.
     tc_add_test(e2e_tests e2e
-        SOURCES e2e/e2e_test.cpp e2e/session_e2e_test.cpp
+        SOURCES e2e/e2e_test.cpp e2e/session_e2e_test.cpp e2e/robustness_e2e_test.cpp
         LIBS tensorcast_client tensorcast_core)
     target_compile_definitions(e2e_tests PRIVATE
         TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>"
@@ -225,5 +229,25 @@ if(NOT TENSORCAST_SANITIZE)
         target_link_libraries(session_bench PRIVATE tensorcast_gl)
         add_test(NAME session_bench_smoke COMMAND session_bench --smoke)
         set_tests_properties(session_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
+
+        # One client must not take the others' share: a probe client's frame time alone and
+        # under a heavy tiled (and untiled) frame, a crowd of renders, and 255 unauthenticated
+        # connections (tests/bench/results/fairness.txt). The smoke run checks that it works.
+        add_executable(fairness_bench bench/fairness_bench.cpp)
+        target_link_libraries(fairness_bench PRIVATE tensorcast_gl tensorcast_client)
+        add_test(NAME fairness_bench_smoke COMMAND fairness_bench --smoke)
+        set_tests_properties(fairness_bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
+
+        # Soak: many clients streaming, rendering, joining sessions, sending garbage, stalling
+        # and vanishing against the real server binary, its RSS, fds and threads sampled
+        # (tests/bench/results/soak.txt). The smoke run (25 s) fails only if the server dies,
+        # stops answering or does not exit 0 on SIGTERM.
+        add_executable(soak_bench bench/soak_bench.cpp)
+        target_link_libraries(soak_bench PRIVATE tensorcast_client tensorcast_protocol)
+        target_compile_definitions(soak_bench PRIVATE
+            TENSORCAST_SERVER_BIN="$<TARGET_FILE:tensorcast-server>")
+        add_dependencies(soak_bench tensorcast-server)
+        add_test(NAME soak_bench_smoke COMMAND soak_bench --smoke)
+        set_tests_properties(soak_bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
     endif()
 endif()

@@ -67,8 +67,9 @@ std::expected<void, ProtocolError> known_members(const json& j, std::string_view
         for (auto k : known)
             list += fmt::format("{}{}", list.empty() ? "" : ", ", k);
         return fail(ErrorCode::bad_field,
-                    fmt::format("{}: unknown field \"{}\" (known: {})", type, key, list),
-                    optional_seq(j), key);
+                    fmt::format("{}: unknown field \"{}\" (known: {})", type,
+                                truncate_utf8(key, kMaxEchoedNameBytes), list),
+                    optional_seq(j), truncate_utf8(key, kMaxEchoedNameBytes));
     }
     return {};
 }
@@ -91,6 +92,13 @@ std::expected<ClientMessage, ProtocolError> decode_hello(const json& j) {
                         "client");
         }
         h.client = c->get<std::string>();
+        // It is logged and shown to every participant of a review session.
+        if (h.client.size() > kMaxClientNameBytes) {
+            return fail(ErrorCode::bad_field,
+                        fmt::format("hello.client is {} bytes; at most {}", h.client.size(),
+                                    kMaxClientNameBytes),
+                        std::nullopt, "client");
+        }
     }
     if (auto t = j.find("token"); t != j.end() && !t->is_null()) {
         if (!t->is_string()) {
@@ -734,6 +742,10 @@ std::expected<ClientMessage, ProtocolError> parse_client_message(std::string_vie
         return fail(ErrorCode::bad_json,
                     fmt::format("the message nests deeper than {} levels", kMaxJsonDepth));
     }
+    // JSON text never holds a raw NUL; the parser would stop at one and ignore what follows.
+    if (text.find('\0') != std::string_view::npos) {
+        return fail(ErrorCode::bad_json, "the message holds a NUL byte: it is not valid JSON");
+    }
     json j = json::parse(text, nullptr, /*allow_exceptions=*/false);
     if (j.is_discarded()) {
         return fail(ErrorCode::bad_json, "the message is not valid JSON");
@@ -878,15 +890,29 @@ json to_json(const Progress& p) {
     return j;
 }
 
+std::string truncate_utf8(std::string_view text, std::size_t max_bytes) {
+    if (text.size() <= max_bytes)
+        return std::string(text);
+    constexpr std::string_view ellipsis = "\u2026";  // 3 bytes
+    std::size_t keep = max_bytes > ellipsis.size() ? max_bytes - ellipsis.size() : 0;
+    // Back up to the start of a code point (continuation bytes are 10xxxxxx).
+    while (keep > 0 && (static_cast<unsigned char>(text[keep]) & 0xC0) == 0x80)
+        --keep;
+    std::string out(text.substr(0, keep));
+    out += ellipsis;
+    return out;
+}
+
 json to_json(const ProtocolError& e) {
+    // Messages and fields may quote what the client sent: never more than a bounded echo.
     json j{{"type", "error"},
            {"code", to_string(e.code)},
-           {"message", e.message},
+           {"message", truncate_utf8(e.message, kMaxErrorMessageBytes)},
            {"fatal", e.fatal()}};
     if (e.seq)
         j["seq"] = *e.seq;
     if (!e.field.empty())
-        j["field"] = e.field;
+        j["field"] = truncate_utf8(e.field, kMaxErrorFieldBytes);
     return j;
 }
 

@@ -1,4 +1,5 @@
 #include "tensorcast/protocol/scene.hpp"
+#include "tensorcast/protocol/messages.hpp"
 
 #include <fmt/format.h>
 #include <algorithm>
@@ -43,7 +44,8 @@ Result only_fields(const json& obj, const std::string& path,
             known = known || key == name;
         }
         if (!known) {
-            return fail(path.empty() ? key : path + "." + key, "unknown field");
+            const std::string name = truncate_utf8(key, kMaxEchoedNameBytes);
+            return fail(path.empty() ? name : path + "." + name, "unknown field");
         }
     }
     return {};

@@ -278,19 +278,25 @@ class ReferenceRenderer {
             prepare_mri();
     }
 
-    Image render() const {
+    Image render(const std::optional<std::array<int, 4>>& region = std::nullopt) const {
+        int x0 = 0, y0 = 0, w = width_, h = height_;
+        if (region) {
+            x0 = std::clamp((*region)[0], 0, width_);
+            y0 = std::clamp((*region)[1], 0, height_);
+            w = std::clamp((*region)[2], 0, width_ - x0);
+            h = std::clamp((*region)[3], 0, height_ - y0);
+        }
         Image img;
-        img.width = width_;
-        img.height = height_;
-        img.rgba.assign(static_cast<std::size_t>(width_) * static_cast<std::size_t>(height_) * 4,
-                        0);
-        parallel_for(height_, threads_, [&](int y) {
-            for (int x = 0; x < width_; ++x) {
+        img.width = w;
+        img.height = h;
+        img.rgba.assign(static_cast<std::size_t>(w) * static_cast<std::size_t>(h) * 4, 0);
+        parallel_for(h, threads_, [&](int y) {
+            for (int x = 0; x < w; ++x) {
                 std::uint8_t* px =
-                    &img.rgba[(static_cast<std::size_t>(y) * static_cast<std::size_t>(width_) +
+                    &img.rgba[(static_cast<std::size_t>(y) * static_cast<std::size_t>(w) +
                                static_cast<std::size_t>(x)) *
                               4];
-                shade_pixel(x, y, px);
+                shade_pixel(x0 + x, y0 + y, px);
             }
         });
         return img;
@@ -718,7 +724,7 @@ Image render_reference(const TensorVolume& dti, const ScalarVolume* mri,
     const int threads = options.threads > 0
                             ? options.threads
                             : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
-    return ReferenceRenderer(dti, mri, scene, camera, threads).render();
+    return ReferenceRenderer(dti, mri, scene, camera, threads).render(options.region);
 }
 
 Image render_reference(const TensorVolume& dti, const protocol::Scene& scene,

@@ -6,7 +6,9 @@
 // size, eigen_robust in double, the volumes' own values, every sample) and honours
 // samples_per_voxel, termination and jitter.
 
+#include <array>
 #include <cstdint>
+#include <optional>
 
 #include <glm/vec3.hpp>
 
@@ -19,6 +21,9 @@ namespace tc {
 
 struct ReferenceOptions {
     int threads = 0;  // worker threads over rows; 0 = std::thread::hardware_concurrency()
+    /// Only these pixels {x, y, width, height} (from the top-left corner) of the frame: the image
+    /// is the region's size and holds exactly the frame's pixels there.
+    std::optional<std::array<int, 4>> region = std::nullopt;
 };
 
 /// Renders the DTI layer of `dti` and, when `mri` is given, the MRI layer of `mri` for `scene`

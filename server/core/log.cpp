@@ -62,10 +62,22 @@ std::size_t utf8_sequence_length(std::string_view s, std::size_t i) {
 }
 
 /// The message of a text line: control characters escaped so the record stays on one line.
+/// The code point of a UTF-8 sequence that is a C1 control (U+0080..U+009F) or a line or
+/// paragraph separator (U+2028, U+2029); -1 for anything else.
+int line_breaking_code_point(std::string_view seq) {
+    const auto b = [&](std::size_t k) { return static_cast<unsigned char>(seq[k]); };
+    if (seq.size() == 2 && b(0) == 0xc2 && b(1) >= 0x80 && b(1) <= 0x9f)
+        return b(1);
+    if (seq.size() == 3 && b(0) == 0xe2 && b(1) == 0x80 && (b(2) == 0xa8 || b(2) == 0xa9))
+        return 0x2000 | (b(2) - 0x80);
+    return -1;
+}
+
 std::string text_escape(std::string_view s) {
     std::string out;
     out.reserve(s.size());
-    for (const char ch : s) {
+    for (std::size_t i = 0; i < s.size(); ++i) {
+        const char ch = s[i];
         const auto c = static_cast<unsigned char>(ch);
         if (c == '\n') {
             out += "\\n";
@@ -74,6 +86,17 @@ std::string text_escape(std::string_view s) {
         } else if ((c < 0x20 && c != '\t') || c == 0x7f) {
             out += "\\x";
             append_hex_byte(out, c);
+        } else if (c >= 0xc2 && c <= 0xe2) {
+            // C1 controls (U+0080..U+009F: NEL is a line break to many readers, CSI a terminal
+            // escape) and U+2028/U+2029 (line and paragraph separators), as UTF-8.
+            const std::size_t n = c == 0xe2 ? 3 : 2;
+            const int u = i + n <= s.size() ? line_breaking_code_point(s.substr(i, n)) : -1;
+            if (u >= 0) {
+                out += fmt::format("\\u{:04x}", u);
+                i += n - 1;
+            } else {
+                out += ch;
+            }
         } else {
             out += ch;
         }
@@ -201,7 +224,7 @@ std::string json_escape(std::string_view s) {
                 out += "\\t";
                 break;
             default:
-                if (c < 0x20) {
+                if (c < 0x20 || c == 0x7f) {
                     out += "\\u00";
                     append_hex_byte(out, c);
                 } else if (c >= 0x80) {
@@ -209,6 +232,11 @@ std::string json_escape(std::string_view s) {
                     if (n == 0) {
                         out += "\\ufffd";
                         ++i;
+                    } else if (const int u = line_breaking_code_point(s.substr(i, n)); u >= 0) {
+                        // C1 controls (NEL is a line break to many readers, CSI a terminal
+                        // escape) and the line and paragraph separators: escaped.
+                        out += fmt::format("\\u{:04x}", u);
+                        i += n;
                     } else {
                         out.append(s.substr(i, n));
                         i += n;

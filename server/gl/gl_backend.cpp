@@ -86,6 +86,21 @@ class GlBackend final : public RenderBackend {
                                              const protocol::Scene& scene,
                                              const protocol::Camera& camera,
                                              BackendTimings& timings) override {
+        return render_maybe_region(dataset, scene, camera, timings, std::nullopt);
+    }
+    bool renders_regions() const override { return true; }
+    std::expected<Image, std::string> render_region(const DatasetLease& dataset,
+                                                    const protocol::Scene& scene,
+                                                    const protocol::Camera& camera,
+                                                    const PixelRegion& region,
+                                                    BackendTimings& timings) override {
+        return render_maybe_region(
+            dataset, scene, camera, timings,
+            std::array<int, 4>{region.x, region.y, region.width, region.height});
+    }
+    std::expected<Image, std::string> render_maybe_region(
+        const DatasetLease& dataset, const protocol::Scene& scene, const protocol::Camera& camera,
+        BackendTimings& timings, const std::optional<std::array<int, 4>>& region) {
         if (auto ok = prepare(dataset); !ok)
             return std::unexpected(ok.error());
         Entry& e = resident_.at(dataset->id);
@@ -99,7 +114,15 @@ class GlBackend final : public RenderBackend {
         e.gpu.dti_source = dataset->dti.get();
         e.gpu.mri_source = dataset->mri.get();
         FrameTimings t;
-        auto img = renderer_.render(e.gpu, scene, camera, &t);
+        const std::uint64_t compiles = renderer_.program_cache_stats().compiles;
+        auto img = renderer_.render(e.gpu, scene, camera, &t, region);
+        if (const ProgramCacheStats c = renderer_.program_cache_stats(); c.compiles != compiles) {
+            log_debug(
+                "program cache: {} variants ({:.0f} MiB estimated), {} compiles, {} evictions, {} "
+                "passes drawn with a broader variant",
+                c.programs, static_cast<double>(c.bytes) / 1048576.0, c.compiles, c.evictions,
+                c.fallback_passes);
+        }
         timings.render_ms = t.render_ms;
         timings.readback_ms = t.readback_ms;
         return img;
@@ -236,9 +259,14 @@ std::expected<std::unique_ptr<RenderBackend>, std::string> make_gl_backend(
         return std::unexpected(platform.error());
     log_info("OpenGL via {}: GL_RENDERER = {}; GL_VERSION = {}", platform->description(),
              platform->renderer(), platform->gl_version());
-    auto renderer = Renderer::create(ShaderLibrary::embedded());
+    auto renderer = Renderer::create(ShaderLibrary::embedded(), gpu.renderer);
     if (!renderer)
         return std::unexpected(renderer.error());
+    log_info("program cache: up to {} variants and {} MiB; new variants compiled {}",
+             gpu.renderer.program_cache.max_programs, gpu.renderer.program_cache.max_bytes >> 20,
+             renderer->program_cache_stats().async_compile
+                 ? "on a compile thread (a broader variant draws meanwhile where one is cached)"
+                 : "on the render thread");
     ReadbackReport readback = choose_readback(*renderer, gpu.readback);
     return std::make_unique<GlBackend>(std::move(*platform), std::move(*renderer), gpu,
                                        std::move(readback));

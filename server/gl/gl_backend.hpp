@@ -30,6 +30,9 @@ struct GpuOptions {
     /// automatic: time both modes at kReadbackProbeWidth x kReadbackProbeHeight when the
     /// backend starts and use the faster.
     ReadbackChoice readback = ReadbackChoice::automatic;
+    /// The program variant cache's bounds and the compile thread (--program-cache,
+    /// --program-cache-mb).
+    RendererConfig renderer;
 };
 
 inline constexpr int kReadbackProbeWidth = 1024, kReadbackProbeHeight = 768;

@@ -4,13 +4,19 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <memory>
 #include <type_traits>
 #include <vector>
 
+#ifdef __GLIBC__
+#include <malloc.h>
+#endif
+
 #include <glm/gtc/type_ptr.hpp>
 
+#include "core/log.hpp"
 #include "core/occupancy.hpp"
 #include "core/tensor_solvers.hpp"
 #include "gl/program.hpp"
@@ -117,27 +123,251 @@ Variant Renderer::variant_for(const Scene& s, bool has_mri, int pass) {
     return v;
 }
 
-std::expected<Renderer, std::string> Renderer::create(const ShaderLibrary& library) {
+namespace {
+
+/// Mesa's switch for its on-disk shader cache (env_var_as_boolean's spellings of true).
+bool mesa_shader_cache_disabled() {
+    for (const char* name : {"MESA_SHADER_CACHE_DISABLE", "MESA_GLSL_CACHE_DISABLE"}) {
+        if (const char* v = std::getenv(name)) {
+            const std::string s(v);
+            if (s == "1" || s == "true" || s == "y" || s == "yes")
+                return true;
+        }
+    }
+    return false;
+}
+
+/// Whether `wide` draws what `v` does: the same variant but for at least v's directional
+/// filters and clip planes and FA clipping where v has it. render() fills the filter and clip
+/// slots beyond the scene's with no-ops (a hide filter no direction reaches: weight 0, factor
+/// exactly 1; a plane with a zero normal and a positive offset: removes nothing) and sets
+/// u_fa_clip to 0 where the scene clips nothing (no FA is below 0), so the image is the same.
+bool covers(const Variant& wide, const Variant& v) {
+    if (wide.filters < v.filters || wide.clip_planes < v.clip_planes ||
+        (v.fa_clip && !wide.fa_clip))
+        return false;
+    Variant a = wide;
+    a.filters = v.filters;
+    a.clip_planes = v.clip_planes;
+    a.fa_clip = v.fa_clip;
+    return a.key() == v.key();
+}
+
+/// The broadest variant of v's family (what `covers` relates): every filter and clip plane.
+Variant family_broadest(const Variant& v) {
+    Variant w = v;
+    w.clip_planes = static_cast<int>(protocol::kMaxClipPlanes);
+    if (v.layer_dti) {
+        w.filters = static_cast<int>(protocol::kMaxFilters);
+        w.fa_clip = true;
+    }
+    return w;
+}
+
+}  // namespace
+
+std::expected<Renderer, std::string> Renderer::create(const ShaderLibrary& library,
+                                                      const RendererConfig& config) {
     Renderer r;
     r.library_ = &library;
+    r.config_ = config;
     r.empty_vao_ = make_vertex_array();
+    const auto* name = glGetString(GL_RENDERER);
+    r.llvmpipe_ = name && std::strstr(reinterpret_cast<const char*>(name), "llvmpipe");
     auto p = r.program_for(variant_for(Scene{}, false));
     if (!p)
         return std::unexpected(p.error());
     if (auto e = check("Renderer::create"); !e)
         return std::unexpected(e.error());
+    if (config.async_compile) {
+        if (mesa_shader_cache_disabled()) {
+            log_info(
+                "program variants are compiled on the render thread: Mesa's shader cache is "
+                "off, which the compile thread works through");
+        } else if (auto w = ProgramWarmer::start(library)) {
+            r.warmer_ = std::move(*w);
+            r.async_active_ = true;
+        } else {
+            log_warn("program variants are compiled on the render thread: {}", w.error());
+        }
+    }
     return r;
 }
 
-std::expected<GLuint, std::string> Renderer::program_for(const Variant& v) {
+std::expected<GLuint, std::string> Renderer::program_for(const Variant& v, Variant* drawn,
+                                                         std::vector<WarmRequest>* warm) {
     const std::string key = v.key();
-    if (auto it = programs_.find(key); it != programs_.end())
-        return it->second.name();
+    if (drawn)
+        *drawn = v;
+    if (auto it = programs_.find(key); it != programs_.end()) {
+        it->second.last_use = ++use_clock_;
+        ++stats_.hits;
+        return it->second.program.name();
+    }
+    if (warm && warmer_ && async_active_ && !warm_.count(key)) {
+        // The exact variant is not prepared: a broader cached one draws the same image now
+        // (the cheapest: fewest extra filters and planes), while the compile thread prepares it.
+        CachedProgram* best = nullptr;
+        int best_extra = 0;
+        for (auto& [k, c] : programs_) {
+            if (!covers(c.variant, v))
+                continue;
+            const int extra = c.variant.filters - v.filters + c.variant.clip_planes -
+                              v.clip_planes + (c.variant.fa_clip != v.fa_clip ? 1 : 0);
+            if (!best || extra < best_extra ||
+                (extra == best_extra && c.last_use > best->last_use)) {
+                best = &c;
+                best_extra = extra;
+            }
+        }
+        if (best) {
+            best->last_use = ++use_clock_;
+            ++stats_.fallback_passes;
+            warm->push_back({v, false});
+            if (drawn)
+                *drawn = best->variant;
+            return best->program.name();
+        }
+        // None: compiled here. A family that varies (another member is cached) gets its
+        // broadest variant prepared, so that its next new member has something to draw with.
+        const Variant broadest = family_broadest(v);
+        if (broadest.key() != key) {
+            for (const auto& [k, c] : programs_) {
+                if (covers(broadest, c.variant)) {
+                    warm->push_back({broadest, true});
+                    break;
+                }
+            }
+        }
+    }
+    return compile_variant(v);
+}
+
+std::expected<GLuint, std::string> Renderer::compile_variant(const Variant& v) {
+    const std::string key = v.key();
+    double warmed_ms = 0.0;
+    if (auto w = warm_.find(key); w != warm_.end()) {
+        warmed_ms = w->second;
+        warm_.erase(w);
+    } else if (warmer_) {
+        warmer_->cancel(key);  // compiled here now; a queued preparation is of no more use
+    }
+    const auto t0 = std::chrono::steady_clock::now();
     const auto defines = defines_of(v);
     auto prog = build_program(*library_, "fullscreen.vert", "raycast.frag", defines);
     if (!prog)
         return std::unexpected(fmt::format("ray-casting variant {}: {}", key, prog.error()));
-    return programs_.emplace(key, std::move(*prog)).first->second.name();
+    stats_.compile_ms += ms_since(t0);
+    ++stats_.compiles;
+    CachedProgram c;
+    c.program = std::move(*prog);
+    c.variant = v;
+    c.bytes = llvmpipe_ ? kLlvmpipeProgramBytes
+                        : std::max<std::uint64_t>(std::uint64_t{256} << 10,
+                                                  program_binary_length(c.program.name()));
+    c.last_use = ++use_clock_;
+    c.warmed_ms = warmed_ms;
+    program_bytes_ += c.bytes;
+    const GLuint name = c.program.name();
+    programs_.insert_or_assign(key, std::move(c));
+    evict_to_fit();
+    return name;
+}
+
+void Renderer::evict_to_fit() {
+    const ProgramCacheLimits& lim = config_.program_cache;
+    bool evicted = false;
+    while (programs_.size() > lim.max_programs || program_bytes_ > lim.max_bytes) {
+        auto victim = programs_.end();
+        for (auto it = programs_.begin(); it != programs_.end(); ++it) {
+            if (it->second.last_use >= frame_start_)
+                continue;  // the current frame's
+            if (victim == programs_.end() || it->second.last_use < victim->second.last_use)
+                victim = it;
+        }
+        if (victim == programs_.end())
+            break;
+        if (!evicted)
+            glUseProgram(0);  // a current program's deletion would wait for the next switch
+        program_bytes_ -= victim->second.bytes;
+        programs_.erase(victim);
+        ++stats_.evictions;
+        evicted = true;
+    }
+#ifdef __GLIBC__
+    // llvmpipe frees a deleted program's code and the compiler's memory to malloc, which keeps
+    // it (measured: RSS does not fall without this; with it, about what the program took).
+    if (evicted)
+        malloc_trim(0);
+#endif
+}
+
+void Renderer::set_program_cache_limits(const ProgramCacheLimits& limits) {
+    config_.program_cache = limits;
+    frame_start_ = use_clock_ + 1;  // between frames: nothing is in use
+    evict_to_fit();
+}
+
+void Renderer::take_warmed() {
+    if (!warmer_)
+        return;
+    for (auto& r : warmer_->take_finished()) {
+        if (!r.error.empty()) {
+            // Compiled here when next wanted (no fallback, no second try over there), where a
+            // real error shows in the frame.
+            log_warn("the compile thread could not prepare variant {}: {}", r.key, r.error);
+            adopt_.erase(r.key);
+            if (warm_.insert_or_assign(r.key, 0.0).second)
+                warm_order_.push_back(r.key);
+            continue;
+        }
+        ++stats_.warmed;
+        if (auto a = adopt_.find(r.key); a != adopt_.end()) {
+            // Compiled here now (from the driver's cache: a few milliseconds) and cached, so
+            // that its family's next new member draws with it.
+            const Variant v = a->second;
+            adopt_.erase(a);
+            warm_.insert_or_assign(r.key, r.ms);
+            if (auto p = compile_variant(v); !p)
+                log_warn("{}", p.error());
+            continue;
+        }
+        if (warm_.insert_or_assign(r.key, r.ms).second)
+            warm_order_.push_back(r.key);
+    }
+    // Remember a bounded number (the keys only; what they name is in the driver's cache).
+    while (warm_order_.size() > 256) {
+        warm_.erase(warm_order_.front());
+        warm_order_.pop_front();
+    }
+}
+
+void Renderer::submit_warm(const WarmRequest& request, const DrawState& state) {
+    if (!warmer_ || !async_active_)
+        return;
+    const Variant& v = request.variant;
+    const std::string key = v.key();
+    if (programs_.count(key) || warm_.count(key))
+        return;
+    if (warmer_->submit({key, "fullscreen.vert", "raycast.frag", defines_of(v), state}) &&
+        request.adopt)
+        adopt_.insert_or_assign(key, v);
+}
+
+void Renderer::wait_for_compile_thread() {
+    if (!warmer_)
+        return;
+    warmer_->wait_idle();
+    take_warmed();
+}
+
+ProgramCacheStats Renderer::program_cache_stats() const {
+    ProgramCacheStats s = stats_;
+    s.programs = programs_.size();
+    s.bytes = program_bytes_;
+    s.occupancy_programs = occupancy_programs_.size();
+    s.async_compile = warmer_ && async_active_;
+    return s;
 }
 
 std::optional<TensorPrecision> parse_tensor_precision(std::string_view name) {
@@ -486,32 +716,34 @@ GpuOccupancy make_occupancy(const BlockBounds& b) {
 
 }  // namespace
 
+std::expected<GLuint, std::string> Renderer::occupancy_program(int kind) {
+    // One per KIND (0..3): bounded by construction, so outside the variant cache's bounds.
+    if (auto it = occupancy_programs_.find(kind); it != occupancy_programs_.end())
+        return it->second.name();
+    const std::vector<ShaderDefine> defs{{"KIND", std::to_string(kind)}};
+    auto src = assemble_shader(*library_, "occupancy.comp", defs);
+    if (!src)
+        return std::unexpected(src.error());
+    auto shader = compile_shader(GL_COMPUTE_SHADER, *src);
+    if (!shader)
+        return std::unexpected("compiling occupancy.comp failed:\n" + shader.error());
+    Program p = make_program();
+    glAttachShader(p.name(), shader->name());
+    glLinkProgram(p.name());
+    GLint ok = GL_FALSE;
+    glGetProgramiv(p.name(), GL_LINK_STATUS, &ok);
+    glDetachShader(p.name(), shader->name());
+    if (ok != GL_TRUE)
+        return std::unexpected("linking occupancy.comp failed");
+    return occupancy_programs_.emplace(kind, std::move(p)).first->second.name();
+}
+
 std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const Scene& s, bool dti,
                                                             bool mri) {
-    auto program = [&](int kind) -> std::expected<GLuint, std::string> {
-        if (auto it = occupancy_programs_.find(kind); it != occupancy_programs_.end())
-            return it->second.name();
-        const std::vector<ShaderDefine> defs{{"KIND", std::to_string(kind)}};
-        auto src = assemble_shader(*library_, "occupancy.comp", defs);
-        if (!src)
-            return std::unexpected(src.error());
-        auto shader = compile_shader(GL_COMPUTE_SHADER, *src);
-        if (!shader)
-            return std::unexpected("compiling occupancy.comp failed:\n" + shader.error());
-        Program p = make_program();
-        glAttachShader(p.name(), shader->name());
-        glLinkProgram(p.name());
-        GLint ok = GL_FALSE;
-        glGetProgramiv(p.name(), GL_LINK_STATUS, &ok);
-        glDetachShader(p.name(), shader->name());
-        if (ok != GL_TRUE)
-            return std::unexpected("linking occupancy.comp failed");
-        return occupancy_programs_.emplace(kind, std::move(p)).first->second.name();
-    };
     auto build = [&](GpuOccupancy& o, const OccupancyKey& key) -> std::expected<void, std::string> {
         if (o.built_for == key)
             return {};
-        auto p = program(key.kind);
+        auto p = occupancy_program(key.kind);
         if (!p)
             return std::unexpected(p.error());
         glUseProgram(*p);
@@ -609,14 +841,56 @@ std::expected<void, std::string> Renderer::ensure_targets(int w, int h, int fw, 
     return check("creating the framebuffers");
 }
 
-std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s,
-                                                   const protocol::Camera& camera,
-                                                   FrameTimings* timings) {
+void Renderer::draw_pass(const Variant& drawn) {
+    auto it = programs_.find(drawn.key());
+    if (it == programs_.end() || it->second.drawn) {
+        glDrawArrays(GL_TRIANGLES, 0, 3);
+        return;
+    }
+    // A variant's first draw: where llvmpipe generates its machine code (the draw call returns
+    // once the triangle is binned; the rasterisation runs at glFinish).
+    const auto t0 = std::chrono::steady_clock::now();
+    glDrawArrays(GL_TRIANGLES, 0, 3);
+    const double ms = ms_since(t0);
+    CachedProgram& c = it->second;
+    c.drawn = true;
+    stats_.first_draw_ms += ms;
+    if (c.warmed_ms <= 0.0 || !async_active_)
+        return;
+    // Prepared by the compile thread: the code should have come from the driver's cache.
+    if (ms > std::max(100.0, 0.25 * c.warmed_ms)) {
+        ++stats_.warm_handoff_misses;
+        if (++handoff_misses_in_a_row_ >= 2) {
+            async_active_ = false;
+            log_warn(
+                "program variants are compiled on the render thread from now on: the compile "
+                "thread's work does not reach it (a prepared variant's first draw took {:.0f} ms; "
+                "the driver's shader cache may be off)",
+                ms);
+        }
+    } else {
+        handoff_misses_in_a_row_ = 0;
+    }
+}
+
+std::expected<Image, std::string> Renderer::render(
+    GpuDataset& d, const Scene& s, const protocol::Camera& camera, FrameTimings* timings,
+    const std::optional<std::array<int, 4>>& region) {
     const auto t_prepare = std::chrono::steady_clock::now();
+    frame_start_ = use_clock_ + 1;  // what this frame looks up is not evicted while it lasts
+    take_warmed();
     const int fw = s.viewport.width, fh = s.viewport.height;
     const float scale = std::clamp(s.quality.resolution_scale, protocol::kMinResolutionScale, 1.0f);
     const int w = std::max(1, static_cast<int>(std::floor(fw * scale)));
     const int h = std::max(1, static_cast<int>(std::floor(fh * scale)));
+    if (region) {
+        const auto [rx, ry, rw, rh] = *region;
+        if (w != fw || h != fh)
+            return std::unexpected("a region of a frame is rendered only at resolution_scale 1");
+        if (rx < 0 || ry < 0 || rw < 1 || rh < 1 || rx + rw > fw || ry + rh > fh)
+            return std::unexpected(fmt::format("region {},{} {}x{} is not inside the {}x{} frame",
+                                               rx, ry, rw, rh, fw, fh));
+    }
     const bool has_mri = d.mri_source != nullptr;
     const Variant base = variant_for(s, has_mri);
     const bool importance =
@@ -666,9 +940,13 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
     } else {
         passes = {base};
     }
+    // Per pass: the program, the variant it is (a broader one while the exact one is being
+    // prepared) and what to hand the compile thread once the pass's textures are bound.
     std::vector<GLuint> programs;
-    for (const Variant& v : passes) {
-        auto p = program_for(v);
+    std::vector<Variant> drawn(passes.size());
+    std::vector<std::vector<WarmRequest>> to_warm(passes.size());
+    for (std::size_t k = 0; k < passes.size(); ++k) {
+        auto p = program_for(passes[k], &drawn[k], &to_warm[k]);
         if (!p)
             return std::unexpected(p.error());
         programs.push_back(*p);
@@ -693,6 +971,11 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
 
     glDisable(GL_DEPTH_TEST);
     glDisable(GL_BLEND);
+    if (region) {
+        // Rows are stored top first, so the region's rows are the framebuffer's rows.
+        glEnable(GL_SCISSOR_TEST);
+        glScissor((*region)[0], (*region)[1], (*region)[2], (*region)[3]);
+    }
     glBindVertexArray(empty_vao_.name());
     for (std::size_t k = 0; k < passes.size(); ++k) {
         const GLuint p = programs[k];
@@ -713,11 +996,15 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
         glProgramUniform2f(p, loc("u_weights_out"), s.dti.weight, s.mri.weight);
         glProgramUniform2f(p, loc("u_weights_in"), s.lens.dti_weight, s.lens.mri_weight);
         glProgramUniform1f(p, loc("u_context"), s.dti.context);
-        glProgramUniform1f(p, loc("u_fa_clip"), s.dti.fa_clip);
+        // 0 where the scene clips nothing: a broader variant's FA clip then removes nothing.
+        glProgramUniform1f(p, loc("u_fa_clip"), base.fa_clip ? s.dti.fa_clip : 0.0f);
         glProgramUniform2fv(p, loc("u_tf_domain"), kTfRows, glm::value_ptr(tf_domain_[0]));
         glProgramUniform4fv(p, loc("u_tf2d_domain"), 2, glm::value_ptr(tf2d_domain_[0]));
         std::array<glm::vec3, protocol::kMaxFilters> dirs{};
+        // Slots beyond the scene's filters hold a no-op (read by a broader variant only): a
+        // hide filter whose cut-off cosine (2) no direction reaches, so its weight is 0.
         std::array<glm::vec4, protocol::kMaxFilters> pars{};
+        pars.fill(glm::vec4(2.0f, 1.0f, 0.0f, 1.0f));
         for (std::size_t f = 0; f < s.dti.filters.size() && f < dirs.size(); ++f) {
             const auto& flt = s.dti.filters[f];
             const float cut = std::cos(glm::radians(flt.cutoff_deg));
@@ -730,7 +1017,9 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
                             glm::value_ptr(dirs[0]));
         glProgramUniform4fv(p, loc("u_filter_par"), static_cast<GLsizei>(pars.size()),
                             glm::value_ptr(pars[0]));
+        // Likewise for planes: a zero normal with a positive offset removes nothing.
         std::array<glm::vec4, protocol::kMaxClipPlanes> clips{};
+        clips.fill(glm::vec4(0.0f, 0.0f, 0.0f, 1.0f));
         for (std::size_t c = 0; c < s.clip_planes.size() && c < clips.size(); ++c)
             clips[c] =
                 glm::vec4(glm::normalize(s.clip_planes[c].normal), s.clip_planes[c].offset_mm);
@@ -783,10 +1072,18 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
                 glBindTextureUnit(8, first_colour_.name());
         }
         glViewport(0, 0, w, h);
-        glDrawArrays(GL_TRIANGLES, 0, 3);
+        if (!to_warm[k].empty()) {
+            const DrawState state =
+                capture_draw_state(9, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
+            for (const WarmRequest& request : to_warm[k])
+                submit_warm(request, state);
+        }
+        draw_pass(drawn[k]);
         if (passes[k].pass == 1)
             glMemoryBarrier(GL_TEXTURE_FETCH_BARRIER_BIT);
     }
+    if (region)
+        glDisable(GL_SCISSOR_TEST);
     GLuint read_fbo = fbo_.name();
     if (w != fw || h != fh) {
         glBlitNamedFramebuffer(fbo_.name(), full_fbo_.name(), 0, 0, w, h, 0, 0, fw, fh,
@@ -799,7 +1096,7 @@ std::expected<Image, std::string> Renderer::render(GpuDataset& d, const Scene& s
     const double render_ms = ms_since(t0);
 
     const auto t1 = std::chrono::steady_clock::now();
-    auto img = read_pixels(read_fbo, fw, fh, readback_);
+    auto img = region ? read_region(read_fbo, *region) : read_pixels(read_fbo, fw, fh, readback_);
     if (!img)
         return std::unexpected(img.error());
     if (timings) {
@@ -825,6 +1122,24 @@ using Fence = std::unique_ptr<std::remove_pointer_t<GLsync>, FenceDeleter>;
 constexpr GLuint64 kFenceTimeoutNs = GLuint64{10'000'000'000};
 
 }  // namespace
+
+std::expected<Image, std::string> Renderer::read_region(GLuint framebuffer,
+                                                        const std::array<int, 4>& region) {
+    Image img;
+    img.width = region[2];
+    img.height = region[3];
+    img.rgba.resize(static_cast<std::size_t>(img.width) * static_cast<std::size_t>(img.height) * 4);
+    glBindFramebuffer(GL_FRAMEBUFFER, framebuffer);
+    glPixelStorei(GL_PACK_ALIGNMENT, 1);
+    glBindBuffer(GL_PIXEL_PACK_BUFFER, 0);
+    glReadPixels(region[0], region[1], region[2], region[3], GL_RGBA, GL_UNSIGNED_BYTE,
+                 img.rgba.data());
+    auto done = check("glReadPixels of a region");
+    glBindFramebuffer(GL_FRAMEBUFFER, 0);
+    if (!done)
+        return std::unexpected(done.error());
+    return img;
+}
 
 std::expected<Image, std::string> Renderer::read_pixels(GLuint framebuffer, int width, int height,
                                                         Readback mode) {

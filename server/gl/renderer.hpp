@@ -4,22 +4,27 @@
 // with an optional gradient texture, transfer functions baked into small tables when they
 // change, occupancy grids for empty-space skipping rebuilt on the GPU when the transfer
 // functions change, and one program variant per combination of enabled features, compiled on
-// first use and cached. The framebuffer holds the image top row first, so readback is a copy,
-// either straight into the image or through pixel pack buffers (Readback).
+// first use and cached within bounds (least recently used out; ProgramCacheLimits). The
+// framebuffer holds the image top row first, so readback is a copy, either straight into the
+// image or through pixel pack buffers (Readback).
 
 #include <array>
 #include <cstdint>
+#include <deque>
 #include <expected>
 #include <map>
+#include <memory>
 #include <optional>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "core/camera.hpp"
 #include "core/image.hpp"
 #include "core/shader_source.hpp"
 #include "core/volume.hpp"
 #include "gl/objects.hpp"
+#include "gl/program.hpp"
 #include "tensorcast/protocol/scene.hpp"
 
 namespace tc::gl {
@@ -164,10 +169,57 @@ struct Variant {
     std::string key() const;
 };
 
+/// Bounds of the cache of ray-casting program variants; the least recently used go first. On
+/// llvmpipe a variant holds about 4.3 MB of process memory, its machine code and what the
+/// compiler left (measured: 60 variants +259 MiB; single ones 3.3-4.8 MB). Deleting programs
+/// returns it to malloc, but RSS falls only once malloc_trim runs (measured: 11 deleted, 1 MB
+/// less without it, 47 MB less with it), so the renderer calls it after evictions. Its
+/// GL_PROGRAM_BINARY_LENGTH (18-27 KB, no machine code) says nothing of that. The programs of the
+/// frame being drawn are never evicted, so a frame that needs more than the bounds allow (two
+/// variants at most: the importance mode's passes) keeps them and the cache exceeds the bounds for
+/// as long as that frame lasts. The occupancy kernels (one per KIND, four at most) are outside
+/// them.
+struct ProgramCacheLimits {
+    std::size_t max_programs = 32;
+    std::uint64_t max_bytes = std::uint64_t{128} << 20;
+};
+/// A program's estimated memory: what llvmpipe costs (kLlvmpipeProgramBytes) and, on other
+/// drivers, its program binary's length (GL_PROGRAM_BINARY_LENGTH) with a floor of 256 KiB.
+inline constexpr std::uint64_t kLlvmpipeProgramBytes = std::uint64_t{4400} << 10;
+
+struct RendererConfig {
+    ProgramCacheLimits program_cache;
+    /// Prepare new variants on a compile thread (ProgramWarmer) and meanwhile draw with a
+    /// broader cached variant where one exists (one with at least the scene's directional
+    /// filters and clip planes, FA clipping on: the extra ones are uniform-driven no-ops, so the
+    /// image is the same). Turned off on its own when the compile thread's work does not reach
+    /// the render thread (the driver's shader cache is off), and where
+    /// MESA_SHADER_CACHE_DISABLE is set.
+    bool async_compile = true;
+};
+
+/// What the program cache holds and has done (Renderer::program_cache_stats).
+struct ProgramCacheStats {
+    std::size_t programs = 0;            // ray-casting variants held (cached_programs())
+    std::uint64_t bytes = 0;             // their estimated memory
+    std::size_t occupancy_programs = 0;  // occupancy kernels held (outside the bounds)
+    std::uint64_t compiles = 0;          // variants compiled on the render thread
+    std::uint64_t evictions = 0;
+    std::uint64_t hits = 0;                 // look-ups that found their variant
+    std::uint64_t fallback_passes = 0;      // passes drawn with a broader variant
+    std::uint64_t warmed = 0;               // variants the compile thread prepared
+    std::uint64_t warm_handoff_misses = 0;  // prepared, yet slow on the render thread
+    bool async_compile = false;             // the compile thread is in use
+    double compile_ms = 0.0;                // render-thread time in compile and link, in all
+    double first_draw_ms = 0.0;  // render-thread time in the first draw call of each compiled
+                                 // variant (where llvmpipe generates its code), in all
+};
+
 class Renderer {
   public:
     /// Needs a current context; builds the default program variant.
-    static std::expected<Renderer, std::string> create(const ShaderLibrary& library);
+    static std::expected<Renderer, std::string> create(const ShaderLibrary& library,
+                                                       const RendererConfig& config = {});
 
     std::expected<GpuTensorVolume, std::string> upload(
         const TensorVolume& volume, TensorPrecision precision = TensorPrecision::fp32) const;
@@ -184,10 +236,14 @@ class Renderer {
     std::expected<GpuTensorVolume, std::string> upload_eigensystems(
         const TensorVolume& volume, TensorPrecision precision) const;
 
-    /// Renders the scene; makes the lazy resources it needs first.
-    std::expected<Image, std::string> render(GpuDataset& dataset, const protocol::Scene& scene,
-                                             const protocol::Camera& camera,
-                                             FrameTimings* timings = nullptr);
+    /// Renders the scene; makes the lazy resources it needs first. With `region` {x, y, width,
+    /// height} (from the top-left corner; only at resolution_scale 1) it draws and reads back
+    /// only those pixels of the frame (a scissored draw: each pixel is the frame's own), and
+    /// the image is the region's size.
+    std::expected<Image, std::string> render(
+        GpuDataset& dataset, const protocol::Scene& scene, const protocol::Camera& camera,
+        FrameTimings* timings = nullptr,
+        const std::optional<std::array<int, 4>>& region = std::nullopt);
 
     /// How render() reads frames back (sync until set).
     void set_readback(Readback mode) { readback_ = mode; }
@@ -196,6 +252,9 @@ class Renderer {
     /// an image by `mode`: what render() does after its draws.
     std::expected<Image, std::string> read_pixels(GLuint framebuffer, int width, int height,
                                                   Readback mode);
+    /// Reads the region {x, y, width, height} of colour attachment 0 (synchronously).
+    std::expected<Image, std::string> read_region(GLuint framebuffer,
+                                                  const std::array<int, 4>& region);
     /// Times both modes reading a width x height target: `warmup` untimed reads of each, then
     /// `repetitions` timed reads of each, interleaved; medians. Leaves readback() as it was.
     std::expected<ReadbackMeasurement, std::string> measure_readback(int width, int height,
@@ -204,21 +263,69 @@ class Renderer {
 
     /// The variant `scene` needs for `dataset` (exposed for tests and the benchmark).
     static Variant variant_for(const protocol::Scene& scene, bool has_mri, int pass = 0);
+    /// Ray-casting variants in the cache.
     std::size_t cached_programs() const { return programs_.size(); }
+    /// Whether the cache holds the variant (without touching its place in the LRU order).
+    bool has_program(const Variant& v) const { return programs_.count(v.key()) != 0; }
+    ProgramCacheStats program_cache_stats() const;
+    const RendererConfig& config() const { return config_; }
+    /// New bounds; evicts what is beyond them at once.
+    void set_program_cache_limits(const ProgramCacheLimits& limits);
+    /// Blocks until the compile thread has no work left (tests, benchmarks); no-op without it.
+    void wait_for_compile_thread();
 
   private:
     Renderer() = default;
     std::expected<void, std::string> read_through_pbo(int width, int height, std::uint8_t* out);
     std::expected<void, std::string> ensure_targets(int width, int height, int full_width,
                                                     int full_height, bool first_pass);
-    std::expected<GLuint, std::string> program_for(const Variant& v);
+    /// The program to draw `v` with: the cached variant, else (with the compile thread, and
+    /// `warm` given) a cached broader one while the exact one is prepared, else the variant
+    /// compiled here. `drawn` receives the variant the program is; `warm` the variants to hand
+    /// the compile thread once this pass's textures are bound.
+    /// A variant for the compile thread; `adopt`: compile it here once prepared (a family's
+    /// broadest variant, for later frames to fall back on).
+    struct WarmRequest {
+        Variant variant;
+        bool adopt = false;
+    };
+    std::expected<GLuint, std::string> program_for(const Variant& v, Variant* drawn = nullptr,
+                                                   std::vector<WarmRequest>* warm = nullptr);
+    std::expected<GLuint, std::string> compile_variant(const Variant& v);
+    std::expected<GLuint, std::string> occupancy_program(int kind);
+    void evict_to_fit();
+    void draw_pass(const Variant& drawn);
+    void take_warmed();
+    void submit_warm(const WarmRequest& request, const DrawState& state);
     std::expected<void, std::string> bake_tables(const protocol::Scene& scene);
     std::expected<void, std::string> ensure_occupancy(GpuDataset& d, const protocol::Scene& scene,
                                                       bool dti, bool mri);
 
     const ShaderLibrary* library_ = nullptr;
-    std::map<std::string, Program> programs_;
-    std::map<int, Program> occupancy_programs_;  // by KIND
+    RendererConfig config_;
+    struct CachedProgram {
+        Program program;
+        Variant variant;
+        std::uint64_t bytes = 0;
+        std::uint64_t last_use = 0;  // use_clock_ at the last look-up
+        bool drawn = false;          // its first draw has been timed
+        double warmed_ms = 0.0;      // > 0: the compile thread prepared it, in this long
+    };
+    std::map<std::string, CachedProgram> programs_;  // by Variant::key
+    std::map<int, Program> occupancy_programs_;      // by KIND
+    std::uint64_t use_clock_ = 0;
+    std::uint64_t frame_start_ = 0;  // entries used at or after it belong to the current frame
+    std::uint64_t program_bytes_ = 0;
+    ProgramCacheStats stats_;
+    bool llvmpipe_ = false;
+    // The compile thread, the variants it has prepared (oldest first, bounded) and what the
+    // current frame asks of it.
+    std::unique_ptr<ProgramWarmer> warmer_;
+    std::deque<std::string> warm_order_;
+    std::map<std::string, double> warm_;    // key -> the compile thread's milliseconds
+    std::map<std::string, Variant> adopt_;  // submitted to be compiled here once prepared
+    bool async_active_ = false;
+    int handoff_misses_in_a_row_ = 0;
     VertexArray empty_vao_;
     // The rendered image (possibly reduced), the delivered one when reduced, and the float
     // image of the importance mode's first pass.

@@ -1,7 +1,11 @@
 #include "net/render_service.hpp"
 
 #include <fmt/format.h>
+#include <algorithm>
 #include <chrono>
+#include <cmath>
+
+#include <glm/geometric.hpp>
 
 #include "core/camera.hpp"
 #include "core/cpu_raycast.hpp"
@@ -22,6 +26,22 @@ class CpuReferenceBackend final : public RenderBackend {
                                              BackendTimings& timings) override {
         const auto t0 = std::chrono::steady_clock::now();
         Image img = render_reference(*dataset->dti, scene, camera);
+        timings.render_ms =
+            std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0)
+                .count();
+        timings.readback_ms = 0.0;
+        return img;
+    }
+    bool renders_regions() const override { return true; }
+    std::expected<Image, std::string> render_region(const DatasetLease& dataset,
+                                                    const protocol::Scene& scene,
+                                                    const protocol::Camera& camera,
+                                                    const PixelRegion& region,
+                                                    BackendTimings& timings) override {
+        const auto t0 = std::chrono::steady_clock::now();
+        ReferenceOptions options;
+        options.region = std::array<int, 4>{region.x, region.y, region.width, region.height};
+        Image img = render_reference(*dataset->dti, nullptr, scene, camera, options);
         timings.render_ms =
             std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0)
                 .count();
@@ -94,14 +114,38 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
             link->service->post([id](RenderBackend& b) { b.release(id); });
     });
     for (;;) {
-        std::function<void(RenderBackend&)> job;
+        Job job;
         {
             std::unique_lock lock(mutex_);
-            cv_.wait(lock, [&] { return stopping_ || !jobs_.empty(); });
+            cv_.wait(lock, [&] { return stopping_ || !own_jobs_.empty() || queued_ > 0; });
             if (stopping_)
                 break;
-            job = std::move(jobs_.front());
-            jobs_.pop_front();
+            if (!own_jobs_.empty()) {
+                job = std::move(own_jobs_.front());
+                own_jobs_.pop_front();
+            } else {
+                // Start-time fair queuing: the queued job with the smallest start tag.
+                auto best = lanes_.end();
+                for (auto it = lanes_.begin(); it != lanes_.end();) {
+                    if (it->second.jobs.empty()) {
+                        // Forget idle lanes whose credit is spent (a new job of theirs would
+                        // start at the virtual time anyway).
+                        if (it->second.last_finish <= virtual_time_) {
+                            it = lanes_.erase(it);
+                            continue;
+                        }
+                    } else if (best == lanes_.end() ||
+                               it->second.jobs.front().start < best->second.jobs.front().start) {
+                        best = it;
+                    }
+                    ++it;
+                }
+                Tagged t = std::move(best->second.jobs.front());
+                best->second.jobs.pop_front();
+                --queued_;
+                virtual_time_ = std::max(virtual_time_, t.start);
+                job = std::move(t.job);
+            }
         }
         try {
             job(*backend);
@@ -115,14 +159,62 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
     backend.reset();  // destroys GL objects while the context is still current
 }
 
-void RenderService::post(std::function<void(RenderBackend&)> job) {
+void RenderService::post(Job job, const void* lane, double cost) {
     {
         std::lock_guard lock(mutex_);
         if (stopping_)
             return;
-        jobs_.push_back(std::move(job));
+        if (!lane) {
+            own_jobs_.push_back(std::move(job));
+        } else {
+            Lane& l = lanes_[lane];
+            const double start = std::max(virtual_time_, l.last_finish);
+            l.last_finish = start + cost;
+            l.jobs.push_back({start, cost, std::move(job)});
+            ++queued_;
+        }
     }
     cv_.notify_one();
+}
+
+void RenderService::post_continuation(Job job, const void* lane, double cost) {
+    {
+        std::lock_guard lock(mutex_);
+        if (stopping_)
+            return;
+        Lane& l = lanes_[lane];
+        // It goes first in its lane, tagged where the lane's next job was; the lane's queued
+        // jobs move back by its cost, so their order and spacing stay.
+        const double start =
+            std::max(virtual_time_, l.jobs.empty() ? l.last_finish : l.jobs.front().start);
+        for (Tagged& t : l.jobs)
+            t.start += cost;
+        l.last_finish = std::max(l.last_finish, start) + cost;
+        l.jobs.push_front({start, cost, std::move(job)});
+        ++queued_;
+    }
+    cv_.notify_one();
+}
+
+double RenderService::frame_samples(const Dataset& dataset, const protocol::Scene& scene,
+                                    std::optional<protocol::Preset> preset) {
+    const protocol::Quality q = preset ? protocol::preset_quality(*preset) : scene.quality;
+    const double scale = std::clamp(static_cast<double>(q.resolution_scale),
+                                    static_cast<double>(protocol::kMinResolutionScale), 1.0);
+    const double w = std::max(1.0, std::floor(scene.viewport.width * scale));
+    const double h = std::max(1.0, std::floor(scene.viewport.height * scale));
+    double diagonal = 1.0;
+    if (dataset.dti) {
+        const glm::dvec3 dims(dataset.dti->grid.dims);
+        diagonal = std::max(1.0, std::sqrt(glm::dot(dims, dims)));
+    }
+    return w * h * diagonal * static_cast<double>(q.samples_per_voxel);
+}
+
+double RenderService::frame_samples(const Snapshot& state, const FrameSpec& spec) {
+    if (!state.dataset)
+        return 0.0;
+    return frame_samples(*state.dataset, state.scene, spec.preset);
 }
 
 void RenderService::load(std::string dataset_id, LoadProgress progress, LoadDone done) {
@@ -201,7 +293,7 @@ void RenderService::encode_loop() {
 
 std::size_t RenderService::queued_renders() const {
     std::lock_guard lock(mutex_);
-    return jobs_.size();
+    return queued_ + own_jobs_.size();
 }
 
 std::size_t RenderService::queued_encodes() const {
@@ -248,6 +340,23 @@ std::expected<RenderService::FrameResult, protocol::ProtocolError> encode_frame_
 
 }  // namespace
 
+/// A frame rendered in horizontal bands, one band a turn of the render thread.
+struct RenderService::Tiled {
+    Snapshot state;
+    protocol::Camera camera;
+    FrameSpec spec;
+    bool keep_image = false;
+    double queue_ms = 0.0;
+    std::weak_ptr<const void> owner;
+    FrameDone done;
+    const void* lane = nullptr;
+    Image image;
+    int band_rows = 1;
+    double band_samples = 0.0;  // one band's cost
+    int next_row = 0;
+    BackendTimings timings;
+};
+
 void RenderService::render_now(RenderBackend& backend, Snapshot state, const FrameSpec& spec,
                                bool keep_image, std::weak_ptr<const void> owner, FrameDone done) {
     const double queue_ms =
@@ -259,6 +368,35 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
     const protocol::Camera camera =
         sc.camera ? *sc.camera
                   : frame_box(state.dataset->content_lo, state.dataset->content_hi, aspect);
+    const double budget = tile_samples_.load();
+    const double samples = frame_samples(*state.dataset, sc);
+    if (budget > 0.0 && samples > budget && backend.renders_regions() &&
+        sc.quality.resolution_scale >= 1.0f && sc.viewport.height > 1) {
+        if (abandon_tiled_) {
+            done(std::unexpected(error(protocol::ErrorCode::shutting_down,
+                                       "the server is shutting down: this frame was not started")));
+            return;
+        }
+        auto t = std::make_shared<Tiled>();
+        const void* lane = owner.lock().get();
+        t->state = std::move(state);
+        t->camera = camera;
+        t->spec = spec;
+        t->keep_image = keep_image;
+        t->queue_ms = queue_ms;
+        t->owner = std::move(owner);
+        t->done = std::move(done);
+        t->lane = lane;
+        const int w = t->state.scene.viewport.width, h = t->state.scene.viewport.height;
+        t->band_rows = std::clamp(static_cast<int>(std::floor(budget / (samples / h))), 1, h);
+        t->band_samples = samples / h * t->band_rows;
+        t->image.width = w;
+        t->image.height = h;
+        t->image.rgba.assign(static_cast<std::size_t>(w) * static_cast<std::size_t>(h) * 4, 0);
+        ++tiled_frames_;
+        render_tile(backend, std::move(t));
+        return;
+    }
     BackendTimings t;
     auto img = [&]() -> std::expected<Image, std::string> {
         try {
@@ -271,14 +409,69 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
         done(std::unexpected(error(protocol::ErrorCode::render_failed, img.error())));
         return;
     }
+    finish_frame(std::move(*img), t, state, spec, keep_image, queue_ms, std::move(owner),
+                 std::move(done));
+}
+
+void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t) {
+    if (t->owner.expired())
+        return;  // nobody is waiting for this frame any more
+    if (abandon_tiled_) {
+        t->done(std::unexpected(
+            error(protocol::ErrorCode::shutting_down,
+                  fmt::format("the server is shutting down: the frame was abandoned after {} of "
+                              "its {} rows",
+                              t->next_row, t->image.height))));
+        return;
+    }
+    const int w = t->image.width, h = t->image.height;
+    const PixelRegion region{0, t->next_row, w, std::min(t->band_rows, h - t->next_row)};
+    BackendTimings bt;
+    auto part = [&]() -> std::expected<Image, std::string> {
+        try {
+            return backend.render_region(t->state.dataset, t->state.scene, t->camera, region, bt);
+        } catch (const std::exception& e) {
+            return std::unexpected(std::string(e.what()));
+        }
+    }();
+    if (part && (part->width != region.width || part->height != region.height))
+        part = std::unexpected(fmt::format("a tile came back {}x{}, not {}x{}", part->width,
+                                           part->height, region.width, region.height));
+    if (!part) {
+        t->done(std::unexpected(error(protocol::ErrorCode::render_failed, part.error())));
+        return;
+    }
+    ++tiles_rendered_;
+    const std::size_t row_bytes = static_cast<std::size_t>(w) * 4;
+    std::copy(part->rgba.begin(), part->rgba.end(),
+              t->image.rgba.begin() +
+                  static_cast<std::ptrdiff_t>(static_cast<std::size_t>(region.y) * row_bytes));
+    t->timings.render_ms += bt.render_ms;
+    t->timings.readback_ms += bt.readback_ms;
+    t->next_row += region.height;
+    if (t->next_row < h) {
+        const void* lane = t->lane;
+        const double cost = t->band_samples;
+        post_continuation(
+            [this, t = std::move(t)](RenderBackend& b) mutable { render_tile(b, std::move(t)); },
+            lane, cost);
+        return;
+    }
+    finish_frame(std::move(t->image), t->timings, t->state, t->spec, t->keep_image, t->queue_ms,
+                 std::move(t->owner), std::move(t->done));
+}
+
+void RenderService::finish_frame(Image image, const BackendTimings& t, const Snapshot& state,
+                                 const FrameSpec& spec, bool keep_image, double queue_ms,
+                                 std::weak_ptr<const void> owner, FrameDone done) {
     protocol::FrameHeader h;
     h.state_seq = state.state_seq;
-    h.width = static_cast<std::uint32_t>(img->width);
-    h.height = static_cast<std::uint32_t>(img->height);
+    h.width = static_cast<std::uint32_t>(image.width);
+    h.height = static_cast<std::uint32_t>(image.height);
     h.render_ms = static_cast<float>(t.render_ms);
     h.readback_ms = static_cast<float>(t.readback_ms);
-    auto image = std::make_shared<const Image>(std::move(*img));
-    post_encode([image = std::move(image), h, spec, arrival = state.arrival, keep_image, queue_ms,
+    auto shared = std::make_shared<const Image>(std::move(image));
+    post_encode([image = std::move(shared), h, spec, arrival = state.arrival, keep_image, queue_ms,
                  version = state.version, owner = std::move(owner),
                  done = std::move(done)]() mutable {
         if (owner.expired())
@@ -292,13 +485,26 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
     });
 }
 
+double RenderService::job_cost(const Snapshot& state, const FrameSpec& spec) const {
+    // What the job renders: the frame, or its first band when it is rendered in bands.
+    const double samples = frame_samples(state, spec);
+    const double budget = tile_samples_.load();
+    return budget > 0.0 ? std::min(samples, budget) : samples;
+}
+
 void RenderService::render(FrameRequest req, FrameDone done) {
-    post([this, req = std::move(req), done = std::move(done)](RenderBackend& backend) mutable {
-        if (req.owner.expired())
-            return;  // nobody is waiting for this frame any more
-        render_now(backend, std::move(req.state), req.spec, req.keep_image, std::move(req.owner),
-                   std::move(done));
-    });
+    const void* lane = req.owner.lock().get();
+    if (!lane)
+        return;  // its owner is gone already
+    const double cost = job_cost(req.state, req.spec);
+    post(
+        [this, req = std::move(req), done = std::move(done)](RenderBackend& backend) mutable {
+            if (req.owner.expired())
+                return;  // nobody is waiting for this frame any more
+            render_now(backend, std::move(req.state), req.spec, req.keep_image,
+                       std::move(req.owner), std::move(done));
+        },
+        lane, cost);
 }
 
 void RenderService::Latest::set(Snapshot s, std::optional<Clock::time_point> motion) {
@@ -315,20 +521,26 @@ RenderService::Latest::Taken RenderService::Latest::take() const {
 
 void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLevels levels,
                                   std::weak_ptr<const void> owner, FrameDone done) {
-    post([this, latest = std::move(latest), levels = std::move(levels), owner = std::move(owner),
-          done = std::move(done)](RenderBackend& backend) mutable {
-        if (owner.expired())
-            return;
-        auto taken = latest->take();
-        if (!taken.state.dataset) {
-            done(std::unexpected(error(protocol::ErrorCode::no_dataset, "no dataset loaded")));
-            return;
-        }
-        const bool moving = Clock::now() - taken.last_motion < levels.settle;
-        const FrameSpec& spec = moving ? levels.interactive : levels.full;
-        render_now(backend, std::move(taken.state), spec, levels.keep_image || !moving,
-                   std::move(owner), std::move(done));
-    });
+    const void* lane = owner.lock().get();
+    if (!lane)
+        return;
+    const double cost = job_cost(latest->take().state, levels.full);
+    post(
+        [this, latest = std::move(latest), levels = std::move(levels), owner = std::move(owner),
+         done = std::move(done)](RenderBackend& backend) mutable {
+            if (owner.expired())
+                return;
+            auto taken = latest->take();
+            if (!taken.state.dataset) {
+                done(std::unexpected(error(protocol::ErrorCode::no_dataset, "no dataset loaded")));
+                return;
+            }
+            const bool moving = Clock::now() - taken.last_motion < levels.settle;
+            const FrameSpec& spec = moving ? levels.interactive : levels.full;
+            render_now(backend, std::move(taken.state), spec, levels.keep_image || !moving,
+                       std::move(owner), std::move(done));
+        },
+        lane, cost);
 }
 
 void RenderService::encode(std::shared_ptr<const Image> image, protocol::FrameHeader header,
@@ -354,11 +566,14 @@ void RenderService::stop() {
         std::lock_guard lock(link_->mutex);
         link_->service = nullptr;
     }
-    std::deque<std::function<void(RenderBackend&)>> dropped;
+    std::deque<Job> dropped;
+    std::unordered_map<const void*, Lane> dropped_lanes;
     {
         std::lock_guard lock(mutex_);
         stopping_ = true;
-        dropped.swap(jobs_);
+        dropped.swap(own_jobs_);
+        dropped_lanes.swap(lanes_);
+        queued_ = 0;
     }
     cv_.notify_all();
     if (thread_.joinable() && thread_.get_id() != std::this_thread::get_id()) {

@@ -18,6 +18,7 @@
 #include <optional>
 #include <string>
 #include <thread>
+#include <unordered_map>
 #include <vector>
 
 #include "core/datasets.hpp"
@@ -41,6 +42,11 @@ struct BackendTimings {
     double readback_ms = 0.0;
 };
 
+/// A rectangle of a frame's pixels: x, y from the top-left corner, at the viewport's size.
+struct PixelRegion {
+    int x = 0, y = 0, width = 0, height = 0;
+};
+
 class RenderBackend {
   public:
     virtual ~RenderBackend() = default;
@@ -56,6 +62,18 @@ class RenderBackend {
                                                      const protocol::Scene& scene,
                                                      const protocol::Camera& camera,
                                                      BackendTimings& timings) = 0;
+    /// Whether render_region works (and gives exactly the pixels of the whole frame's region):
+    /// then a costly frame is rendered in tiles between other work.
+    virtual bool renders_regions() const { return false; }
+    /// The pixels of `region` of the frame render() would give (an image of the region's size).
+    /// Only for scenes at resolution_scale 1.
+    virtual std::expected<Image, std::string> render_region(const DatasetLease& /*dataset*/,
+                                                            const protocol::Scene& /*scene*/,
+                                                            const protocol::Camera& /*camera*/,
+                                                            const PixelRegion& /*region*/,
+                                                            BackendTimings& /*timings*/) {
+        return std::unexpected(std::string("this backend does not render regions"));
+    }
 };
 
 /// Runs on the render thread, so a GL backend can create its context there.
@@ -184,6 +202,36 @@ class RenderService {
     /// Stops the threads; queued jobs are dropped (their callbacks are never called).
     void stop();
 
+    // ---- scheduling (docs: README "Sharing the render thread") ---------------------------------
+    //
+    // The render thread serves its queue fairly by cost: jobs are kept per owner (a connection, a
+    // review session) and served by start-time fair queuing over their ray samples (each job is
+    // tagged max(virtual time, its owner's last finish tag) and costs its samples; the job with
+    // the smallest tag goes next). Owners that keep many frames queued share the thread equally
+    // by cost, and an owner that asks for a frame now and then is served after the job being
+    // rendered, not behind everyone's queue. Loads' uploads and releases go first. A frame
+    // whose cost is over the tile budget is rendered in horizontal bands of about that cost, each
+    // band one job, so another connection waits for at most about one band.
+
+    /// A frame's cost, known before rendering: the ray samples it may take at most, i.e. the
+    /// pixels rendered (the viewport at the quality's resolution scale) times the samples along
+    /// the tensor grid's diagonal (samples_per_voxel per voxel), with the quality `spec.preset`
+    /// forces if any.
+    static double frame_samples(const Snapshot& state, const FrameSpec& spec);
+    static double frame_samples(const Dataset& dataset, const protocol::Scene& scene,
+                                std::optional<protocol::Preset> preset = std::nullopt);
+    /// The tile budget (samples); 0 renders every frame whole.
+    void set_tile_samples(double samples) { tile_samples_ = samples; }
+    double tile_samples() const { return tile_samples_; }
+    /// From now on a frame in tiles stops at its next tile and fails with `shutting_down`, and
+    /// none starts (for a shutdown that must not wait behind a long frame).
+    void abandon_tiled_frames() { abandon_tiled_ = true; }
+    /// Tiled frames are rendered again (a service that outlives its server: tests).
+    void resume_tiled_frames() { abandon_tiled_ = false; }
+    /// Frames rendered in tiles, and tiles rendered, since start.
+    std::uint64_t tiled_frames() const { return tiled_frames_.load(); }
+    std::uint64_t tiles_rendered() const { return tiles_rendered_.load(); }
+
   private:
     explicit RenderService(DatasetStore& store) : store_(store) {}
     void run(BackendFactory factory, std::promise<std::string>& ready);
@@ -194,7 +242,20 @@ class RenderService {
         RenderService* service = nullptr;
     };
     std::shared_ptr<Link> link_ = std::make_shared<Link>();
-    void post(std::function<void(RenderBackend&)> job);
+    using Job = std::function<void(RenderBackend&)>;
+    /// Queues a job costing `cost` samples in `lane`'s queue (null: the service's own jobs,
+    /// served first).
+    void post(Job job, const void* lane = nullptr, double cost = 0.0);
+    /// Queues the next part of a job at the front of its lane's queue, tagged as a new job of
+    /// that lane (so the other lanes' jobs with earlier tags go first).
+    void post_continuation(Job job, const void* lane, double cost);
+    /// The samples a frame job renders (the frame, or its first band).
+    double job_cost(const Snapshot& state, const FrameSpec& spec) const;
+    struct Tiled;
+    void render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t);
+    void finish_frame(Image image, const BackendTimings& timings, const Snapshot& state,
+                      const FrameSpec& spec, bool keep_image, double queue_ms,
+                      std::weak_ptr<const void> owner, FrameDone done);
     void post_encode(std::function<void()> job);
     void encode_loop();
     /// On the render thread: renders, then queues the encoding.
@@ -205,8 +266,24 @@ class RenderService {
     BackendInfo info_;
     mutable std::mutex mutex_;
     std::condition_variable cv_;
-    std::deque<std::function<void(RenderBackend&)>> jobs_;
+    std::deque<Job> own_jobs_;  // uploads, releases: before any frame
+    struct Tagged {
+        double start = 0.0;  // start tag (virtual time)
+        double cost = 0.0;   // samples
+        Job job;
+    };
+    struct Lane {
+        std::deque<Tagged> jobs;
+        double last_finish = 0.0;  // the finish tag of its last job queued
+    };
+    std::unordered_map<const void*, Lane> lanes_;
+    double virtual_time_ = 0.0;  // the start tag of the job last taken
+    std::size_t queued_ = 0;     // frame jobs in lanes_
     bool stopping_ = false;
+    std::atomic<double> tile_samples_{32e6};
+    std::atomic<bool> abandon_tiled_{false};
+    std::atomic<std::uint64_t> tiled_frames_{0};
+    std::atomic<std::uint64_t> tiles_rendered_{0};
     std::thread thread_;
     std::atomic<std::uint64_t> gpu_bytes_{0};
 

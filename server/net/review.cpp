@@ -145,18 +145,19 @@ json Review::state_json_locked(ParticipantId you, bool rejoined,
     return j;
 }
 
-void Review::send_to(const Participant& p, const std::shared_ptr<const std::string>& text) const {
+void Review::send_to(const Participant& p, const std::shared_ptr<const std::string>& text,
+                     std::uint64_t replaces) const {
     if (!p.present)
         return;
     if (auto m = p.member.lock())
-        m->review_send(text);
+        m->review_send(text, replaces);
 }
 
-void Review::broadcast_locked(const json& j, ParticipantId except) const {
+void Review::broadcast_locked(const json& j, ParticipantId except, std::uint64_t replaces) const {
     const auto text = text_of(j);
     for (const auto& p : participants_) {
         if (p.id != except)
-            send_to(p, text);
+            send_to(p, text, replaces);
     }
 }
 
@@ -579,7 +580,9 @@ void Review::pointer(ParticipantId id, const protocol::Pointer& ptr) {
     j["visible"] = ptr.place.screen.has_value() || ptr.place.world.has_value();
     if (!ptr.label.empty())
         j["label"] = ptr.label;
-    broadcast_locked(j, id);
+    // Only the newest pointer of a participant matters: one still queued for a peer is
+    // replaced, so a burst of pointers never piles up in the others' queues.
+    broadcast_locked(j, id, /*replaces=*/(std::uint64_t{1} << 63) | id);
 }
 
 std::expected<void, ProtocolError> Review::annotate(ParticipantId id, const protocol::Annotate& a) {

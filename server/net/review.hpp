@@ -57,7 +57,10 @@ class ReviewMember {
   public:
     virtual ~ReviewMember() = default;
     /// A JSON text message for this participant.
-    virtual void review_send(std::shared_ptr<const std::string> text) = 0;
+    /// `replaces` (nonzero): a message of this kind still waiting to be sent is replaced by
+    /// this one (the newest pointer of a participant wins: a burst never piles up).
+    virtual void review_send(std::shared_ptr<const std::string> text,
+                             std::uint64_t replaces = 0) = 0;
     /// A frame for this follower (newest wins: the connection may drop it for a newer one).
     virtual void review_frame(SharedFrame frame) = 0;
     /// The shared scene, for a detached participant's own renders (and when it detaches).
@@ -187,8 +190,10 @@ class Review : public std::enable_shared_from_this<Review> {
     nlohmann::json floor_json() const;
     nlohmann::json state_json_locked(ParticipantId you, bool rejoined,
                                      std::optional<std::uint64_t> seq) const;
-    void send_to(const Participant& p, const std::shared_ptr<const std::string>& text) const;
-    void broadcast_locked(const nlohmann::json& j, ParticipantId except = 0) const;
+    void send_to(const Participant& p, const std::shared_ptr<const std::string>& text,
+                 std::uint64_t replaces = 0) const;
+    void broadcast_locked(const nlohmann::json& j, ParticipantId except = 0,
+                          std::uint64_t replaces = 0) const;
     void broadcast_floor_locked(const std::vector<FloorChange>& changes);
     void remove_locked(ParticipantId id, const char* event, Lock& lock);
     void arm_grace_locked();

@@ -7,6 +7,7 @@
 #include <chrono>
 #include <deque>
 #include <mutex>
+#include <unordered_map>
 #include <variant>
 
 #include <boost/asio/dispatch.hpp>
@@ -51,7 +52,86 @@ class Connection {
     virtual ~Connection() = default;
     /// Posted to the connection's strand.
     virtual void begin_shutdown(std::chrono::milliseconds grace) = 0;
+    /// Closes a connection that has not authenticated, to make room for a new one (posted).
+    virtual void evict() = 0;
 };
+
+/// The connections that have not yet authenticated (accepted, not yet a valid hello), oldest
+/// first, and how many of them each address has. Admission runs on the acceptor's strand only;
+/// removals come from any connection's strand.
+class PendingGate {
+  public:
+    struct Admission {
+        bool admitted = false;
+        std::shared_ptr<Connection> evicted;  // the oldest pending one, to close
+    };
+    /// Whether a new connection from `address` may come in, and which pending one goes for it.
+    Admission admit(const std::string& address, std::size_t max_total, std::size_t max_per) {
+        std::lock_guard lock(mutex_);
+        Admission a;
+        if (auto it = per_address_.find(address); it != per_address_.end() && it->second >= max_per)
+            return a;
+        a.admitted = true;
+        while (order_.size() >= max_total && !order_.empty()) {
+            Entry oldest = std::move(order_.front());
+            order_.pop_front();
+            forget_address_locked(oldest.address);
+            if (auto c = oldest.connection.lock()) {
+                a.evicted = std::move(c);
+                break;
+            }
+        }
+        return a;
+    }
+    std::uint64_t add(const std::string& address, std::weak_ptr<Connection> c) {
+        std::lock_guard lock(mutex_);
+        const std::uint64_t id = next_id_++;
+        order_.push_back({id, address, std::move(c)});
+        ++per_address_[address];
+        return id;
+    }
+    /// The connection authenticated or went: it no longer counts.
+    void remove(std::uint64_t id) {
+        std::lock_guard lock(mutex_);
+        auto it = std::ranges::find(order_, id, &Entry::id);
+        if (it == order_.end())
+            return;
+        forget_address_locked(it->address);
+        order_.erase(it);
+    }
+    std::size_t size() const {
+        std::lock_guard lock(mutex_);
+        return order_.size();
+    }
+
+  private:
+    struct Entry {
+        std::uint64_t id;
+        std::string address;
+        std::weak_ptr<Connection> connection;
+    };
+    void forget_address_locked(const std::string& address) {
+        auto it = per_address_.find(address);
+        if (it != per_address_.end() && --it->second == 0)
+            per_address_.erase(it);
+    }
+    mutable std::mutex mutex_;
+    std::deque<Entry> order_;
+    std::unordered_map<std::string, std::size_t> per_address_;
+    std::uint64_t next_id_ = 1;
+};
+
+/// The seq a client message carries, if any (for the errors that answer it).
+std::optional<std::uint64_t> seq_of(const protocol::ClientMessage& m) {
+    return std::visit(
+        [](const auto& msg) -> std::optional<std::uint64_t> {
+            if constexpr (requires { msg.seq; })
+                return msg.seq;
+            else
+                return std::nullopt;
+        },
+        m);
+}
 
 std::string_view message_type(const protocol::ClientMessage& m) {
     static constexpr std::string_view names[] = {
@@ -76,7 +156,9 @@ struct ServerShared {
     ReviewRegistry reviews;
     std::shared_ptr<DetachedBudget> detached = std::make_shared<DetachedBudget>();
     std::atomic<std::size_t> connections{0};
+    std::atomic<std::size_t> upgraded{0};  // WebSocket connections (the max_connections limit)
     std::atomic<std::size_t> sessions{0};  // connections that said hello
+    PendingGate pending;
     Clock::time_point started = Clock::now();
 
     std::mutex registry_mutex;
@@ -143,10 +225,16 @@ class Session : public Connection,
     ~Session() override {
         if (review_)
             review_->leave(member_id_, /*vanished=*/true);
+        shared_->pending.remove(pending_id_);
         --shared_->connections;
+        if (upgraded_)
+            --shared_->upgraded;
         if (hello_)
             --shared_->sessions;
     }
+
+    /// Counted among the connections not yet authenticated (by the acceptor, before run()).
+    void set_pending_id(std::uint64_t id) { pending_id_ = id; }
 
     void run() {
         ++shared_->connections;
@@ -159,13 +247,26 @@ class Session : public Connection,
                    [self = this->shared_from_this(), grace] { self->on_shutdown(grace); });
     }
 
+    void evict() override {
+        asio::post(ws_.get_executor(), [self = this->shared_from_this()] {
+            if (self->closing_ || self->hello_)
+                return;
+            log_info("{}: closed before authenticating, to make room for a new connection",
+                     self->peer_);
+            self->hard_close();
+        });
+    }
+
     // ---- ReviewMember: called with the review's lock held; only posts ------------------------
 
-    void review_send(std::shared_ptr<const std::string> text) override {
-        asio::post(ws_.get_executor(), [self = this->shared_from_this(), text = std::move(text)] {
-            self->send(Kind::control, std::make_shared<const std::vector<std::uint8_t>>(
-                                          text->begin(), text->end()));
-        });
+    void review_send(std::shared_ptr<const std::string> text, std::uint64_t replaces) override {
+        asio::post(ws_.get_executor(),
+                   [self = this->shared_from_this(), text = std::move(text), replaces] {
+                       self->send(Kind::control,
+                                  std::make_shared<const std::vector<std::uint8_t>>(text->begin(),
+                                                                                    text->end()),
+                                  replaces);
+                   });
     }
     void review_frame(SharedFrame frame) override {
         asio::post(ws_.get_executor(), [self = this->shared_from_this(), frame = std::move(frame)] {
@@ -187,7 +288,13 @@ class Session : public Connection,
         /// sent from `bytes` as it is (shared by every follower of a review session).
         std::shared_ptr<const std::vector<std::uint8_t>> bytes;
         std::array<std::uint8_t, protocol::kFrameHeaderSize> head{};
+        Clock::time_point queued_at{};
+        std::uint64_t replaces = 0;  // nonzero: a newer message of this kind replaces it
     };
+    /// A reader slower than the replies: more than max_queued_messages control messages for
+    /// this long, or this many bytes of them, and the client counts as not reading.
+    static constexpr auto kBacklogTime = std::chrono::seconds(1);
+    static constexpr std::size_t kBacklogBytes = 1 << 20;
 
     void init_peer() {
         beast::error_code ec;
@@ -256,6 +363,17 @@ class Session : public Connection,
                     fmt::format("tensorcast speaks WebSocket at {}\n", protocol::kWebSocketPath));
             return;
         }
+        if (shared_->upgraded.fetch_add(1) >= config_.max_connections) {
+            --shared_->upgraded;
+            log_warn("{}: refusing a WebSocket upgrade: {} connections open (the limit)", peer_,
+                     config_.max_connections);
+            respond(http::status::service_unavailable, "text/plain",
+                    fmt::format("tensorcast: {} connections are open (the server's limit); try "
+                                "again later\n",
+                                config_.max_connections));
+            return;
+        }
+        upgraded_ = true;
         ws_.next_layer().tcp().expires_never();
         // Beast's server defaults, but with pings: a peer that vanished without a close (a
         // review participant that only watches sends nothing for minutes) is found by its
@@ -470,7 +588,7 @@ class Session : public Connection,
                 send_error({protocol::ErrorCode::busy,
                             fmt::format("a load is in progress and {} messages already wait for it",
                                         held_.size()),
-                            std::nullopt,
+                            parsed ? seq_of(*parsed) : std::nullopt,
                             {}});
                 return;
             }
@@ -539,6 +657,7 @@ class Session : public Connection,
             }
             client_ = h.client;
             hello_ = true;
+            shared_->pending.remove(pending_id_);
             ++shared_->sessions;
             arm_deadline(config_.idle_timeout);
         }
@@ -579,6 +698,46 @@ class Session : public Connection,
         c.full_jpeg_quality = config_.full_jpeg_quality;
         send_json(protocol::to_json(w));
         log_info("{}: hello from \"{}\" as {} ({})", peer_, h.client, user_, to_string(role_));
+    }
+
+    // ---- the cost of a frame (ServerConfig::max_frame_samples_*) --------------------------------
+
+    double max_frame_samples() const {
+        switch (role_) {
+            case Role::viewer:
+                return config_.max_frame_samples_viewer;
+            case Role::presenter:
+                return config_.max_frame_samples_presenter;
+            case Role::admin:
+                break;
+        }
+        return config_.max_frame_samples_admin;
+    }
+
+    /// Whether a frame of `scene` on `dataset` (at `preset`'s quality, else the scene's own) is
+    /// within what this connection's role may ask for; else the error to send.
+    std::optional<protocol::ProtocolError> cost_error(const Dataset& dataset,
+                                                      const protocol::Scene& scene,
+                                                      std::optional<protocol::Preset> preset,
+                                                      std::optional<std::uint64_t> seq,
+                                                      std::string_view what) const {
+        const double limit = max_frame_samples();
+        if (limit <= 0.0)
+            return std::nullopt;
+        const double cost = RenderService::frame_samples(dataset, scene, preset);
+        if (cost <= limit)
+            return std::nullopt;
+        return protocol::ProtocolError{
+            protocol::ErrorCode::too_costly,
+            fmt::format("{} would cost {:.3g} ray samples ({}x{} pixels at {} samples per voxel "
+                        "on \"{}\"); a {} may ask for at most {:.3g} (--max-frame-gsamples-{}): "
+                        "lower the viewport, quality.samples_per_voxel or the preset",
+                        what, cost, scene.viewport.width, scene.viewport.height,
+                        preset ? protocol::preset_quality(*preset).samples_per_voxel
+                               : scene.quality.samples_per_voxel,
+                        dataset.id, to_string(role_), limit, to_string(role_)),
+            seq,
+            {}};
     }
 
     bool require_hello(std::optional<std::uint64_t> seq) {
@@ -660,6 +819,18 @@ class Session : public Connection,
         if (!require_hello(u.seq))
             return;
         if (review_ && following_) {
+            const auto shared = review_->snapshot();
+            if (shared.dataset && max_frame_samples() > 0.0) {
+                auto patched =
+                    protocol::apply_scene_patch(protocol::scene_to_json(shared.scene), u.scene);
+                if (patched) {
+                    if (auto e = cost_error(*shared.dataset, patched->scene, std::nullopt, u.seq,
+                                            "the session's view")) {
+                        send_error(*e);
+                        return;
+                    }
+                }  // a bad patch gets its error from the session
+            }
             if (auto r = review_->update(member_id_, u); !r)
                 send_error(r.error());
             return;
@@ -681,6 +852,12 @@ class Session : public Connection,
                         fmt::format("scene.{}: {}", patched.error().field, patched.error().message),
                         u.seq, "scene." + patched.error().field});
             return;
+        }
+        if (dataset_) {
+            if (auto e = cost_error(*dataset_, patched->scene, std::nullopt, u.seq, "this view")) {
+                send_error(*e);
+                return;
+            }
         }
         doc_ = std::move(patched->doc);
         scene_ = patched->scene;
@@ -770,10 +947,18 @@ class Session : public Connection,
                  {}});
             return;
         }
+        RenderService::Snapshot state = review_ && following_ ? review_->snapshot() : snapshot();
+        if (state.dataset) {
+            if (auto e =
+                    cost_error(*state.dataset, state.scene, spec.preset, r.seq, "this frame")) {
+                send_error(*e);
+                return;
+            }
+        }
         ++renders_in_flight_;
         spec.request_seq = r.seq.value_or(0);
         RenderService::FrameRequest req;
-        req.state = review_ && following_ ? review_->snapshot() : snapshot();
+        req.state = std::move(state);
         req.state.arrival = Clock::now();  // the render request is the input it answers
         req.spec = spec;
         req.owner = this->weak_from_this();
@@ -865,6 +1050,13 @@ class Session : public Connection,
         const bool settled = now - last_motion_ >= config_.settle;
         if (version_ != shown_version_ ||
             (shown_level_ == protocol::Level::interactive && settled)) {
+            // The view may have become too costly without an update (a larger dataset loaded).
+            if (auto e = cost_error(*dataset_, scene_, std::nullopt, std::nullopt, "this view")) {
+                shown_version_ = version_;
+                shown_level_ = protocol::Level::lossless;
+                send_error(*e);
+                return;
+            }
             start_stream_frame();
             return;
         }
@@ -1411,6 +1603,13 @@ class Session : public Connection,
                         u.seq, "scene." + patched.error().field});
             return;
         }
+        if (review_state_.dataset) {
+            if (auto e = cost_error(*review_state_.dataset, patched->scene, std::nullopt, u.seq,
+                                    "this view")) {
+                send_error(*e);
+                return;
+            }
+        }
         own_camera_ = std::move(camera);
         scene_ = std::move(patched->scene);
         own_seq_ = u.seq;
@@ -1485,19 +1684,44 @@ class Session : public Connection,
         send(kind, std::move(bytes));
     }
 
-    void send(Kind kind, std::shared_ptr<const std::vector<std::uint8_t>> bytes) {
+    void send(Kind kind, std::shared_ptr<const std::vector<std::uint8_t>> bytes,
+              std::uint64_t replaces = 0) {
         if (closing_ || closing_after_flush_)
             return;
-        if (queue_.size() >= config_.max_queued_messages) {
-            // It does not read: a close frame would wait behind the queue too, so cut it.
-            log_warn("{}: client is not reading ({} messages queued); closing", peer_,
-                     queue_.size());
-            if (config_.metrics)
-                config_.metrics->errors_total.with("not_reading").inc();
-            hard_close();
-            return;
+        const auto now = Clock::now();
+        if (replaces != 0) {
+            // The newest of its kind wins (a participant's pointer): replaced in place.
+            for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i) {
+                if (queue_[i].replaces == replaces) {
+                    control_bytes_ += bytes->size();
+                    control_bytes_ -= queue_[i].bytes->size();
+                    queue_[i].bytes = std::move(bytes);
+                    return;
+                }
+            }
         }
-        queue_.push_back({kind, std::move(bytes), {}});
+        if (kind == Kind::control) {
+            // Frames are bounded on their own (renders in flight, newest stream frame wins);
+            // replies and events are what piles up when a client does not read. A reader
+            // that only lags (a burst of events to a review session) catches up within the
+            // backlog time; one that does not read is cut: a close frame would wait behind
+            // the queue too.
+            const std::size_t first = writing_ ? 1 : 0;
+            const bool backlog = control_count_ >= config_.max_queued_messages &&
+                                 queue_.size() > first &&
+                                 now - queue_[first].queued_at >= kBacklogTime;
+            if (backlog || control_bytes_ + bytes->size() > kBacklogBytes) {
+                log_warn("{}: client is not reading ({} messages, {} KiB queued); closing", peer_,
+                         queue_.size(), (control_bytes_ + bytes->size()) / 1024);
+                if (config_.metrics)
+                    config_.metrics->errors_total.with("not_reading").inc();
+                hard_close();
+                return;
+            }
+            ++control_count_;
+            control_bytes_ += bytes->size();
+        }
+        queue_.push_back({kind, std::move(bytes), {}, now, replaces});
         if (!writing_)
             do_write();
     }
@@ -1550,11 +1774,17 @@ class Session : public Connection,
     }
 
     void on_write(beast::error_code ec, std::size_t bytes) {
+        // The write that just completed used the queue's front: only now may it go.
         writing_ = false;
-        if (ec) {
-            log_debug("{}: write: {}", peer_, ec.message());
+        if (ec || closing_) {
+            // Failed, or the connection was closed (hard_close, a read error) while the write
+            // was in flight: nothing more is written, and what is queued is released.
+            if (ec)
+                log_debug("{}: write: {}", peer_, ec.message());
             closing_ = true;
             queue_.clear();
+            deadline_.cancel();
+            settle_timer_.cancel();
             stall_timer_.cancel();
             vanish_from_review();
             return;
@@ -1563,6 +1793,10 @@ class Session : public Connection,
             config_.metrics->bytes_out_total.inc(bytes);
         if (queue_.front().kind == Kind::reply_frame)
             --renders_in_flight_;
+        if (queue_.front().kind == Kind::control) {
+            --control_count_;
+            control_bytes_ -= queue_.front().bytes->size();
+        }
         queue_.pop_front();
         if (!queue_.empty()) {
             do_write();
@@ -1603,7 +1837,12 @@ class Session : public Connection,
 
     void hard_close() {
         closing_ = true;
-        queue_.clear();
+        // The message being written stays in the queue until its write completes (on_write
+        // releases it): its buffers are in use by the stream until then.
+        if (writing_)
+            queue_.erase(std::next(queue_.begin()), queue_.end());
+        else
+            queue_.clear();
         deadline_.cancel();
         settle_timer_.cancel();
         stall_timer_.cancel();
@@ -1631,7 +1870,12 @@ class Session : public Connection,
     Clock::time_point last_drop_{};
     Clock::time_point last_rate_error_{};
 
+    std::uint64_t pending_id_ = 0;
+    bool upgraded_ = false;
+
     std::deque<Outgoing> queue_;
+    std::size_t control_count_ = 0;  // control messages in queue_, and their bytes
+    std::size_t control_bytes_ = 0;
     bool writing_ = false;
     bool closing_ = false;  // closed or closing: nothing more is sent
     bool closing_after_flush_ = false;
@@ -1697,33 +1941,66 @@ struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
     }
 
     void accept() {
-        acceptor.async_accept(asio::make_strand(io), [self = shared_from_this()](
-                                                         beast::error_code ec, tcp::socket s) {
-            if (ec == asio::error::operation_aborted || self->stopped)
-                return;  // stopped
-            if (ec) {
-                // E.g. out of file descriptors: retry shortly instead of spinning.
-                log_warn("accept: {}; retrying in 100 ms", ec.message());
-                self->retry.expires_after(std::chrono::milliseconds(100));
-                self->retry.async_wait([self](beast::error_code e) {
-                    if (!e)
-                        self->accept();
-                });
-                return;
-            }
-            if (self->shared->connections.load() >= self->shared->config.max_connections) {
-                log_warn("refusing a connection: {} open (the limit)",
-                         self->shared->connections.load());
-                beast::error_code ignored;
-                s.close(ignored);
-            } else {
-                auto c = std::make_shared<Session>(std::move(s), self->shared,
-                                                   self->shared->config.tls.get());
-                self->shared->add(c);
-                c->run();
-            }
-            self->accept();
-        });
+        acceptor.async_accept(asio::make_strand(io),
+                              [self = shared_from_this()](beast::error_code ec, tcp::socket s) {
+                                  if (ec == asio::error::operation_aborted || self->stopped)
+                                      return;  // stopped
+                                  if (ec) {
+                                      // E.g. out of file descriptors: retry shortly instead of
+                                      // spinning.
+                                      log_warn("accept: {}; retrying in 100 ms", ec.message());
+                                      self->retry.expires_after(std::chrono::milliseconds(100));
+                                      self->retry.async_wait([self](beast::error_code e) {
+                                          if (!e)
+                                              self->accept();
+                                      });
+                                      return;
+                                  }
+                                  self->admit(std::move(s));
+                                  self->accept();
+                              });
+    }
+
+    /// A new TCP connection: within the limits on connections that have not authenticated
+    /// (per address: refused; in all: the oldest of them makes room) and on file descriptors.
+    void admit(tcp::socket s) {
+        const auto& config = shared->config;
+        beast::error_code ec;
+        const auto ep = s.remote_endpoint(ec);
+        const std::string address = ec ? std::string("?") : ep.address().to_string();
+        const std::size_t open = shared->connections.load();
+        if (open >= config.max_connections + config.max_pending) {
+            log_warn("refusing a connection from {}: {} open (the limit)", address, open);
+            s.close(ec);
+            return;
+        }
+        auto admission =
+            shared->pending.admit(address, config.max_pending, config.max_pending_per_address);
+        if (!admission.admitted) {
+            log_warn_every(refused_log_,
+                           "refusing a connection from {}: {} of its connections "
+                           "have not authenticated yet (the limit per address)",
+                           address, config.max_pending_per_address);
+            s.close(ec);
+            return;
+        }
+        if (admission.evicted)
+            admission.evicted->evict();
+        auto c = std::make_shared<Session>(std::move(s), shared, config.tls.get());
+        c->set_pending_id(shared->pending.add(address, c));
+        shared->add(c);
+        c->run();
+    }
+
+    /// A warning at most once a second (a flood of refusals must not flood the log).
+    template <class... Args>
+    static void log_warn_every(Clock::time_point& last, fmt::format_string<Args...> f,
+                               Args&&... args) {
+        const auto now = Clock::now();
+        if (now - last < std::chrono::seconds(1))
+            return;
+        last = now;
+        log_warn(f, std::forward<Args>(args)...);
     }
 
     void wait_for_sessions(Clock::time_point deadline, std::function<void()> done) {
@@ -1743,6 +2020,7 @@ struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
     asio::steady_timer retry;
     std::shared_ptr<ServerShared> shared;
     bool stopped = false;
+    Clock::time_point refused_log_{};
 };
 
 WsServer::WsServer(asio::io_context& io, ServerConfig config)
@@ -1776,6 +2054,7 @@ std::expected<std::uint16_t, std::string> WsServer::listen(const std::string& ho
 
 void WsServer::start(RenderService& renderer) {
     impl_->shared->renderer = &renderer;
+    renderer.set_tile_samples(impl_->shared->config.tile_samples);
     impl_->shared->io = &impl_->io;
     impl_->shared->detached->limit = impl_->shared->config.max_detached;
     asio::post(impl_->acceptor.get_executor(), [impl = impl_]() { impl->accept(); });
@@ -1799,6 +2078,11 @@ void WsServer::shutdown(std::chrono::milliseconds grace, std::function<void()> d
                  live.size(), grace.count());
         for (const auto& c : live)
             c->begin_shutdown(grace);
+        // A long frame (in tiles) stops at its next tile: the grace period is kept and every
+        // connection gets its close frame. (After the posts above, so each connection has its
+        // `shutdown` message before the error of its abandoned frame.)
+        if (impl->shared->renderer)
+            impl->shared->renderer->abandon_tiled_frames();
         impl->wait_for_sessions(Clock::now() + grace, [impl, done = std::move(done)] {
             for (const auto& r : impl->shared->reviews.all())
                 r->close();

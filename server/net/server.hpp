@@ -32,8 +32,17 @@ struct ServerConfig {
     std::string server_name = "tensorcast-server/" TENSORCAST_VERSION;
     std::size_t max_renders_in_flight = 4;  // on-demand renders per connection; more get `busy`
     std::size_t max_frames_in_flight = 2;   // unacknowledged stream frames per connection
-    std::size_t max_queued_messages = 64;   // per connection; beyond this it is closed
-    std::size_t max_connections = 256;      // beyond this, new connections are closed at once
+    /// Replies and events (not frames) waiting to be sent on one connection: more than this
+    /// for over a second, or over 1 MiB of them, and the client is not reading: it is cut.
+    std::size_t max_queued_messages = 64;
+    /// WebSocket connections (upgraded); an upgrade beyond this is answered HTTP 503.
+    std::size_t max_connections = 256;
+    /// Connections that have not yet authenticated (from accept to a valid hello): beyond
+    /// `max_pending` in all, the oldest of them is closed to make room (so a new client and
+    /// GET /healthz always get in); beyond `max_pending_per_address` from one address, a new one
+    /// is closed at once.
+    std::size_t max_pending = 64;
+    std::size_t max_pending_per_address = 16;
 
     /// Tokens and their roles; null: the server is open (every client is admin), which the
     /// command line allows only on a loopback address.
@@ -43,8 +52,8 @@ struct ServerConfig {
     /// Counters for GET /metrics; null: none kept (GET /metrics answers 404).
     std::shared_ptr<ServerMetrics> metrics;
 
-    std::chrono::milliseconds http_timeout{30000};   // request line to WebSocket upgrade
-    std::chrono::milliseconds hello_timeout{10000};  // upgrade to hello
+    std::chrono::milliseconds http_timeout{5000};    // accept (TLS handshake, request) to upgrade
+    std::chrono::milliseconds hello_timeout{5000};   // upgrade to hello
     std::chrono::milliseconds idle_timeout{300000};  // no message from the client
     double rate_per_s = 240.0;                       // messages per second, sustained
     double rate_burst = 480.0;
@@ -56,6 +65,18 @@ struct ServerConfig {
     int interactive_jpeg_quality = 80;
     bool interactive_subsampled = true;  // 4:2:0 while moving (labelled in the frame flags)
     int full_jpeg_quality = 95;          // always 4:4:4
+
+    /// The most one frame may cost, in ray samples (RenderService::frame_samples: pixels times
+    /// samples along the tensor grid's diagonal), by the token's role; 0: no limit. A render,
+    /// or an update that would make the view's full-quality frame cost more, is refused with
+    /// `too_costly`. (2e9: 1920x1080 at the refined preset on a 112x112x32 scan, 1.3e9, passes;
+    /// a 2048x2048 reference frame of the phantom, 4.8e9, does not.)
+    double max_frame_samples_viewer = 2e9;
+    double max_frame_samples_presenter = 8e9;
+    double max_frame_samples_admin = 0;
+    /// Frames over this many samples are rendered in bands of about this cost, interleaved with
+    /// other connections' frames (RenderService::set_tile_samples; applied by the caller).
+    double tile_samples = 32e6;
 
     /// A connection with stream frames unacknowledged this long (it stopped reading, or
     /// acking) is closed with `not_reading` (4009).

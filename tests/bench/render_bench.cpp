@@ -1,11 +1,14 @@
 // Frame cost of the GPU ray caster on the default phantom: a 36-frame orbit at 512x512 and
 // 1024x768 (the sizes of the design notes' reference table), the server's default view, and
 // the encoders on a rendered frame, the tensor precision knob, frame readback (synchronous vs
-// through pixel pack buffers), and loading (time, CPU and GPU bytes) of the real scan and a
-// 256^3 phantom. Run: build/tests/render_bench  (add --benchmark_repetitions=3 for spread).
+// through pixel pack buffers), loading (time, CPU and GPU bytes) of the real scan and a
+// 256^3 phantom, and the program cache (memory over 60 variants, the stall per new variant). Run:
+// build/tests/render_bench  (add --benchmark_repetitions=3 for spread).
 #include <benchmark/benchmark.h>
 
 #include <fmt/format.h>
+#include <malloc.h>
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -13,6 +16,8 @@
 #include <memory>
 #include <numbers>
 #include <optional>
+#include <thread>
+#include <vector>
 
 #include "core/datasets.hpp"
 #include "core/encoder.hpp"
@@ -326,6 +331,186 @@ void BM_GpuProbeRobust(benchmark::State& state) {
                                                (total_ms / 1000.0);
 }
 BENCHMARK(BM_GpuProbeRobust)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The program cache. Each feature combination is a program variant; llvmpipe makes its machine
+// code at the variant's first draw (1-3 s on a loaded 2-core machine) unless Mesa's on-disk
+// shader cache has it (then ~20 ms). For cold figures, give the run a fresh cache:
+//   MESA_SHADER_CACHE_DIR=$(mktemp -d) build/tests/render_bench --benchmark_filter=ProgramCache
+// (each argument uses variants of its own, so that every one is cold in a fresh cache).
+
+double rss_mib() {
+    long pages = 0, resident = 0;
+    if (std::FILE* f = std::fopen("/proc/self/statm", "r")) {
+        if (std::fscanf(f, "%ld %ld", &pages, &resident) != 2)
+            resident = 0;
+        std::fclose(f);
+    }
+    return static_cast<double>(resident) * 4096.0 / 1048576.0;
+}
+
+/// Variant i of 60: 0-4 directional filters x 0-2 clip planes x four measures (the issue's
+/// set); `other` draws them with jitter on, which makes 60 different variants.
+tc::protocol::Scene variant_scene(int i, bool other) {
+    tc::protocol::Scene s;
+    s.viewport = {64, 64};
+    s.quality.precision = tc::protocol::Precision::fp32;
+    s.quality.jitter = other;
+    s.dti.measure = static_cast<tc::protocol::Measure>((i / 15) % 4);
+    for (int k = 0; k < i % 5; ++k) {
+        tc::protocol::DirectionFilter f;
+        f.direction = {0, 0, 1};
+        f.hide = k % 2 == 1;
+        s.dti.filters.push_back(f);
+    }
+    for (int k = 0; k < (i / 5) % 3; ++k) {
+        tc::protocol::ClipPlane c;
+        c.offset_mm = 20.0f + static_cast<float>(k);
+        s.clip_planes.push_back(c);
+    }
+    return s;
+}
+
+// RSS after compiling 60 variants in a renderer of its own: 0 unbounded, 1 the default bounds
+// (ProgramCacheLimits). Memory is measured from before the renderer was made (after
+// malloc_trim), so it includes what compiling left behind besides the programs.
+void BM_ProgramCacheRss(benchmark::State& state) {
+    World* w = world();
+    if (!w->volume) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    const bool bounded = state.range(0) == 1;
+    tc::gl::RendererConfig config;
+    config.async_compile = false;
+    if (!bounded)
+        config.program_cache = {std::size_t{1} << 20, ~std::uint64_t{0}};
+    for (auto _ : state) {
+        malloc_trim(0);
+        const double before = rss_mib();
+        auto r = tc::gl::Renderer::create(tc::ShaderLibrary::embedded(), config);
+        if (!r) {
+            state.SkipWithError(r.error().c_str());
+            return;
+        }
+        for (int i = 0; i < 60; ++i) {
+            if (auto img = r->render(*w->volume, variant_scene(i, bounded), orbit(i)); !img) {
+                state.SkipWithError(img.error().c_str());
+                return;
+            }
+        }
+        const double after = rss_mib();
+        const tc::gl::ProgramCacheStats st = r->program_cache_stats();
+        state.counters["rss_growth_MiB"] = after - before;
+        state.counters["programs"] = static_cast<double>(st.programs);
+        state.counters["estimate_MiB"] = static_cast<double>(st.bytes) / 1048576.0;
+        state.counters["evictions"] = static_cast<double>(st.evictions);
+        state.counters["first_draws_s"] = st.first_draw_ms / 1000.0;
+        std::printf(
+            "60 variants, %s: RSS %.0f -> %.0f MiB (+%.0f), %zu programs held (%.0f MiB "
+            "estimated), %llu evictions; %.1f s compiling + %.1f s in first draws\n",
+            bounded ? "default bounds (32 programs, 128 MiB)" : "unbounded", before, after,
+            after - before, st.programs, static_cast<double>(st.bytes) / 1048576.0,
+            static_cast<unsigned long long>(st.evictions), st.compile_ms / 1000.0,
+            st.first_draw_ms / 1000.0);
+    }
+    state.SetLabel(bounded ? "default bounds" : "unbounded");
+}
+BENCHMARK(BM_ProgramCacheRss)
+    ->Arg(0)
+    ->Arg(1)
+    ->Iterations(1)
+    ->Unit(benchmark::kSecond)
+    ->UseRealTime();
+
+// The render thread's stall per new variant: a user adding directional filters (1-4) and clip
+// planes (0-2) one at a time, 12 variants of one family, each new scene followed by four
+// frames of it 100 ms apart (dragging). 0: compiled on the render thread; 1: the compile thread
+// with the broader-variant fallback. Counters: the new-variant frames' median and largest
+// render-thread time (prepare + draw + readback), the frames drawn with a broader variant and
+// the steady frame of the exact variants against that of the fallback frames.
+void BM_ProgramCacheNewVariantStall(benchmark::State& state) {
+    World* w = world();
+    if (!w->volume) {
+        state.SkipWithError("no GL context");
+        return;
+    }
+    const bool async = state.range(0) == 1;
+    tc::gl::RendererConfig config;
+    config.async_compile = async;
+    for (auto _ : state) {
+        auto r = tc::gl::Renderer::create(tc::ShaderLibrary::embedded(), config);
+        if (!r) {
+            state.SkipWithError(r.error().c_str());
+            return;
+        }
+        std::vector<double> new_frames, fallback_frames, exact_frames;
+        std::vector<tc::protocol::Scene> scenes;
+        for (int clips = 0; clips <= 2; ++clips) {
+            for (int filters = 1; filters <= 4; ++filters) {
+                // A family of its own per argument, and none of BM_ProgramCacheRss's.
+                tc::protocol::Scene s = variant_scene(0, false);
+                s.viewport = {256, 256};
+                s.quality.solver = tc::protocol::Solver::hasan;
+                s.dti.measure = async ? tc::protocol::Measure::md : tc::protocol::Measure::cs;
+                s.dti.filters = variant_scene(filters, false).dti.filters;
+                s.clip_planes = variant_scene(5 * clips, false).clip_planes;
+                scenes.push_back(s);
+            }
+        }
+        for (const auto& s : scenes) {
+            for (int k = 0; k < 5; ++k) {
+                const std::uint64_t fallbacks = r->program_cache_stats().fallback_passes;
+                const double first_draws = r->program_cache_stats().first_draw_ms;
+                tc::gl::FrameTimings t;
+                if (auto img = r->render(*w->volume, s, orbit(3), &t); !img) {
+                    state.SkipWithError(img.error().c_str());
+                    return;
+                }
+                if (k == 0)
+                    new_frames.push_back(t.prepare_ms + t.render_ms + t.readback_ms);
+                // The draw alone, where no variant's first draw (code generation) is in it.
+                if (r->program_cache_stats().first_draw_ms > first_draws + 1.0)
+                    continue;
+                if (r->program_cache_stats().fallback_passes > fallbacks)
+                    fallback_frames.push_back(t.render_ms);
+                else
+                    exact_frames.push_back(t.render_ms);
+                std::this_thread::sleep_for(std::chrono::milliseconds(100));
+            }
+        }
+        auto median = [](std::vector<double> v) {
+            if (v.empty())
+                return 0.0;
+            std::sort(v.begin(), v.end());
+            return v[v.size() / 2];
+        };
+        const tc::gl::ProgramCacheStats st = r->program_cache_stats();
+        state.counters["new_variant_median_ms"] = median(new_frames);
+        state.counters["new_variant_max_ms"] =
+            *std::max_element(new_frames.begin(), new_frames.end());
+        state.counters["fallback_passes"] = static_cast<double>(st.fallback_passes);
+        state.counters["fallback_draw_ms"] = median(fallback_frames);
+        state.counters["exact_draw_ms"] = median(exact_frames);
+        std::printf(
+            "%s: new-variant frames median %.0f ms, max %.0f ms (of %zu); %llu passes "
+            "drawn broader (draw median %.1f ms vs %.1f ms exact); render thread %.2f s "
+            "compiling, %.2f s in first draws; %llu variants prepared off the thread, "
+            "%llu slow hand-overs\n",
+            async ? "compile thread + fallback" : "render-thread compiles", median(new_frames),
+            *std::max_element(new_frames.begin(), new_frames.end()), new_frames.size(),
+            static_cast<unsigned long long>(st.fallback_passes), median(fallback_frames),
+            median(exact_frames), st.compile_ms / 1000.0, st.first_draw_ms / 1000.0,
+            static_cast<unsigned long long>(st.warmed),
+            static_cast<unsigned long long>(st.warm_handoff_misses));
+    }
+    state.SetLabel(async ? "compile thread" : "render thread");
+}
+BENCHMARK(BM_ProgramCacheNewVariantStall)
+    ->Arg(0)
+    ->Arg(1)
+    ->Iterations(1)
+    ->Unit(benchmark::kSecond)
+    ->UseRealTime();
 
 }  // namespace
 

@@ -226,6 +226,46 @@ TEST(EndToEnd, TokensFromTheCommandLineAndGracefulShutdown) {
     std::filesystem::remove(file);
 }
 
+TEST(EndToEnd, SigtermDuringAHugeFrameKeepsTheGracePeriodAndClosesEveryClient) {
+    // A 4096x4096 frame at the reference preset took 37 s on llvmpipe and held the shutdown for
+    // 15 s (also with --shutdown-grace-s 1), every client getting 1006. Now it is rendered in
+    // bands and abandoned at the next band: the grace period holds, everyone gets 1001.
+    Server server({"--shutdown-grace-s", "1"});
+    ASSERT_TRUE(server.ready());
+    const tc::client::Url url{"127.0.0.1", std::to_string(server.port()), "/v1"};
+    tc::client::WsClient heavy, other;
+    for (auto* c : {&heavy, &other}) {
+        ASSERT_TRUE(c->connect(url, 5s));
+        ASSERT_TRUE(c->send_text(R"({"type":"hello","protocol":1})", 5s));
+        ASSERT_TRUE(c->read_json(10s));
+        ASSERT_TRUE(c->send_text(R"({"type":"load","dataset":"phantom"})", 5s));
+        ASSERT_TRUE(c->read_json(30s));
+    }
+    ASSERT_TRUE(heavy.send_text(R"({"type":"update","seq":1,"scene":{"viewport":{"width":4096,)"
+                                R"("height":4096},"quality":{"preset":"reference"}}})",
+                                5s));
+    ASSERT_TRUE(heavy.send_text(R"({"type":"render","seq":2})", 5s));
+    std::this_thread::sleep_for(1500ms);  // well into the frame
+    const auto t0 = std::chrono::steady_clock::now();
+    const int status = server.stop();
+    const double exit_s =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    EXPECT_EQ(status, 0);
+    // Not a timed assertion: 1001 below means every connection closed within the grace period
+    // (after it they are cut, 1006). The time is printed for the record.
+    std::printf("SIGTERM to exit during a 4096x4096 reference frame: %.2f s (grace 1 s)\n", exit_s);
+    std::string texts;
+    while (auto m = heavy.read(5s)) {
+        if (!m->binary)
+            texts += m->text() + "\n";
+    }
+    EXPECT_NE(texts.find("\"shutting_down\""), std::string::npos) << texts;
+    EXPECT_EQ(heavy.close_code(), 1001) << texts;
+    while (other.read(5s)) {
+    }
+    EXPECT_EQ(other.close_code(), 1001);
+}
+
 TEST(EndToEnd, CatalogueDatasetsAreOffered) {
     const std::string cat = temp_path("catalog_ok.json");
     std::ofstream(cat)

@@ -54,7 +54,8 @@ TEST(SessionEndToEnd, AcknowledgedBookmarksSurviveAKilledServer) {
     std::string session;
     int sent = 0;
     {
-        Server s({"--bookmarks-db", db});
+        // Bursts of 40 saves: what is tested is durability, not the per-user rate (off here).
+        Server s({"--bookmarks-db", db, "--bookmark-rate", "0"});
         ASSERT_TRUE(s.ready()) << "the server did not start";
         auto p = connect_to(s);
         ASSERT_TRUE(p->send_json({{"type", "hello"}, {"protocol", 1}}, 5s));

@@ -1165,9 +1165,12 @@ const Phantom& small_phantom() {
 TEST(GlFeatures, ProgramsAreCompiledOncePerFeatureSetAndGradientsOnDemand) {
     REQUIRE_GL();
     // The cache: a renderer of its own (the shared one's depends on the tests run before), with
-    // DTI-only variants (quick to compile).
+    // DTI-only variants (quick to compile), and no compile thread (which adds the broadest
+    // variant of a family that varies: gl_program_cache_test.cpp).
     {
-        auto made = Renderer::create(ShaderLibrary::embedded());
+        RendererConfig config;
+        config.async_compile = false;
+        auto made = Renderer::create(ShaderLibrary::embedded(), config);
         ASSERT_TRUE(made) << made.error();
         Renderer& r = *made;
         auto frame = [&](const Scene& s) {

@@ -31,7 +31,11 @@ inline GlWorld& world() {
             return g;
         }
         g->platform.emplace(std::move(*p));
-        auto r = Renderer::create(ShaderLibrary::embedded());
+        // No compile thread: the shared renderer lives until the process exits (a thread of its
+        // own could still be compiling then), and its tests expect each scene's own variant.
+        RendererConfig config;
+        config.async_compile = false;
+        auto r = Renderer::create(ShaderLibrary::embedded(), config);
         if (!r) {
             g->failure = r.error();
             return g;

@@ -621,6 +621,21 @@ TEST(CpuRaycast, ThreadCountDoesNotChangeTheImage) {
         const Image many = render_reference(p.dti, &p.t1, s, cam, {.threads = threads});
         EXPECT_EQ(one.rgba, many.rgba) << threads;
     }
+    // A region (a tile of a frame rendered in bands) holds exactly the frame's pixels there.
+    const std::array<int, 4> region{7, 5, s.viewport.width - 9, 11};
+    const Image part = render_reference(p.dti, &p.t1, s, cam, {.threads = 2, .region = region});
+    ASSERT_EQ(part.width, region[2]);
+    ASSERT_EQ(part.height, region[3]);
+    for (int y = 0; y < region[3]; ++y) {
+        for (int x = 0; x < region[2]; ++x) {
+            for (int c = 0; c < 4; ++c) {
+                const std::size_t whole =
+                    ((static_cast<std::size_t>(region[1] + y) * one.width) + region[0] + x) * 4 + c;
+                const std::size_t mine = (static_cast<std::size_t>(y) * part.width + x) * 4 + c;
+                ASSERT_EQ(part.rgba[mine], one.rgba[whole]) << x << "," << y;
+            }
+        }
+    }
     const std::uint8_t black[4] = {0, 0, 0, 255};
     EXPECT_GT(non_background(one, black), 200);
 }

@@ -490,3 +490,54 @@ TEST(DatasetStore, NrrdDataFilesMustStayInsideTheCataloguesRoot) {
 
 }  // namespace
 }  // namespace tc
+
+namespace tc {
+namespace {
+
+TEST(DatasetStore, FilesRemovedAfterStartFailOnlyTheirOwnLoads) {
+    // The catalogue was read at start; then its files go (a volume unmounted, a folder
+    // cleaned). A load of such a dataset fails naming the file; the store and every other
+    // dataset carry on, and a dataset still loaded keeps its volumes in memory.
+    TempDir dir("removed");
+    write_tensors(dir / "kept.nii", {4, 4, 4}, grid_affine(2, {-3, -3, -3}));
+    write_tensors(dir / "gone.nii", {4, 4, 4}, grid_affine(2, {-3, -3, -3}));
+    write_scalar(dir / "gone_t1.nii", {8, 8, 8}, grid_affine(1, {-3.5, -3.5, -3.5}));
+    write_tensors(dir / "stays.nii", {4, 4, 4}, grid_affine(2, {-3, -3, -3}));
+    DatasetEntry small;
+    small.id = "small";
+    small.phantom.dims = {12, 12, 10};
+    small.phantom.spacing_mm = 8.0;
+    DatasetStore store({small, files_entry("kept", dir / "kept.nii"),
+                        files_entry("gone", dir / "gone.nii"),
+                        files_entry("gone_mri", dir / "stays.nii", dir / "gone_t1.nii")});
+    auto kept = store.get("kept");
+    ASSERT_TRUE(kept) << kept.error().message;
+    fs::remove(dir / "kept.nii");
+    fs::remove(dir / "gone.nii");
+    fs::remove(dir / "gone_t1.nii");
+    auto gone = store.get("gone");
+    ASSERT_FALSE(gone);
+    EXPECT_EQ(gone.error().code, protocol::ErrorCode::load_failed);
+    EXPECT_NE(gone.error().message.find(dir / "gone.nii"), std::string::npos)
+        << gone.error().message;
+    auto gone_mri = store.get("gone_mri");
+    ASSERT_FALSE(gone_mri);
+    EXPECT_NE(gone_mri.error().message.find(dir / "gone_t1.nii"), std::string::npos)
+        << gone_mri.error().message;
+    // The loaded one is still whole, and is shared with a second session.
+    auto again = store.get("kept");
+    ASSERT_TRUE(again) << again.error().message;
+    EXPECT_EQ(again->get(), kept->get());
+    EXPECT_EQ((*again)->dti->grid.dims, glm::ivec3(4, 4, 4));
+    EXPECT_TRUE(store.get("small"));
+    // Once released, it needs its file again, and says so.
+    kept->reset();
+    again->reset();
+    auto reload = store.get("kept");
+    ASSERT_FALSE(reload);
+    EXPECT_NE(reload.error().message.find(dir / "kept.nii"), std::string::npos)
+        << reload.error().message;
+}
+
+}  // namespace
+}  // namespace tc

@@ -94,7 +94,13 @@ TEST(LogEscape, Logfmt) {
     EXPECT_EQ(logfmt_value(R"(say "hi")"), R"("say \"hi\"")");
     EXPECT_EQ(logfmt_value(R"(c:\x)"), R"("c:\\x")");
     EXPECT_EQ(logfmt_value("two\nlines"), R"("two\nlines")");
-    EXPECT_EQ(logfmt_value("\x7f"), "\"\x7f\"");
+    // DEL, C1 controls (NEL, CSI) and the line and paragraph separators are escaped: readers
+    // may break lines at them or terminals act on them.
+    EXPECT_EQ(logfmt_value("\x7f"), R"("\u007f")");
+    EXPECT_EQ(logfmt_value("a\xc2\x85"
+                           "b"),
+              R"("a\u0085b")");
+    EXPECT_EQ(logfmt_value("\xe2\x80\xa8"), R"("\u2028")");
 }
 
 TEST_F(LogTest, TextLineHasTimestampAndLevel) {

@@ -178,6 +178,50 @@ TEST(Messages, ErrorReplyCarriesCodeFieldAndSeq) {
     EXPECT_EQ(back->seq, 12u);
 }
 
+TEST(Messages, ErrorsEchoABoundedPartOfTheInput) {
+    // A 60 KB unknown member used to come back whole, twice (in message and field).
+    const std::string name(60000, 'x');
+    const auto e = parse_error(R"({"type":"render","seq":3,")" + name + R"(":1})");
+    EXPECT_EQ(e.code, ErrorCode::bad_field);
+    const std::string reply = to_json(e).dump();
+    EXPECT_LT(reply.size(), 1024u) << "the reply is " << reply.size() << " bytes";
+    EXPECT_NE(reply.find("xxxx\u2026"), std::string::npos) << reply.substr(0, 300);
+    // The same in a scene patch (scene validation names the path).
+    auto r = parse_client_message(R"({"type":"update","seq":2,"scene":{"camera":{")" + name +
+                                  R"(":1}}})");
+    ASSERT_TRUE(r);
+    json doc = default_scene_json();
+    auto patched = apply_scene_patch(doc, std::get<Update>(*r).scene);
+    ASSERT_FALSE(patched);
+    EXPECT_LE(patched.error().field.size(), kMaxEchoedNameBytes + 16);
+
+    // A cut never splits a UTF-8 sequence: the reply stays valid JSON text.
+    std::string wide;
+    for (int i = 0; i < 1000; ++i)
+        wide += "\u00e9\u6f22";  // 2 and 3 bytes
+    for (std::size_t max : {1u, 4u, 5u, 6u, 7u, 64u, 1023u}) {
+        const std::string cut = truncate_utf8(wide, max);
+        EXPECT_LE(cut.size(), std::max<std::size_t>(max, 3)) << max;
+        EXPECT_NO_THROW((void)json(cut).dump()) << max;
+        EXPECT_TRUE(cut.ends_with("\u2026")) << max;
+    }
+    EXPECT_EQ(truncate_utf8("short", 64), "short");
+    const json big = to_json(ProtocolError{ErrorCode::internal, wide, std::nullopt, wide});
+    EXPECT_LE(big["message"].get<std::string>().size(), kMaxErrorMessageBytes);
+    EXPECT_LE(big["field"].get<std::string>().size(), kMaxErrorFieldBytes);
+}
+
+TEST(Messages, ANulByteOrAnOverlongClientNameIsRefused) {
+    using namespace std::string_literals;
+    EXPECT_EQ(parse_error("{\"type\":\"render\"}\0junk"s).code, ErrorCode::bad_json);
+    EXPECT_TRUE(parse_client_message(R"({"type":"hello","protocol":1,"client":")" +
+                                     std::string(kMaxClientNameBytes, 'c') + "\"}"));
+    const auto e = parse_error(R"({"type":"hello","protocol":1,"client":")" +
+                               std::string(kMaxClientNameBytes + 1, 'c') + "\"}");
+    EXPECT_EQ(e.code, ErrorCode::bad_field);
+    EXPECT_EQ(e.field, "client");
+}
+
 TEST(Messages, ServerRepliesRoundTripThroughTheClientDecoders) {
     Welcome w;
     w.server = "tensorcast-server/x";

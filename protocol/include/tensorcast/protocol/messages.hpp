@@ -41,6 +41,7 @@ inline constexpr int kMaxJsonDepth = 32;
     X(stale_seq, false, "an update's seq is not greater than the last one")                 \
     X(busy, false, "too many renders in flight on this connection")                         \
     X(render_failed, false, "the renderer failed")                                          \
+    X(too_costly, false, "the frame costs more than the token's role may ask for")          \
     X(rate_limited, false, "the connection sends faster than its rate limit")               \
     X(shutting_down, false, "the server is shutting down; no new work is accepted")         \
     X(forbidden, false, "the token's role does not allow this")                             \
@@ -239,6 +240,17 @@ struct ProtocolError {
     /// Set by the server from the code; in a reply, "fatal": true means the server closes.
     bool fatal() const { return is_fatal(code); }
 };
+
+/// Bounds on what an error reply echoes of a client's input: a name it quotes (an unknown
+/// member), the whole message and the field (PROTOCOL.md, "Errors").
+inline constexpr std::size_t kMaxEchoedNameBytes = 64;
+/// hello.client, in UTF-8 bytes.
+inline constexpr std::size_t kMaxClientNameBytes = 200;
+inline constexpr std::size_t kMaxErrorMessageBytes = 1024;
+inline constexpr std::size_t kMaxErrorFieldBytes = 256;
+/// `text` cut to at most `max_bytes` bytes on a UTF-8 code point boundary, ending in "…" when
+/// it was cut.
+std::string truncate_utf8(std::string_view text, std::size_t max_bytes);
 
 /// Deepest {}/[] nesting in a JSON text (brackets inside strings do not count).
 int json_nesting_depth(std::string_view text);

@@ -1,0 +1,353 @@
+// One client must not take the others' share: renders take turns between connections (round
+// robin), a costly frame is rendered in tiles between other clients' frames (and is exactly the
+// frame rendered whole), each role's frame cost is capped, a shutdown does not wait behind a long
+// frame, and connections that never authenticate cannot lock others out. These tests assert
+// orderings and counts, never durations: the figures (the other client's render time within 2x
+// of its unloaded time) come from tests/bench/fairness_bench.cpp.
+#include <gtest/gtest.h>
+
+#include <boost/asio/io_context.hpp>
+#include <boost/asio/ip/tcp.hpp>
+#include <boost/asio/read.hpp>
+#include <boost/asio/write.hpp>
+
+#include "core/cpu_raycast.hpp"
+#include "core/encoder.hpp"
+#include "net/auth.hpp"
+#include "protocol_fixture.hpp"
+
+namespace tc {
+namespace {
+
+namespace asio = boost::asio;
+using tcp = asio::ip::tcp;
+
+constexpr const char* kViewer = "fair-viewer-token-0123456789";
+constexpr const char* kPresenter = "fair-presenter-token-0123456";
+
+class Fairness : public LoopbackProtocol {
+  protected:
+    static ServerConfig token_config() {
+        ServerConfig c = base_config();
+        auto tokens = TokenStore::from_json(
+            json{{"tokens",
+                  {{{"name", "dr-view"}, {"role", "viewer"}, {"token", kViewer}},
+                   {{"name", "dr-present"}, {"role", "presenter"}, {"token", kPresenter}}}}});
+        EXPECT_TRUE(tokens) << tokens.error();
+        c.tokens = std::make_shared<const TokenStore>(std::move(*tokens));
+        return c;
+    }
+    static json hello_with(const char* token) {
+        return {{"type", "hello"}, {"protocol", 1}, {"token", token}};
+    }
+    static json view(int width, int height, const char* preset = "balanced") {
+        return {{"viewport", {{"width", width}, {"height", height}}},
+                {"quality", {{"preset", preset}}}};
+    }
+    /// The small phantom's frame of `scene` (a patch of the default scene), rendered whole by the
+    /// CPU reference renderer, as the server frames it.
+    static Image reference_frame(const json& patch) {
+        auto patched = protocol::apply_scene_patch(protocol::default_scene_json(), patch);
+        EXPECT_TRUE(patched);
+        const protocol::Scene& sc = patched->scene;
+        auto ds = store_->get("small");
+        EXPECT_TRUE(ds);
+        const auto& d = *ds;
+        const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
+        return render_reference(*d->dti, sc, frame_box(d->content_lo, d->content_hi, aspect));
+    }
+    /// Restores the service's tile budget after a test that changed it.
+    struct TileBudget {
+        explicit TileBudget(double samples) : before(service_->tile_samples()) {
+            service_->set_tile_samples(samples);
+        }
+        ~TileBudget() { service_->set_tile_samples(before); }
+        double before;
+    };
+};
+
+TEST_F(Fairness, ACostlyFrameIsRenderedInTilesExactlyAsWholeAndOthersGoBetween) {
+    ServerConfig config = base_config();
+    // Tiles of about the small frame's cost: 40x40 at 2 samples/voxel on the small phantom
+    // (diagonal 36 voxels) is 1.15e5 samples; the heavy frame below is 2.4e7, ~200 tiles.
+    config.tile_samples = 2e5;
+    auto& s = server(config);
+    TileBudget budget(config.tile_samples);
+    auto& heavy = connect(s);
+    auto& light = connect(s);
+    start(heavy);
+    start(light);
+    const json heavy_view = view(256, 192, "reference");
+    send(heavy, {{"type", "update"}, {"seq", 2}, {"scene", heavy_view}});
+    const std::uint64_t tiles_before = service_->tiles_rendered();
+    const std::uint64_t tiled_before = service_->tiled_frames();
+    send(heavy, {{"type", "render"}, {"seq", 3}, {"level", "lossless"}});
+    // While the heavy frame renders, the light client's frames come back: five in a row.
+    std::this_thread::sleep_for(50ms);
+    int light_frames = 0;
+    for (int i = 0; i < 5; ++i) {
+        send(light, {{"type", "render"}, {"seq", 10 + i}});
+        auto f = next_frame(light, 60s);
+        ASSERT_TRUE(f);
+        EXPECT_EQ(f->header.width, 40u);
+        ++light_frames;
+    }
+    const std::uint64_t tiles_while_light = service_->tiles_rendered() - tiles_before;
+    auto h = next_frame(heavy, 300s);
+    ASSERT_TRUE(h) << "the heavy frame never came";
+    EXPECT_EQ(service_->tiled_frames(), tiled_before + 1);
+    const std::uint64_t tiles = service_->tiles_rendered() - tiles_before;
+    EXPECT_GE(tiles, 50u);
+    // The light frames did not wait for the whole heavy frame: they were served between its
+    // tiles (fewer than all of its tiles had been rendered when the fifth came back).
+    EXPECT_LT(tiles_while_light, tiles) << "the light client waited behind the whole frame";
+    EXPECT_EQ(light_frames, 5);
+
+    // The tiled frame is pixel for pixel the frame rendered whole (same rays, same samples).
+    ASSERT_EQ(h->header.width, 256u);
+    ASSERT_EQ(h->header.height, 192u);
+    auto decoded = decode_image(h->payload);
+    ASSERT_TRUE(decoded) << decoded.error();
+    const Image whole = reference_frame(heavy_view);
+    ASSERT_EQ(decoded->rgba.size(), whole.rgba.size());
+    std::size_t differing = 0;
+    for (std::size_t i = 0; i < whole.rgba.size(); ++i)
+        differing += decoded->rgba[i] != whole.rgba[i] ? 1 : 0;
+    EXPECT_EQ(differing, 0u) << "the tiled frame differs from the frame rendered whole";
+}
+
+TEST_F(Fairness, ConnectionsTakeTurnsOnTheRenderThread) {
+    // Eight connections keep four renders each in flight; a ninth's occasional render is not
+    // queued behind theirs.
+    auto& s = server();
+    std::vector<client::WsClient*> busy;
+    for (int i = 0; i < 8; ++i) {
+        auto& c = connect(s);
+        start(c);
+        send(c, {{"type", "update"}, {"seq", 2}, {"scene", view(96, 96)}});
+        busy.push_back(&c);
+    }
+    auto& ninth = connect(s);
+    start(ninth);
+    std::atomic<bool> stop{false};
+    std::atomic<int> frames_of_others{0};
+    std::vector<std::jthread> loops;
+    for (auto* c : busy) {
+        loops.emplace_back([c, &stop, &frames_of_others] {
+            for (int i = 0; i < 4; ++i)
+                (void)c->send_json({{"type", "render"}}, 5s);
+            while (!stop) {
+                auto m = c->read(30s);
+                if (!m)
+                    return;
+                if (m->binary) {
+                    ++frames_of_others;
+                    (void)c->send_json({{"type", "render"}}, 5s);  // keep four in flight
+                }
+            }
+        });
+    }
+    std::this_thread::sleep_for(300ms);  // the queue is full of the others' renders
+    int worst = 0;
+    for (int round = 0; round < 3; ++round) {
+        const int before = frames_of_others.load();
+        send(ninth, {{"type", "render"}, {"seq", 100 + round}});
+        auto f = next_frame(ninth, 60s);
+        ASSERT_TRUE(f);
+        worst = std::max(worst, frames_of_others.load() - before);
+    }
+    stop = true;
+    loops.clear();  // each loop ends at its next frame
+    // Fair queuing by cost: the ninth, which asks now and then, is served right after the frame
+    // being rendered (plus the frames already being encoded or written when the request came),
+    // not behind the others' 32 (first come, first served) nor one of each (round robin).
+    EXPECT_LE(worst, 8) << "the ninth client waited behind " << worst << " frames of the others";
+}
+
+TEST_F(Fairness, EachRoleHasACostLimit) {
+    // A 1024x1024 reference frame of the small phantom: 1.05e6 px x 36 voxels x 8 = 3.0e8
+    // samples: over a viewer's limit of 1e8 here, within a presenter's 4e8.
+    ServerConfig config = token_config();
+    config.max_frame_samples_viewer = 1e8;
+    config.max_frame_samples_presenter = 4e8;
+    auto& t = server(config);
+    auto& v = connect(t);
+    start(v, hello_with(kViewer));
+    send(v, {{"type", "update"}, {"seq", 2}, {"scene", view(1024, 1024, "reference")}});
+    json e = v.read_json(20s).value_or(json());
+    EXPECT_EQ(e["code"], "too_costly") << e.dump();
+    EXPECT_EQ(e.value("seq", 0), 2);
+    const std::string message = e.value("message", "");
+    EXPECT_NE(message.find("viewer"), std::string::npos) << message;
+    EXPECT_NE(message.find("--max-frame-gsamples-viewer"), std::string::npos) << message;
+    // Nothing changed: the next frame is the 40x40 view.
+    send(v, {{"type", "render"}, {"seq", 3}});
+    auto f = next_frame(v, 60s);
+    ASSERT_TRUE(f);
+    EXPECT_EQ(f->header.width, 40u);
+    // A view that is cheap at its own quality may still ask for a costly frame: a render at
+    // the lossless level of a 512x512 view with 8 samples per voxel (7.6e7, within the limit)
+    // is fine, a render of it at a finer preset than its own is costed at that preset.
+    send(v, {{"type", "update"},
+             {"seq", 4},
+             {"scene",
+              {{"viewport", {{"width", 1024}, {"height", 1024}}},
+               {"quality", {{"preset", "interactive"}}}}}});
+    std::vector<json> texts;
+    send(v, {{"type", "render"}, {"seq", 5}, {"level", "interactive"}});
+    auto g = next_frame(v, 120s, &texts);
+    ASSERT_TRUE(g) << "a cheap frame of a large view was refused";
+    for (const auto& m : texts)
+        EXPECT_NE(m.value("code", ""), "too_costly") << m.dump();
+
+    // A presenter may ask for more: the same update is taken (no error before the probe's).
+    auto& p = connect(t);
+    start(p, hello_with(kPresenter));
+    send(p, {{"type", "update"}, {"seq", 2}, {"scene", view(1024, 1024, "reference")}});
+    send(p, {{"type", "ack"}, {"frame", 1000000}});
+    for (;;) {
+        json m = p.read_json(20s).value_or(json());
+        ASSERT_TRUE(m.is_object());
+        if (m.value("field", "") == "frame")
+            break;
+        EXPECT_NE(m.value("code", ""), "too_costly") << m.dump();
+    }
+}
+
+TEST_F(Fairness, ShutdownDoesNotWaitBehindALongFrame) {
+    ServerConfig config = base_config();
+    config.tile_samples = 2e5;
+    auto& s = server(config);
+    TileBudget budget(config.tile_samples);
+    auto& c = connect(s);
+    start(c);
+    // About 3e8 samples in ~1,500 tiles: far longer than the grace period on the CPU renderer.
+    send(c, {{"type", "update"}, {"seq", 2}, {"scene", view(1024, 1024, "reference")}});
+    send(c, {{"type", "render"}, {"seq", 3}});
+    std::this_thread::sleep_for(200ms);
+    std::promise<void> done;
+    const auto t0 = std::chrono::steady_clock::now();
+    s.server.shutdown(1500ms, [&done] { done.set_value(); });
+    std::vector<std::string> seen;
+    int close_code = 0;
+    for (;;) {
+        auto m = c.read(20s);
+        if (!m) {
+            close_code = c.close_code();
+            break;
+        }
+        if (!m->binary)
+            seen.push_back(json::parse(m->text()).value("type", "") + ":" +
+                           json::parse(m->text()).value("code", ""));
+        else
+            seen.push_back("frame");
+    }
+    ASSERT_EQ(done.get_future().wait_for(10s), std::future_status::ready);
+    const double s_taken =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    EXPECT_EQ(close_code, 1001) << "every client gets the close frame";
+    ASSERT_GE(seen.size(), 2u);
+    EXPECT_EQ(seen[0], "shutdown:");
+    EXPECT_EQ(seen[1], "error:shutting_down") << "the abandoned frame's requester is told";
+    EXPECT_LT(s_taken, 10.0);
+    service_->resume_tiled_frames();  // the service is the suite's: later tests tile again
+}
+
+/// Connections that never authenticate.
+class Lockout : public LoopbackProtocol {
+  protected:
+    /// A TCP connection from the loopback address `from` (127.0.0.X).
+    static std::unique_ptr<tcp::socket> raw(asio::io_context& io, std::uint16_t port,
+                                            const std::string& from) {
+        auto s = std::make_unique<tcp::socket>(io);
+        s->open(tcp::v4());
+        s->bind(tcp::endpoint(asio::ip::make_address(from), 0));
+        s->connect(tcp::endpoint(asio::ip::make_address("127.0.0.1"), port));
+        return s;
+    }
+    /// Whether the server has closed `s` (a read gets EOF or a reset within `wait`).
+    static bool closed_by_server(tcp::socket& s, std::chrono::milliseconds wait) {
+        const auto deadline = std::chrono::steady_clock::now() + wait;
+        s.non_blocking(true);
+        char byte;
+        while (std::chrono::steady_clock::now() < deadline) {
+            boost::system::error_code ec;
+            s.read_some(asio::buffer(&byte, 1), ec);
+            if (ec == asio::error::would_block) {
+                std::this_thread::sleep_for(20ms);
+                continue;
+            }
+            if (!ec)
+                continue;  // what the server sent (a 101 response): read on
+            return ec == asio::error::eof || ec == asio::error::connection_reset;
+        }
+        return false;
+    }
+};
+
+TEST_F(Lockout, IdleDrippingAndSilentUpgradedConnectionsDoNotLockOutANewClient) {
+    ServerConfig config = base_config();
+    config.max_connections = 40;  // fewer slots than the attack below, as 256 are to 255
+    auto& s = server(config);
+    asio::io_context io;
+    std::vector<std::unique_ptr<tcp::socket>> attack;
+    // 150 connections from 50 addresses, 3 each: a third send nothing, a third start an HTTP
+    // request and stop, a third upgrade to WebSocket and never say hello.
+    for (int i = 0; i < 150; ++i) {
+        const std::string from = fmt::format("127.0.1.{}", 2 + (i % 50));
+        auto sock = raw(io, s.port, from);
+        boost::system::error_code ec;
+        if (i % 3 == 1) {
+            asio::write(*sock, asio::buffer(std::string("GET /v1 HTTP/1.1\r\nHost: x\r\n")), ec);
+        } else if (i % 3 == 2) {
+            const std::string upgrade =
+                "GET /v1 HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n";
+            asio::write(*sock, asio::buffer(upgrade), ec);
+        }
+        attack.push_back(std::move(sock));
+    }
+    std::this_thread::sleep_for(200ms);
+    // A new client gets in, authenticates and renders; /healthz answers.
+    const auto [status, body] = http_get(s.port, "/healthz");
+    EXPECT_EQ(status, 200) << body;
+    auto& c = connect(s);
+    start(c);
+    send(c, {{"type", "render"}, {"seq", 2}});
+    auto f = next_frame(c, 60s);
+    ASSERT_TRUE(f) << "a new client was locked out";
+    EXPECT_EQ(f->header.width, 40u);
+    // At most max_pending of the attack's connections are still held.
+    int open = 0;
+    for (auto& a : attack)
+        open += closed_by_server(*a, 10ms) ? 0 : 1;
+    EXPECT_LE(open, static_cast<int>(config.max_pending));
+}
+
+TEST_F(Lockout, OneAddressMayHoldOnlyItsShareOfUnauthenticatedConnections) {
+    ServerConfig config = base_config();
+    config.max_pending_per_address = 4;
+    config.http_timeout = 600ms;
+    config.hello_timeout = 600ms;
+    auto& s = server(config);
+    asio::io_context io;
+    std::vector<std::unique_ptr<tcp::socket>> same;
+    for (int i = 0; i < 4; ++i)
+        same.push_back(raw(io, s.port, "127.0.0.77"));
+    std::this_thread::sleep_for(100ms);
+    auto fifth = raw(io, s.port, "127.0.0.77");
+    EXPECT_TRUE(closed_by_server(*fifth, 2s)) << "a fifth one from the same address was kept";
+    // Another address is not affected.
+    auto other = raw(io, s.port, "127.0.0.78");
+    EXPECT_FALSE(closed_by_server(*other, 200ms));
+    // Silent connections are closed after the (here shortened) time allowed before the upgrade.
+    for (auto& c : same)
+        EXPECT_TRUE(closed_by_server(*c, 5s));
+    // Then the address may connect again.
+    auto again = raw(io, s.port, "127.0.0.77");
+    EXPECT_FALSE(closed_by_server(*again, 200ms));
+}
+
+}  // namespace
+}  // namespace tc
