@@ -4,6 +4,8 @@
 #include <cmath>
 
 #include <fmt/format.h>
+#include <cfloat>
+#include <limits>
 
 namespace tc::protocol {
 namespace {
@@ -523,9 +525,37 @@ std::expected<glm::vec3, std::string> vec_from(const json& j, const char* name) 
         const auto& c = (*it)[static_cast<size_t>(i)];
         if (!c.is_number())
             return std::unexpected(fmt::format("{} must hold numbers", name));
-        v[i] = c.get<float>();
+        // A double beyond the float range has no float value (the conversion is undefined).
+        const double d = c.get<double>();
+        if (!std::isfinite(d) || std::abs(d) > static_cast<double>(FLT_MAX))
+            return std::unexpected(fmt::format("{} must hold finite numbers in float range", name));
+        v[i] = static_cast<float>(d);
     }
     return v;
+}
+
+/// An int from a JSON number that holds an integer in int range (a float or a huge number has
+/// no int value: get<int>() would be undefined behaviour); nothing otherwise.
+std::optional<int> int_from(const json& v) {
+    if (v.is_number_unsigned()) {
+        const auto u = v.get<std::uint64_t>();
+        if (u <= static_cast<std::uint64_t>(std::numeric_limits<int>::max()))
+            return static_cast<int>(u);
+        return std::nullopt;
+    }
+    if (v.is_number_integer()) {
+        const auto i = v.get<std::int64_t>();
+        if (i >= std::numeric_limits<int>::min() && i <= std::numeric_limits<int>::max())
+            return static_cast<int>(i);
+        return std::nullopt;
+    }
+    if (v.is_number_float()) {
+        const double d = v.get<double>();
+        if (std::isfinite(d) && d == std::floor(d) && d >= std::numeric_limits<int>::min() &&
+            d <= std::numeric_limits<int>::max())
+            return static_cast<int>(d);
+    }
+    return std::nullopt;
 }
 
 json session_message_json(const SessionCreate& m) {
@@ -938,8 +968,12 @@ std::expected<Welcome, std::string> welcome_from_json_unchecked(const json& j) {
                     caps.encodings.push_back(*enc);
             }
         }
-        if (auto m = c->find("max_viewport"); m != c->end() && m->is_array() && !m->empty())
-            caps.max_viewport = (*m)[0].get<int>();
+        if (auto m = c->find("max_viewport"); m != c->end() && m->is_array() && !m->empty()) {
+            auto v = int_from((*m)[0]);
+            if (!v)
+                return std::unexpected("welcome.capabilities.max_viewport must hold integers");
+            caps.max_viewport = *v;
+        }
         if (auto f = c->find("features"); f != c->end() && f->is_array())
             caps.features = f->get<std::vector<std::string>>();
         if (auto l = c->find("limits"); l != c->end() && l->is_object()) {
@@ -992,8 +1026,12 @@ std::expected<Loaded, std::string> loaded_from_json_unchecked(const json& j) {
     l.bounds_min = *mn;
     l.bounds_max = *mx;
     if (auto d = j.find("dims"); d != j.end() && d->is_array() && d->size() == 3) {
-        for (size_t i = 0; i < 3; ++i)
-            l.dims[i] = (*d)[i].get<int>();
+        for (size_t i = 0; i < 3; ++i) {
+            auto v = int_from((*d)[i]);
+            if (!v)
+                return std::unexpected("loaded.dims must hold integers");
+            l.dims[i] = *v;
+        }
     }
     if (auto sp = vec_from(j, "spacing_mm"))
         l.spacing_mm = *sp;
@@ -1020,8 +1058,12 @@ std::expected<Loaded, std::string> loaded_from_json_unchecked(const json& j) {
     if (auto m = j.find("mri"); m != j.end() && m->is_object()) {
         if (auto d = m->find("dims"); d != m->end() && d->is_array() && d->size() == 3) {
             std::array<int, 3> dims{};
-            for (size_t i = 0; i < 3; ++i)
-                dims[i] = (*d)[i].get<int>();
+            for (size_t i = 0; i < 3; ++i) {
+                auto v = int_from((*d)[i]);
+                if (!v)
+                    return std::unexpected("loaded.mri.dims must hold integers");
+                dims[i] = *v;
+            }
             l.mri_dims = dims;
         }
     }

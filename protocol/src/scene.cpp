@@ -63,11 +63,15 @@ std::expected<float, FieldError> number(const json& v, const std::string& path, 
         return fail(path, "must be a number");
     }
     const double d = v.get<double>();
-    if (!std::isfinite(d) || d < r.lo || d > r.hi || (r.lo_open && d <= r.lo)) {
+    // The range is checked on the float that is kept too: a positive value below the smallest
+    // float becomes 0, which an open range (0, hi] excludes.
+    const float f = std::isfinite(d) && std::abs(d) <= 3.0e38 ? static_cast<float>(d) : 0.0f;
+    if (!std::isfinite(d) || d < r.lo || d > r.hi || (r.lo_open && d <= r.lo) ||
+        (r.lo_open && static_cast<double>(f) <= r.lo)) {
         return fail(path, fmt::format("must be a finite number in {}{}, {}]", r.lo_open ? "(" : "[",
                                       r.lo, r.hi));
     }
-    return static_cast<float>(d);
+    return f;
 }
 
 std::expected<float, FieldError> number(const json& v, const std::string& path, double lo,

@@ -340,6 +340,7 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
     // Lines are read with a bound: a "header" without a blank line, followed by gigabytes of
     // data without a newline, must not become one huge string.
     constexpr std::size_t kMaxLine = std::size_t{1} << 20;
+    constexpr std::size_t kMaxNrrdHeaderLine = 768;
     bool too_long = false;
     auto getline = [&in, &too_long](std::istream&, std::string& out) -> std::istream& {
         out.clear();
@@ -368,11 +369,19 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
     const fs::path dir = fs::path(path).has_parent_path() ? fs::path(path).parent_path() : ".";
     std::size_t read = line.size();
     bool list = false;  // after "data file: LIST" every further line is a data file name
+    std::size_t line_number = 1;
     while (getline(in, line)) {
+        ++line_number;
         read += line.size() + 1;
         if (read > (std::size_t{16} << 20))
             return std::string("the header is longer than 16 MiB");
         const std::string_view l = trim(line);
+        // Teem 1.12 formats its parse errors into a fixed stack buffer (_biffMsgAddVL, about
+        // 1 KB): a longer field it cannot parse overflows it. No real header line is that long
+        // (data file lists have a line per file).
+        if (!list && l.size() > kMaxNrrdHeaderLine && l[0] != '#')
+            return fmt::format("header line {} is {} bytes long; at most {} are read (\"{}...\")",
+                               line_number, l.size(), kMaxNrrdHeaderLine, l.substr(0, 40));
         if (list) {
             if (l.empty())
                 break;

@@ -24,7 +24,9 @@ std::unexpected<ProtocolError> refuse(ErrorCode code, std::string message,
 }
 
 std::shared_ptr<const std::string> text_of(const json& j) {
-    return std::make_shared<const std::string>(j.dump());
+    // Replace, not throw, on invalid UTF-8 (a message may quote bytes from a file or a client).
+    return std::make_shared<const std::string>(
+        j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace));
 }
 
 json place_to_json(const protocol::Place& p) {

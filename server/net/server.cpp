@@ -1661,7 +1661,8 @@ class Session : public Connection,
     }
 
     void send_json(const json& j) {
-        const std::string s = j.dump();
+        // Replace, not throw, on invalid UTF-8: an error may quote bytes from a volume file.
+        const std::string s = j.dump(-1, ' ', false, json::error_handler_t::replace);
         send(Kind::control, std::make_shared<const std::vector<std::uint8_t>>(s.begin(), s.end()));
     }
 

@@ -338,11 +338,11 @@ namespace tc {
 namespace {
 
 /// The CPU reference backend with injected failures: every frame while `fail` is set fails (as
-/// a GL error or a lost context makes the GL backend's frame fail), or throws when `throw_` is.
+/// a GL error or a lost context makes the GL backend's frame fail), or throws when `throws` is.
 class FaultyBackend final : public RenderBackend {
   public:
-    FaultyBackend(std::atomic<bool>& fail, std::atomic<bool>& throw_)
-        : inner_(make_cpu_reference_backend()), fail_(fail), throw_(throw_) {}
+    FaultyBackend(std::atomic<bool>& fail, std::atomic<bool>& throws)
+        : inner_(make_cpu_reference_backend()), fail_(fail), throw_(throws) {}
     BackendInfo info() const override { return inner_->info(); }
     std::expected<std::uint64_t, std::string> prepare(const DatasetLease& d) override {
         return inner_->prepare(d);

@@ -387,6 +387,16 @@ TEST_F(NrrdIo, AbsurdSizeRefusedWithoutAllocation) {
     EXPECT_NRRD_ERROR(b, p, "more than the limit of 1048576 values");
 }
 
+TEST_F(NrrdIo, OverlongHeaderLinesAreRefusedBeforeTeemReadsThem) {
+    // Found by fuzz_nrrd_header: Teem 1.12 formats a parse error quoting a field into a fixed
+    // stack buffer; a field of ~1 KB it cannot parse smashed the stack.
+    const std::string p = path("long.nrrd");
+    write_file(p, "NRRD0004\ntype: float\ndimension: 3\nsizes: 3 2 2\nkinds: space space space " +
+                      std::string(1200, 'x') + "\nendian: little\nencoding: raw\n\n");
+    auto h = read_nrrd_header(p, {});
+    EXPECT_NRRD_ERROR(h, p, "header line 5 is");
+}
+
 TEST_F(NrrdIo, UnsupportedType) {
     const std::string i64 = path("i64.nrrd"), block = path("block.nrrd");
     write_file(i64,

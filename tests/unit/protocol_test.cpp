@@ -222,6 +222,41 @@ TEST(Messages, ANulByteOrAnOverlongClientNameIsRefused) {
     EXPECT_EQ(e.field, "client");
 }
 
+TEST(Messages, ClientDecodersRefuseNumbersOutsideTheirTypes) {
+    // Found by fuzz_messages: get<int>() of 4.2e23 and a float of 1e300 are undefined behaviour.
+    Loaded l;
+    l.id = "x";
+    l.bounds_max = {1, 1, 1};
+    nlohmann::json j = to_json(l);
+    j["dims"] = {4.2e23, 2, 3};
+    EXPECT_FALSE(loaded_from_json(j));
+    j["dims"] = {2, 2, 3};
+    j["bounds"]["max"] = {1e300, 1, 1};
+    EXPECT_FALSE(loaded_from_json(j));
+    j["bounds"]["max"] = {1, 1, 1};
+    j["mri"] = {{"dims", {1, -4.2e23, 1}}};
+    EXPECT_FALSE(loaded_from_json(j));
+    Welcome w;
+    nlohmann::json wj = to_json(w);
+    wj["capabilities"]["max_viewport"] = {4.2e23, 4.2e23};
+    EXPECT_FALSE(welcome_from_json(wj));
+}
+
+TEST(Scene, AValueThatRoundsToZeroIsOutsideAnOpenRange) {
+    // Found by fuzz_scene_patch: 1e-50 passed the (0, 1] check as a double, was kept as the float
+    // 0, and the canonical document of the scene was then refused.
+    auto patched =
+        apply_scene_patch(default_scene_json(),
+                          nlohmann::json::parse(R"({"dti":{"filters":[{"sharpness":1e-50}]}})"));
+    ASSERT_FALSE(patched);
+    EXPECT_EQ(patched.error().field, "dti.filters[0].sharpness");
+    auto ok =
+        apply_scene_patch(default_scene_json(),
+                          nlohmann::json::parse(R"({"dti":{"filters":[{"sharpness":1e-30}]}})"));
+    ASSERT_TRUE(ok);
+    EXPECT_TRUE(scene_from_json(scene_to_json(ok->scene)));
+}
+
 TEST(Messages, ServerRepliesRoundTripThroughTheClientDecoders) {
     Welcome w;
     w.server = "tensorcast-server/x";
