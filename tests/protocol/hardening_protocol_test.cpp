@@ -129,22 +129,6 @@ class Hardening : public LoopbackProtocol {
     static double not_reading_closes(std::uint16_t port) {
         return metric(port, "tensorcast_errors_total{code=\"not_reading\"} ");
     }
-    /// A well-behaved client on the same server still gets a correct frame.
-    void another_client_renders(TestServer& s) {
-        auto& c = connect(s);
-        start(c);
-        send(c, {{"type", "render"}, {"seq", 2}});
-        auto f = next_frame(c, 60s);
-        ASSERT_TRUE(f) << "a second client got no frame";
-        EXPECT_EQ(f->header.width, 40u);
-        EXPECT_EQ(f->header.height, 40u);
-    }
-    /// Every connection the test made has gone: the server holds nothing for them.
-    static void connections_return_to(TestServer& s, std::size_t n) {
-        for (int i = 0; i < 200 && s.server.connections() > n; ++i)
-            std::this_thread::sleep_for(50ms);
-        EXPECT_EQ(s.server.connections(), n);
-    }
     /// Sends `message(i)` without reading until the server cuts the connection or `max`
     /// messages have gone; returns how many were sent.
     template <class Message>

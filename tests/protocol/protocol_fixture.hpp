@@ -172,6 +172,23 @@ class LoopbackProtocol : public ::testing::Test {
                 {"up", {0, 0, 1}}};
     }
 
+    /// A well-behaved client on the same server still gets a correct 40x40 frame.
+    void another_client_renders(TestServer& s) {
+        auto& c = connect(s);
+        start(c);
+        send(c, {{"type", "render"}, {"seq", 2}});
+        auto f = next_frame(c, 60s);
+        ASSERT_TRUE(f) << "another client got no frame";
+        EXPECT_EQ(f->header.width, 40u);
+        EXPECT_EQ(f->header.height, 40u);
+    }
+    /// The server holds nothing more for the connections a test made (waits up to 10 s).
+    static void connections_return_to(TestServer& s, std::size_t n) {
+        for (int i = 0; i < 400 && s.server.connections() > n; ++i)
+            std::this_thread::sleep_for(25ms);
+        EXPECT_EQ(s.server.connections(), n);
+    }
+
     /// A plain HTTP GET to the server's port: {status, body}.
     static std::pair<int, std::string> http_get(std::uint16_t port, const std::string& target,
                                                 const std::string& bearer = {}) {

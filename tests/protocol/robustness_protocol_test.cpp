@@ -445,22 +445,6 @@ class Robustness : public LoopbackProtocol {
         c.rejoin_grace = 0ms;
         return c;
     }
-    /// A well-behaved client on the same server still gets a correct frame.
-    void another_client_renders(TestServer& s) {
-        auto& c = connect(s);
-        start(c);
-        send(c, {{"type", "render"}, {"seq", 2}});
-        auto f = next_frame(c, 60s);
-        ASSERT_TRUE(f) << "another client got no frame";
-        EXPECT_EQ(f->header.width, 40u);
-        EXPECT_EQ(f->header.height, 40u);
-    }
-    /// The server holds nothing more for the connections a test made.
-    static void connections_return_to(TestServer& s, std::size_t n) {
-        for (int i = 0; i < 400 && s.server.connections() > n; ++i)
-            std::this_thread::sleep_for(25ms);
-        EXPECT_EQ(s.server.connections(), n);
-    }
     static json text_roundtrip(client::WsClient& c, const std::string& text) {
         auto sent = c.send_text(text, 5s);
         EXPECT_TRUE(sent) << sent.error();
