@@ -4,7 +4,8 @@
 #   - an AddressSanitizer + UndefinedBehaviorSanitizer build of everything that needs no GL
 #     context, with the tests that need none (unit, numerics, protocol, schemas), run under the
 #     sanitizers: those tests run there only,
-#   - a short libFuzzer run of the volume header and gradient-table parsers (tests/fuzz/run.sh),
+#   - a short libFuzzer run of what reaches the server from outside: volume headers, gradient
+#     tables, client messages, scene patches, whole server sessions (tests/fuzz/run.sh),
 #   - a warnings-as-errors optimized build of everything, with the tests that need a GL context
 #     (llvmpipe) or the built binaries: GL, end to end, benchmark smoke runs.
 # Each phase's line gives the seconds since the start; a table of them closes the run.
@@ -86,7 +87,7 @@ fi
 export TENSORCAST_REQUIRE_GL=1
 phase "unit, numerics, protocol and schema tests under ASan + UBSan"
 ctest --test-dir build-asan --output-on-failure -j "$jobs" --timeout 300
-phase "fuzz (libFuzzer, clang 19: NIfTI/NRRD headers, gradient tables; ~1 min)"
+phase "fuzz (libFuzzer, clang 19: volume headers, gradients, messages, scene patches, server; ~1 min)"
 bash tests/fuzz/run.sh
 phase "GL, end-to-end and benchmark smoke tests"
 ctest --test-dir build --output-on-failure -j "$jobs" --timeout 300

@@ -155,9 +155,10 @@ struct ServerShared {
     asio::io_context* io = nullptr;
     ReviewRegistry reviews;
     std::shared_ptr<DetachedBudget> detached = std::make_shared<DetachedBudget>();
-    std::atomic<std::size_t> connections{0};
-    std::atomic<std::size_t> upgraded{0};  // WebSocket connections (the max_connections limit)
-    std::atomic<std::size_t> sessions{0};  // connections that said hello
+    std::atomic<std::size_t> connections{0};  // counted until closed (the limits, /metrics)
+    std::atomic<std::size_t> alive{0};        // connection objects that exist (connections())
+    std::atomic<std::size_t> upgraded{0};     // WebSocket connections (the max_connections limit)
+    std::atomic<std::size_t> sessions{0};     // connections that said hello
     PendingGate pending;
     Clock::time_point started = Clock::now();
 
@@ -221,16 +222,13 @@ class Session : public Connection,
           bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
           doc_(protocol::default_scene_json()) {
         init_peer();
+        ++shared_->alive;
     }
     ~Session() override {
         if (review_)
             review_->leave(member_id_, /*vanished=*/true);
-        shared_->pending.remove(pending_id_);
-        --shared_->connections;
-        if (upgraded_)
-            --shared_->upgraded;
-        if (hello_)
-            --shared_->sessions;
+        release_slots();
+        --shared_->alive;
     }
 
     /// Counted among the connections not yet authenticated (by the acceptor, before run()).
@@ -538,7 +536,12 @@ class Session : public Connection,
                 }
             }
         }
-        if (!closing_)
+        // Once closing after a flush, no new read: the close (async_close) reads the peer's
+        // reply itself. A read left waiting beside it deadlocks in Boost 1.74's Beast when the
+        // peer's next frame is a protocol error (invalid UTF-8 after a fatal hello, finding 4
+        // of docs/fuzzing.md): the read suspends to send its own close frame while the close
+        // suspends to read, and neither is resumed, not even when the socket is closed.
+        if (!closing_ && !closing_after_flush_)
             do_read();
     }
 
@@ -1851,6 +1854,23 @@ class Session : public Connection,
         beast::error_code ignored;
         ws_.next_layer().tcp().socket().shutdown(tcp::socket::shutdown_both, ignored);
         ws_.next_layer().tcp().close();
+        // A Beast operation suspended on another (see on_read) is not resumed by the closed
+        // socket, and its handler keeps this session alive. Whatever still holds it, the
+        // connection no longer counts against the limits, so it cannot lock its address out.
+        release_slots();
+    }
+
+    /// Gives back the connection's places in the server's counts (once: here or at the end).
+    void release_slots() {
+        if (released_)
+            return;
+        released_ = true;
+        shared_->pending.remove(pending_id_);
+        --shared_->connections;
+        if (upgraded_)
+            --shared_->upgraded;
+        if (hello_)
+            --shared_->sessions;
     }
 
     std::shared_ptr<ServerShared> shared_;
@@ -1860,6 +1880,7 @@ class Session : public Connection,
     beast::flat_buffer buffer_;
     std::optional<http::request_parser<http::string_body>> parser_;
     std::string peer_;
+    bool released_ = false;            // release_slots() has run
     asio::steady_timer deadline_;      // hello and idle timeouts, the close's last resort
     asio::steady_timer settle_timer_;  // the ladder's step to full quality
     asio::steady_timer stall_timer_;   // stream frames unacknowledged too long
@@ -2093,7 +2114,7 @@ void WsServer::shutdown(std::chrono::milliseconds grace, std::function<void()> d
 }
 
 std::size_t WsServer::connections() const {
-    return impl_->shared->connections.load();
+    return impl_->shared->alive.load();
 }
 
 std::size_t WsServer::review_sessions() const {

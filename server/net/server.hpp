@@ -110,7 +110,8 @@ class WsServer {
     /// flight finish and closes each connection with 1001, then calls `done` (on an io thread)
     /// once every connection has gone or `grace` has passed (the rest are then cut).
     void shutdown(std::chrono::milliseconds grace, std::function<void()> done);
-    /// Open connections now.
+    /// Connections that exist now (until every handler of a closed one has run; the limits
+    /// stop counting a connection when it is closed).
     std::size_t connections() const;
     /// Review sessions open now.
     std::size_t review_sessions() const;

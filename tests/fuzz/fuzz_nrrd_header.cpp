@@ -8,6 +8,7 @@
 #include "fuzz_common.hpp"
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
-    tc::fuzz::exercise(tc::fuzz::write_input("input.nrrd", data, size), tc::fuzz::small_limits());
+    static const tc::ReadLimits limits = tc::fuzz::small_limits();
+    tc::fuzz::exercise(tc::fuzz::write_input("input.nrrd", data, size), limits);
     return 0;
 }

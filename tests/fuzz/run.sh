@@ -3,11 +3,17 @@
 # for a fixed time from a scratch copy of its seed corpus. Exits non-zero when a target finds a
 # crash, a leak, undefined behaviour or a timeout; the reproducer's path is printed.
 #   TENSORCAST_FUZZ_BUILD_DIR   build folder (default build-fuzz)
-#   TENSORCAST_FUZZ_SECONDS     seconds per target (default 20)
-#   TENSORCAST_FUZZ_TARGETS     which targets (default: all three)
+#   TENSORCAST_FUZZ_SECONDS     seconds per target (default 15: six targets, two at a time, keep
+#                               the whole run at about a minute on two cores)
+#   TENSORCAST_FUZZ_TARGETS     which targets (default: all six)
 #   TENSORCAST_FUZZ_JOBS        targets fuzzed at the same time (default: the number of cores;
-#                               each libFuzzer process is single-threaded, so each still has a
-#                               core to itself for its whole time)
+#                               each libFuzzer process but fuzz_server_session is single-threaded;
+#                               the server's threads mostly wait on the network)
+#   TENSORCAST_FUZZ_RUNS        also stop a target after this many executions (default: none)
+#   TENSORCAST_FUZZ_KEEP        1: keep the scratch folder (grown corpora, logs) even on success
+# A long run (docs/fuzzing.md): TENSORCAST_FUZZ_SECONDS=600 TENSORCAST_FUZZ_RUNS=10000000
+#   TENSORCAST_FUZZ_JOBS=1 TENSORCAST_FUZZ_KEEP=1 nice -n 19 bash tests/fuzz/run.sh
+# docs/fuzzing.md: the targets, their input formats, long runs and what they found.
 # With --build-only it configures and builds the targets and stops (deploy/test.sh builds them
 # alongside its other builds, then runs this script again for the fuzzing).
 # Reproduce a finding: build-fuzz/tests/fuzz/<target> <artifact file>
@@ -17,9 +23,13 @@ build_only=0
 cd "$(dirname "$0")/../.."
 root=$PWD
 build=${TENSORCAST_FUZZ_BUILD_DIR:-build-fuzz}
-seconds=${TENSORCAST_FUZZ_SECONDS:-20}
-read -r -a targets <<<"${TENSORCAST_FUZZ_TARGETS:-fuzz_nifti_header fuzz_nrrd_header fuzz_gradients}"
+seconds=${TENSORCAST_FUZZ_SECONDS:-15}
+all_targets="fuzz_nifti_header fuzz_nrrd_header fuzz_gradients fuzz_messages fuzz_scene_patch"
+all_targets+=" fuzz_server_session"
+read -r -a targets <<<"${TENSORCAST_FUZZ_TARGETS:-$all_targets}"
 parallel=${TENSORCAST_FUZZ_JOBS:-$(nproc)}
+max_runs=${TENSORCAST_FUZZ_RUNS:-}
+keep=${TENSORCAST_FUZZ_KEEP:-0}
 
 echo "fuzz: configuring $build (clang 19)"
 CC=clang-19 CXX=clang++-19 cmake -S . -B "$build" -G Ninja -DTENSORCAST_FUZZ=ON \
@@ -49,18 +59,29 @@ fi
 # (Always returns 0: the caller reads the result, and a failing background job must not end the
 # script under set -e.)
 fuzz_one() {
-    local t=$1 ext rc=0 start
+    local t=$1 pattern rc=0 start
     local corpus="$scratch/$t/corpus" artifacts="$scratch/$t/artifacts/" log="$scratch/$t/log.txt"
     mkdir -p "$corpus" "$artifacts"
     cp tests/fuzz/corpus/"$t"/* "$corpus"/
-    # Past findings (tests/fuzz/crashes/) join the corpus, so every run replays them first.
+    # Past findings (tests/fuzz/crashes/) join the corpus, so every run replays them first:
+    # *.nii, *.nrrd and *.txt (gradient tables) by their format, the others by the target's name
+    # without "fuzz_" (messages_*, scene_patch_*, server_session_*).
     case $t in
-        fuzz_nifti_header) ext=nii ;; fuzz_nrrd_header) ext=nrrd ;; *) ext=txt ;;
+        fuzz_nifti_header) pattern='*.nii' ;;
+        fuzz_nrrd_header) pattern='*.nrrd' ;;
+        fuzz_gradients) pattern='*.txt' ;;
+        *) pattern="${t#fuzz_}_*" ;;
     esac
-    cp tests/fuzz/crashes/*."$ext" "$corpus"/ 2>/dev/null || true
+    # shellcheck disable=SC2086 # the pattern is a glob
+    cp tests/fuzz/crashes/$pattern "$corpus"/ 2>/dev/null || true
     local args=(-max_total_time="$seconds" -rss_limit_mb=2048 -timeout=10 -max_len=4096
                 -print_final_stats=1 -artifact_prefix="$artifacts")
+    [[ -n $max_runs ]] && args+=(-runs="$max_runs")
     [[ -f tests/fuzz/$t.dict ]] && args+=(-dict="tests/fuzz/$t.dict")
+    # The server's threads allocate and free across inputs, so libFuzzer's per-input leak check
+    # would rerun and scan nearly every input (7x slower) and blame the wrong one; LeakSanitizer
+    # still checks the whole process at exit.
+    [[ $t == fuzz_server_session ]] && args+=(-detect_leaks=0)
     start=$SECONDS
     TMPDIR="$scratch/$t" "$build/tests/fuzz/$t" "${args[@]}" "$corpus" >"$log" 2>&1 || rc=$?
     echo "$rc $((SECONDS - start))" >"$scratch/$t/result"
@@ -88,7 +109,8 @@ for t in "${targets[@]}"; do
     # reported below rather than end the script under pipefail.)
     runs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -1 || true)
     rate=$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -1 || true)
-    cov=$( (grep -Eo 'cov: [0-9]+' "$log" || true) | tail -1 | cut -d' ' -f2)
+    cov=$( (grep -aEo 'cov: [0-9]+ ft: [0-9]+' "$log" || true) | tail -1 |
+        sed 's/cov: //; s/ ft: / ft /')
     line="$t: ${runs:-?} runs in $elapsed s (${rate:-?}/s), cov ${cov:-?}"
     if [[ $rc -ne 0 ]]; then
         status=1
@@ -100,7 +122,8 @@ for t in "${targets[@]}"; do
         for a in $found; do
             echo "-- replay of $a"
             TMPDIR="$scratch/$t" ASAN_OPTIONS=$ASAN_OPTIONS:fast_unwind_on_malloc=0 \
-                timeout 120 "$build/tests/fuzz/$t" "$a" 2>&1 | grep -A40 -m1 -E 'ERROR:|runtime error' || true
+                timeout 120 "$build/tests/fuzz/$t" "$a" 2>&1 |
+                grep -a -A40 -m1 -E 'ERROR:|runtime error|invariant broken' || true
         done
         line+=" -- FAILED (exit $rc); artifact: ${found:-none}; log: $log"
     fi
@@ -110,8 +133,10 @@ done
 
 echo "== fuzz summary"
 printf '%s\n' "${summary[@]}"
-if [[ $status -eq 0 ]]; then
+if [[ $status -eq 0 && $keep != 1 ]]; then
     rm -rf "$scratch"
+elif [[ $status -eq 0 ]]; then
+    echo "fuzz: the scratch folder $scratch is kept (TENSORCAST_FUZZ_KEEP=1)"
 else
     echo "fuzz: FAILED; the scratch folder $scratch is kept"
 fi

@@ -173,9 +173,9 @@ class LoopbackProtocol : public ::testing::Test {
     }
 
     /// A well-behaved client on the same server still gets a correct 40x40 frame.
-    void another_client_renders(TestServer& s) {
+    void another_client_renders(TestServer& s, json hello = {{"type", "hello"}, {"protocol", 1}}) {
         auto& c = connect(s);
-        start(c);
+        start(c, std::move(hello));
         send(c, {{"type", "render"}, {"seq", 2}});
         auto f = next_frame(c, 60s);
         ASSERT_TRUE(f) << "another client got no frame";

@@ -1419,6 +1419,44 @@ TEST_F(RobustRoles, MetricsNeedsExactlyAnAdminBearerToken) {
     EXPECT_EQ(http_get(s.port, "/healthz").first, 200);
 }
 
+TEST_F(RobustRoles, AnUnauthorizedHelloThenInvalidUtf8LeavesNoConnectionBehind) {
+    // Finding 4 of fuzz_server_session (docs/fuzzing.md): after the fatal `unauthorized`, the
+    // server closes after flushing; a text frame that is not UTF-8 arriving meanwhile makes
+    // Beast fail the connection itself, racing that close. Sometimes the session then outlived
+    // its client, and 16 such sessions locked their address out (max_pending_per_address).
+    // The race is timing-dependent: many rounds, both frames in one TCP write or apart.
+    auto& s = server(token_config());
+    const std::size_t before = s.server.connections();
+    const std::string hello = ws_frame(1, R"({"type":"hello","protocol":1})");
+    const std::string bad = ws_frame(1, "{\"type\":\"\xff\"}");
+    for (int i = 0; i < 40; ++i) {
+        SCOPED_TRACE(fmt::format("round {}", i));
+        // One address for all: left-behind sessions would refuse the 17th connection.
+        RawSocket r(s.port, "127.0.4.1");
+        ASSERT_TRUE(r.connected());
+        ASSERT_EQ(r.upgrade(), 101) << r.head();
+        if (i % 3 == 0) {
+            ASSERT_TRUE(r.write(hello + bad));
+        } else {
+            ASSERT_TRUE(r.write(hello));
+            if (i % 3 == 2)
+                std::this_thread::sleep_for(std::chrono::milliseconds(i % 5));
+            ASSERT_TRUE(r.write(bad));
+        }
+        if (i % 4 == 1)
+            continue;  // the client goes at once, as the fuzzer's did
+        // Either close is right (4001 for the hello, 1007 for the frame); the TCP connection
+        // must end either way.
+        const auto code = r.close_code(10s);
+        EXPECT_TRUE(code == 4001 || code == 1007 || code == 0) << (code ? *code : -1);
+        if (i % 2 == 0)
+            (void)r.write(ws_frame(8, "\x03\xe8"));  // the close handshake's reply
+        EXPECT_TRUE(r.ends(10s)) << "the TCP connection was left open";
+    }
+    connections_return_to(s, before);
+    another_client_renders(s, hello_with(kAdminToken));
+}
+
 TEST_F(RobustRoles, InASessionEachActionChecksItsRole) {
     auto& s = server(token_config());
     auto& p = connect(s);
