@@ -175,7 +175,8 @@ int serve(int argc, char** argv) {
                                     "the same for an admin (and every client of an --open server)")(
         "tile-msamples", po::value(&tile_msamples)->default_value(tile_msamples),
         "frames over this many 10^6 ray samples are rendered in bands of about that cost, "
-        "between other clients' frames (0: every frame whole)")(
+        "between other clients' frames (smaller while others ask for frames: half of theirs, "
+        "at least 1/16 of this; 0: every frame whole)")(
         "http-timeout-s", po::value(&http_timeout_s)->default_value(http_timeout_s),
         "close a connection whose TLS handshake and HTTP request (up to the WebSocket upgrade) "
         "take longer")("max-connections",

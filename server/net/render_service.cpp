@@ -115,16 +115,24 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
     });
     for (;;) {
         Job job;
+        const void* lane = nullptr;
         {
             std::unique_lock lock(mutex_);
             cv_.wait(lock, [&] { return stopping_ || !own_jobs_.empty() || queued_ > 0; });
             if (stopping_)
                 break;
+            serving_sparse_ = false;
             if (!own_jobs_.empty()) {
                 job = std::move(own_jobs_.front());
                 own_jobs_.pop_front();
             } else {
-                // Start-time fair queuing: the queued job with the smallest start tag.
+                // Start-time fair queuing: the queued job with the smallest start tag; a
+                // sparse job's less its own cost and the head start (so it goes before the
+                // others' next jobs even when it costs more than a budget).
+                const double credit = sparse_credit();
+                const auto key = [credit](const Tagged& t) {
+                    return t.sparse ? t.start - t.cost - credit : t.start;
+                };
                 auto best = lanes_.end();
                 for (auto it = lanes_.begin(); it != lanes_.end();) {
                     if (it->second.jobs.empty()) {
@@ -135,7 +143,7 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
                             continue;
                         }
                     } else if (best == lanes_.end() ||
-                               it->second.jobs.front().start < best->second.jobs.front().start) {
+                               key(it->second.jobs.front()) < key(best->second.jobs.front())) {
                         best = it;
                     }
                     ++it;
@@ -145,8 +153,13 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
                 --queued_;
                 virtual_time_ = std::max(virtual_time_, t.start);
                 job = std::move(t.job);
+                lane = best->first;
+                serving_lane_ = lane;
+                serving_sparse_ = t.sparse;
             }
         }
+        served_samples_ = 0.0;
+        const auto t0 = Clock::now();
         try {
             job(*backend);
             gpu_bytes_ = backend->resident_bytes();
@@ -155,11 +168,25 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
         } catch (...) {
             log_error("render thread: a job failed with an unknown exception");
         }
+        if (lane) {
+            std::lock_guard lock(mutex_);
+            serving_lane_ = nullptr;
+            if (served_samples_ > 0.0) {
+                // Time per sample, measured: what makes one lane's samples dearer than
+                // another's (precision, the MRI layer, empty space) for the band sizes.
+                const double ns =
+                    std::chrono::duration<double, std::nano>(Clock::now() - t0).count() /
+                    served_samples_;
+                const auto average = [ns](double& a) { a = a > 0.0 ? 0.7 * a + 0.3 * ns : ns; };
+                average(ns_per_sample_);
+                average(recent_[lane].ns_per_sample);
+            }
+        }
     }
     backend.reset();  // destroys GL objects while the context is still current
 }
 
-void RenderService::post(Job job, const void* lane, double cost) {
+void RenderService::post(Job job, const void* lane, double cost, double frame_samples) {
     {
         std::lock_guard lock(mutex_);
         if (stopping_)
@@ -170,14 +197,69 @@ void RenderService::post(Job job, const void* lane, double cost) {
             Lane& l = lanes_[lane];
             const double start = std::max(virtual_time_, l.last_finish);
             l.last_finish = start + cost;
-            l.jobs.push_back({start, cost, std::move(job)});
+            // Sparse: nothing of this lane queued or rendering now, nor for the last second (a
+            // client that keeps several frames in flight finds its queue empty now and then).
+            const auto now = Clock::now();
+            Recent& r = recent_[lane];
+            const bool busy = !l.jobs.empty() || serving_lane_ == lane;
+            if (busy)
+                r.busy = now;
+            const bool sparse = !busy && now - r.busy > std::chrono::seconds(1);
+            l.jobs.push_back({start, cost, std::move(job), sparse});
             ++queued_;
+            r.posted = now;
+            if (frame_samples > 0.0)
+                r.frame_samples = frame_samples;
+            // Forget lanes that have asked for nothing for a while.
+            for (auto it = recent_.begin(); it != recent_.end();) {
+                if (now - it->second.posted > std::chrono::seconds(10) && it->first != lane &&
+                    it->first != serving_lane_ && !lanes_.contains(it->first))
+                    it = recent_.erase(it);
+                else
+                    ++it;
+            }
         }
     }
     cv_.notify_one();
 }
 
-void RenderService::post_continuation(Job job, const void* lane, double cost) {
+double RenderService::sparse_credit() const {
+    const double budget = tile_samples_.load();
+    return budget > 0.0 ? budget : 32e6;
+}
+
+double RenderService::band_budget(const void* lane) const {
+    const double budget = tile_samples_.load();
+    if (budget <= 0.0)
+        return 0.0;
+    std::lock_guard lock(mutex_);
+    const auto now = Clock::now();
+    const auto own = recent_.find(lane);
+    const double own_ns = own != recent_.end() && own->second.ns_per_sample > 0.0
+                              ? own->second.ns_per_sample
+                              : ns_per_sample_;
+    // The smallest frame another lane asked for in the last second, in time where measured.
+    double others_ns = 0.0, others_samples = 0.0;
+    bool others = false;
+    for (const auto& [l, r] : recent_) {
+        if (l == lane || r.frame_samples <= 0.0 || now - r.posted > std::chrono::seconds(1))
+            continue;
+        const double ns = r.ns_per_sample > 0.0 ? r.ns_per_sample : ns_per_sample_;
+        if (!others || r.frame_samples * ns < others_ns ||
+            (ns <= 0.0 && r.frame_samples < others_samples)) {
+            others_ns = r.frame_samples * ns;
+            others_samples = r.frame_samples;
+        }
+        others = true;
+    }
+    if (!others)
+        return budget;
+    const double half =
+        own_ns > 0.0 && others_ns > 0.0 ? 0.5 * others_ns / own_ns : 0.5 * others_samples;
+    return std::clamp(half, budget / 16.0, budget);
+}
+
+void RenderService::post_continuation(Job job, const void* lane, double cost, bool sparse) {
     {
         std::lock_guard lock(mutex_);
         if (stopping_)
@@ -190,7 +272,7 @@ void RenderService::post_continuation(Job job, const void* lane, double cost) {
         for (Tagged& t : l.jobs)
             t.start += cost;
         l.last_finish = std::max(l.last_finish, start) + cost;
-        l.jobs.push_front({start, cost, std::move(job)});
+        l.jobs.push_front({start, cost, std::move(job), sparse});
         ++queued_;
     }
     cv_.notify_one();
@@ -351,9 +433,11 @@ struct RenderService::Tiled {
     FrameDone done;
     const void* lane = nullptr;
     Image image;
-    int band_rows = 1;
-    double band_samples = 0.0;  // one band's cost
+    int band_rows = 1;         // the rows of the band being rendered
+    double row_samples = 0.0;  // one row's cost
     int next_row = 0;
+    bool sparse = false;    // its first job was sparse
+    double rendered = 0.0;  // the samples of the bands rendered
     BackendTimings timings;
 };
 
@@ -368,7 +452,10 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
     const protocol::Camera camera =
         sc.camera ? *sc.camera
                   : frame_box(state.dataset->content_lo, state.dataset->content_hi, aspect);
-    const double budget = tile_samples_.load();
+    const void* lane = owner.lock().get();
+    // A sparse frame is served before the others' bands anyway: cutting it smaller would only
+    // let them in between. It is cut at the configured budget only.
+    const double budget = serving_sparse_ ? tile_samples_.load() : band_budget(lane);
     const double samples = frame_samples(*state.dataset, sc);
     if (budget > 0.0 && samples > budget && backend.renders_regions() &&
         sc.quality.resolution_scale >= 1.0f && sc.viewport.height > 1) {
@@ -378,7 +465,6 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
             return;
         }
         auto t = std::make_shared<Tiled>();
-        const void* lane = owner.lock().get();
         t->state = std::move(state);
         t->camera = camera;
         t->spec = spec;
@@ -388,8 +474,9 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
         t->done = std::move(done);
         t->lane = lane;
         const int w = t->state.scene.viewport.width, h = t->state.scene.viewport.height;
-        t->band_rows = std::clamp(static_cast<int>(std::floor(budget / (samples / h))), 1, h);
-        t->band_samples = samples / h * t->band_rows;
+        t->row_samples = samples / h;
+        t->band_rows = std::clamp(static_cast<int>(std::floor(budget / t->row_samples)), 1, h);
+        t->sparse = serving_sparse_;
         t->image.width = w;
         t->image.height = h;
         t->image.rgba.assign(static_cast<std::size_t>(w) * static_cast<std::size_t>(h) * 4, 0);
@@ -397,6 +484,7 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
         render_tile(backend, std::move(t));
         return;
     }
+    served_samples_ = samples;
     BackendTimings t;
     auto img = [&]() -> std::expected<Image, std::string> {
         try {
@@ -442,6 +530,8 @@ void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t
         return;
     }
     ++tiles_rendered_;
+    served_samples_ = t->row_samples * region.height;
+    t->rendered += served_samples_;
     const std::size_t row_bytes = static_cast<std::size_t>(w) * 4;
     std::copy(part->rgba.begin(), part->rgba.end(),
               t->image.rgba.begin() +
@@ -450,11 +540,18 @@ void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t
     t->timings.readback_ms += bt.readback_ms;
     t->next_row += region.height;
     if (t->next_row < h) {
+        // The next band: the budget now (others may have come or gone), at most twice the
+        // rows of this one.
+        const double budget = band_budget(t->lane);
+        const int rows =
+            static_cast<int>(std::floor((budget > 0.0 ? budget : 32e6) / t->row_samples));
+        t->band_rows = std::clamp(rows, 1, std::max(1, 2 * region.height));
         const void* lane = t->lane;
-        const double cost = t->band_samples;
+        const double cost = t->row_samples * std::min(t->band_rows, h - t->next_row);
+        const bool sparse = t->sparse && t->rendered < sparse_credit();
         post_continuation(
             [this, t = std::move(t)](RenderBackend& b) mutable { render_tile(b, std::move(t)); },
-            lane, cost);
+            lane, cost, sparse);
         return;
     }
     finish_frame(std::move(t->image), t->timings, t->state, t->spec, t->keep_image, t->queue_ms,
@@ -471,6 +568,12 @@ void RenderService::finish_frame(Image image, const BackendTimings& t, const Sna
     h.render_ms = static_cast<float>(t.render_ms);
     h.readback_ms = static_cast<float>(t.readback_ms);
     auto shared = std::make_shared<const Image>(std::move(image));
+    {
+        // Rendered: from now on a new frame of this lane (its requester may ask as soon as
+        // this one is encoded) finds nothing of it rendering, so it is sparse.
+        std::lock_guard lock(mutex_);
+        serving_lane_ = nullptr;
+    }
     post_encode([image = std::move(shared), h, spec, arrival = state.arrival, keep_image, queue_ms,
                  version = state.version, owner = std::move(owner),
                  done = std::move(done)]() mutable {
@@ -497,6 +600,7 @@ void RenderService::render(FrameRequest req, FrameDone done) {
     if (!lane)
         return;  // its owner is gone already
     const double cost = job_cost(req.state, req.spec);
+    const double whole = frame_samples(req.state, req.spec);
     post(
         [this, req = std::move(req), done = std::move(done)](RenderBackend& backend) mutable {
             if (req.owner.expired())
@@ -504,7 +608,7 @@ void RenderService::render(FrameRequest req, FrameDone done) {
             render_now(backend, std::move(req.state), req.spec, req.keep_image,
                        std::move(req.owner), std::move(done));
         },
-        lane, cost);
+        lane, cost, whole);
 }
 
 void RenderService::Latest::set(Snapshot s, std::optional<Clock::time_point> motion) {
@@ -524,7 +628,9 @@ void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLe
     const void* lane = owner.lock().get();
     if (!lane)
         return;
-    const double cost = job_cost(latest->take().state, levels.full);
+    const auto newest = latest->take();
+    const double cost = job_cost(newest.state, levels.full);
+    const double whole = frame_samples(newest.state, levels.full);
     post(
         [this, latest = std::move(latest), levels = std::move(levels), owner = std::move(owner),
          done = std::move(done)](RenderBackend& backend) mutable {
@@ -540,7 +646,7 @@ void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLe
             render_now(backend, std::move(taken.state), spec, levels.keep_image || !moving,
                        std::move(owner), std::move(done));
         },
-        lane, cost);
+        lane, cost, whole);
 }
 
 void RenderService::encode(std::shared_ptr<const Image> image, protocol::FrameHeader header,

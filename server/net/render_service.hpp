@@ -208,10 +208,18 @@ class RenderService {
     // review session) and served by start-time fair queuing over their ray samples (each job is
     // tagged max(virtual time, its owner's last finish tag) and costs its samples; the job with
     // the smallest tag goes next). Owners that keep many frames queued share the thread equally
-    // by cost, and an owner that asks for a frame now and then is served after the job being
-    // rendered, not behind everyone's queue. Loads' uploads and releases go first. A frame
-    // whose cost is over the tile budget is rendered in horizontal bands of about that cost, each
-    // band one job, so another connection waits for at most about one band.
+    // by cost. An owner with nothing queued and nothing rendering when it asks, nor when it
+    // asked in the last second (a client that waits for each frame), is "sparse": its job is served
+    // as if tagged its own cost and one tile budget earlier, so it goes after the job being
+    // rendered, not behind everyone's queue, and only the first tile budget of its frame has that
+    // head start (the fq_codel idea). Loads' uploads and releases go first.
+    //
+    // Tiles: a frame is rendered in horizontal bands, each band one job, when its cost is over
+    // the tile budget, or, while other owners asked for frames in the last second, over half of
+    // the smallest of their frames (in estimated time: each owner's measured time per sample).
+    // So another connection waits for at most about half of its own frame. Bands are at least
+    // 1/16 of the budget, and a band has at most twice the rows of the band before it (the
+    // first rows are often empty background, and cheap).
 
     /// A frame's cost, known before rendering: the ray samples it may take at most, i.e. the
     /// pixels rendered (the viewport at the quality's resolution scale) times the samples along
@@ -245,10 +253,18 @@ class RenderService {
     using Job = std::function<void(RenderBackend&)>;
     /// Queues a job costing `cost` samples in `lane`'s queue (null: the service's own jobs,
     /// served first).
-    void post(Job job, const void* lane = nullptr, double cost = 0.0);
+    /// `frame_samples` (when > 0) is the whole frame's cost, remembered for the tile sizes of
+    /// other lanes' frames.
+    void post(Job job, const void* lane = nullptr, double cost = 0.0, double frame_samples = 0.0);
     /// Queues the next part of a job at the front of its lane's queue, tagged as a new job of
-    /// that lane (so the other lanes' jobs with earlier tags go first).
-    void post_continuation(Job job, const void* lane, double cost);
+    /// that lane (so the other lanes' jobs with earlier tags go first); `sparse`: it keeps the
+    /// head start of a sparse lane.
+    void post_continuation(Job job, const void* lane, double cost, bool sparse);
+    /// On the render thread: the samples a band of a frame of `lane` may cost now (see
+    /// "Tiles" above).
+    double band_budget(const void* lane) const;
+    /// The head start of a sparse job, in samples.
+    double sparse_credit() const;
     /// The samples a frame job renders (the frame, or its first band).
     double job_cost(const Snapshot& state, const FrameSpec& spec) const;
     struct Tiled;
@@ -271,14 +287,28 @@ class RenderService {
         double start = 0.0;  // start tag (virtual time)
         double cost = 0.0;   // samples
         Job job;
+        bool sparse = false;  // served as if tagged cost + sparse_credit() earlier
     };
     struct Lane {
         std::deque<Tagged> jobs;
         double last_finish = 0.0;  // the finish tag of its last job queued
     };
     std::unordered_map<const void*, Lane> lanes_;
-    double virtual_time_ = 0.0;  // the start tag of the job last taken
-    std::size_t queued_ = 0;     // frame jobs in lanes_
+    /// What each lane asked for lately, and how fast its jobs rendered (for band sizes).
+    struct Recent {
+        Clock::time_point posted{};
+        double frame_samples = 0.0;  // its last frame's cost
+        double ns_per_sample = 0.0;  // measured (moving average); 0: not yet
+        Clock::time_point busy{};    // when it last asked with a job queued or rendering
+    };
+    std::unordered_map<const void*, Recent> recent_;
+    double ns_per_sample_ = 0.0;          // over all lanes' jobs (moving average)
+    const void* serving_lane_ = nullptr;  // the lane whose job is rendering
+    // Render thread only: the job being rendered.
+    bool serving_sparse_ = false;
+    double served_samples_ = 0.0;  // set by the frame job: the samples it rendered
+    double virtual_time_ = 0.0;    // the start tag of the job last taken
+    std::size_t queued_ = 0;       // frame jobs in lanes_
     bool stopping_ = false;
     std::atomic<double> tile_samples_{32e6};
     std::atomic<bool> abandon_tiled_{false};

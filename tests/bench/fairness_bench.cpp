@@ -93,7 +93,13 @@ std::unique_ptr<tc::client::WsClient> ready_client(std::uint16_t port, const jso
 }
 
 /// One render on `c`: ms from the request to its frame; nullopt on an error reply or failure.
-std::optional<double> render_once(tc::client::WsClient& c) {
+/// The server's side of the probe's frames, from their headers: where the time went.
+struct ServerSide {
+    std::vector<double> server_ms, render_ms, encode_ms;
+    void clear() { server_ms.clear(), render_ms.clear(), encode_ms.clear(); }
+};
+
+std::optional<double> render_once(tc::client::WsClient& c, ServerSide* side = nullptr) {
     const auto t0 = Clock::now();
     if (!c.send_json({{"type", "render"}, {"level", "full"}}, 10s))
         return std::nullopt;
@@ -101,8 +107,16 @@ std::optional<double> render_once(tc::client::WsClient& c) {
         auto m = c.read(300s);
         if (!m)
             return std::nullopt;
-        if (m->binary)
-            return tc::bench::ms_between(t0, Clock::now());
+        if (m->binary) {
+            const double ms = tc::bench::ms_between(t0, Clock::now());
+            auto f = tc::protocol::decode_frame(m->data);
+            if (side && f) {
+                side->server_ms.push_back(f->header.server_ms);
+                side->render_ms.push_back(f->header.render_ms + f->header.readback_ms);
+                side->encode_ms.push_back(f->header.encode_ms);
+            }
+            return ms;
+        }
         const json j = json::parse(m->text(), nullptr, false);
         if (j.value("type", "") == "error")
             return std::nullopt;
@@ -114,7 +128,16 @@ struct Row {
     double unloaded_ms = 0;
     std::vector<double> loaded_ms;
     std::string note;
+    ServerSide alone, loaded;  // the probe's frame headers
 };
+
+/// "server 41/80 ms, render 30/33, encode 5/6": the probe's medians alone/loaded.
+std::string server_side(const Row& r) {
+    return fmt::format("; probe's server_ms {}/{}, render {}/{}, encode {}/{} (alone/loaded)",
+                       fmt_num(median(r.alone.server_ms)), fmt_num(median(r.loaded.server_ms)),
+                       fmt_num(median(r.alone.render_ms)), fmt_num(median(r.loaded.render_ms)),
+                       fmt_num(median(r.alone.encode_ms)), fmt_num(median(r.loaded.encode_ms)));
+}
 
 std::string table(const std::vector<Row>& rows) {
     std::string t = fmt::format("{:<34} {:>9} {:>9} {:>9} {:>9} {:>7} {:>7}  {}\n", "load",
@@ -189,10 +212,10 @@ int main(int argc, char** argv) {
         return 5;
     }
     (void)render_once(*probe);  // the program for this scene is compiled once, unmeasured
-    auto unloaded = [&] {
+    auto unloaded = [&](ServerSide* side) {
         std::vector<double> v;
         for (int i = 0; i < o.frames; ++i) {
-            if (auto ms = render_once(*probe))
+            if (auto ms = render_once(*probe, side))
                 v.push_back(*ms);
         }
         return median(v);
@@ -207,7 +230,7 @@ int main(int argc, char** argv) {
         r.load =
             fmt::format("heavy {0}x{0} reference, {1}", heavy_side,
                         tile > 0 ? fmt::format("tiles {:g} M", tile / 1e6) : std::string("whole"));
-        r.unloaded_ms = unloaded();
+        r.unloaded_ms = unloaded(&r.alone);
         auto heavy = ready_client(*port, view(heavy_side, heavy_side, "reference"));
         if (!heavy) {
             ++failures;
@@ -219,7 +242,7 @@ int main(int argc, char** argv) {
         std::thread ht([&] { heavy_done.set_value(render_once(*heavy)); });
         std::this_thread::sleep_for(100ms);
         while (heavy_future.wait_for(0s) != std::future_status::ready && r.loaded_ms.size() < 200) {
-            if (auto ms = render_once(*probe))
+            if (auto ms = render_once(*probe, &r.loaded))
                 r.loaded_ms.push_back(*ms);
             else
                 ++failures;
@@ -229,7 +252,8 @@ int main(int argc, char** argv) {
         if (!heavy_ms)
             ++failures;
         r.note = fmt::format("the heavy frame took {} ms; {} probe frames meanwhile",
-                             fmt_num(heavy_ms.value_or(NAN), 0), r.loaded_ms.size());
+                             fmt_num(heavy_ms.value_or(NAN), 0), r.loaded_ms.size()) +
+                 server_side(r);
         rows.push_back(std::move(r));
     }
     (*service)->set_tile_samples(cfg.tile_samples);
@@ -238,7 +262,7 @@ int main(int argc, char** argv) {
     {
         Row r;
         r.load = "crowd 8 x 4 renders in flight";
-        r.unloaded_ms = unloaded();
+        r.unloaded_ms = unloaded(&r.alone);
         std::atomic<bool> stop{false};
         std::atomic<int> crowd_frames{0};
         std::vector<std::thread> crowd;
@@ -262,7 +286,7 @@ int main(int argc, char** argv) {
         }
         std::this_thread::sleep_for(1500ms);
         for (int i = 0; i < o.frames; ++i) {
-            if (auto ms = render_once(*probe))
+            if (auto ms = render_once(*probe, &r.loaded))
                 r.loaded_ms.push_back(*ms);
             else
                 ++failures;
@@ -270,7 +294,7 @@ int main(int argc, char** argv) {
         stop = true;
         for (auto& t : crowd)
             t.join();
-        r.note = fmt::format("{} crowd frames meanwhile", crowd_frames.load());
+        r.note = fmt::format("{} crowd frames meanwhile", crowd_frames.load()) + server_side(r);
         rows.push_back(std::move(r));
     }
 

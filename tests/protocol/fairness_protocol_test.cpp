@@ -1,10 +1,16 @@
-// One client must not take the others' share: renders take turns between connections (round
-// robin), a costly frame is rendered in tiles between other clients' frames (and is exactly the
-// frame rendered whole), each role's frame cost is capped, a shutdown does not wait behind a long
-// frame, and connections that never authenticate cannot lock others out. These tests assert
-// orderings and counts, never durations: the figures (the other client's render time within 2x
-// of its unloaded time) come from tests/bench/fairness_bench.cpp.
+// One client must not take the others' share: renders take turns between connections (fair
+// queuing, with a head start for a connection that waits for each frame), a costly frame is
+// rendered in tiles between other clients' frames (and is exactly the frame rendered whole), each
+// role's frame cost is capped, a shutdown does not wait behind a long frame, and connections that
+// never authenticate cannot lock others out. These tests assert orderings and counts, never
+// durations: the figures (the other client's render time within 2x of its unloaded time) come from
+// tests/bench/fairness_bench.cpp.
 #include <gtest/gtest.h>
+
+#include <algorithm>
+#include <functional>
+#include <future>
+#include <mutex>
 
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/ip/tcp.hpp>
@@ -56,6 +62,19 @@ class Fairness : public LoopbackProtocol {
         const double aspect = static_cast<double>(sc.viewport.width) / sc.viewport.height;
         return render_reference(*d->dti, sc, frame_box(d->content_lo, d->content_hi, aspect));
     }
+    /// The bytes of a (lossless) frame that differ from the frame of `patch` rendered whole;
+    /// all of them when it cannot be decoded or has another size.
+    static std::size_t pixels_unlike_whole(const Frame& f, const json& patch) {
+        auto decoded = decode_image(f.payload);
+        EXPECT_TRUE(decoded) << decoded.error();
+        const Image whole = reference_frame(patch);
+        if (!decoded || decoded->rgba.size() != whole.rgba.size())
+            return std::max<std::size_t>(1, whole.rgba.size());
+        std::size_t differing = 0;
+        for (std::size_t i = 0; i < whole.rgba.size(); ++i)
+            differing += decoded->rgba[i] != whole.rgba[i] ? 1 : 0;
+        return differing;
+    }
     /// Restores the service's tile budget after a test that changed it.
     struct TileBudget {
         explicit TileBudget(double samples) : before(service_->tile_samples()) {
@@ -106,14 +125,69 @@ TEST_F(Fairness, ACostlyFrameIsRenderedInTilesExactlyAsWholeAndOthersGoBetween) 
     // The tiled frame is pixel for pixel the frame rendered whole (same rays, same samples).
     ASSERT_EQ(h->header.width, 256u);
     ASSERT_EQ(h->header.height, 192u);
-    auto decoded = decode_image(h->payload);
-    ASSERT_TRUE(decoded) << decoded.error();
-    const Image whole = reference_frame(heavy_view);
-    ASSERT_EQ(decoded->rgba.size(), whole.rgba.size());
-    std::size_t differing = 0;
-    for (std::size_t i = 0; i < whole.rgba.size(); ++i)
-        differing += decoded->rgba[i] != whole.rgba[i] ? 1 : 0;
-    EXPECT_EQ(differing, 0u) << "the tiled frame differs from the frame rendered whole";
+    EXPECT_EQ(pixels_unlike_whole(*h, heavy_view), 0u)
+        << "the tiled frame differs from the frame rendered whole";
+}
+
+TEST_F(Fairness, WhileOthersAskForFramesAFrameIsCutIntoSmallerBands) {
+    // Under the budget a frame is rendered whole, but not while another connection is asking
+    // for frames: then it is cut into bands of about half the other's frame (at least 1/16 of
+    // the budget), and is still exactly the frame rendered whole.
+    ServerConfig config = base_config();
+    config.tile_samples = 5e7;  // over the heavy frame's 2.4e7 samples
+    auto& s = server(config);
+    TileBudget budget(config.tile_samples);
+    auto& heavy = connect(s);
+    auto& light = connect(s);
+    start(heavy);
+    start(light);
+    const json heavy_view = view(256, 192, "reference");
+    send(heavy, {{"type", "update"}, {"seq", 2}, {"scene", heavy_view}});
+    // Alone (nobody else has asked for a frame for over a second): one whole frame.
+    std::this_thread::sleep_for(1100ms);
+    std::uint64_t tiled_before = service_->tiled_frames();
+    send(heavy, {{"type", "render"}, {"seq", 3}});
+    ASSERT_TRUE(next_frame(heavy, 300s));
+    EXPECT_EQ(service_->tiled_frames(), tiled_before) << "a frame under the budget was cut alone";
+
+    // With the light client rendering 40x40 frames (1.15e5 samples) one after another.
+    std::atomic<bool> stop{false};
+    std::atomic<int> light_frames{0};
+    std::jthread loop([&] {
+        for (int i = 0; !stop; ++i) {
+            (void)light.send_json({{"type", "render"}, {"seq", 100 + i}}, 5s);
+            for (;;) {
+                auto m = light.read(60s);
+                if (!m)
+                    return;
+                if (m->binary)
+                    break;
+            }
+            ++light_frames;
+        }
+    });
+    while (light_frames.load() < 2)
+        std::this_thread::sleep_for(5ms);
+    // Two renders at once: the first is sparse (nothing of its connection was queued), so it
+    // goes whole, ahead of the light client's queue; the second is cut.
+    tiled_before = service_->tiled_frames();
+    const std::uint64_t tiles_before = service_->tiles_rendered();
+    send(heavy, {{"type", "render"}, {"seq", 4}, {"level", "lossless"}});
+    send(heavy, {{"type", "render"}, {"seq", 5}, {"level", "lossless"}});
+    auto first = next_frame(heavy, 300s);
+    ASSERT_TRUE(first) << "the first heavy frame never came";
+    auto h = next_frame(heavy, 300s);
+    stop = true;
+    loop.join();
+    ASSERT_TRUE(h) << "the second heavy frame never came";
+    EXPECT_EQ(service_->tiled_frames(), tiled_before + 1);
+    // Bands of at least 1/16 of the budget: 2.4e7 / 3.1e6 gives at most 8 (the first frame is
+    // whole, and the light frames are far below a band, never cut).
+    const std::uint64_t tiles = service_->tiles_rendered() - tiles_before;
+    EXPECT_GE(tiles, 4u);
+    EXPECT_LE(tiles, 9u);
+    EXPECT_EQ(pixels_unlike_whole(*h, heavy_view), 0u)
+        << "the banded frame differs from the frame rendered whole";
 }
 
 TEST_F(Fairness, ConnectionsTakeTurnsOnTheRenderThread) {
@@ -158,10 +232,135 @@ TEST_F(Fairness, ConnectionsTakeTurnsOnTheRenderThread) {
     }
     stop = true;
     loops.clear();  // each loop ends at its next frame
-    // Fair queuing by cost: the ninth, which asks now and then, is served right after the frame
-    // being rendered (plus the frames already being encoded or written when the request came),
-    // not behind the others' 32 (first come, first served) nor one of each (round robin).
-    EXPECT_LE(worst, 8) << "the ninth client waited behind " << worst << " frames of the others";
+    // The ninth, which waits for each frame, is served right after the frame being rendered
+    // (AConnectionThatWaitsForEachFrame... checks that order exactly, on the scheduler alone).
+    // Counted here are the others' frames that arrive meanwhile, which include those already
+    // being encoded or written when it asked: on a loaded machine (the suite beside a build)
+    // that was up to 14, so the bound is half of the others' 32 (first come, first served).
+    EXPECT_LE(worst, 16) << "the ninth client waited behind " << worst << " frames of the others";
+}
+
+/// A backend that renders nothing: it records each frame's viewport width (the test's name for
+/// who asked), holds its first frame until `release` (so the queue fills up behind it), and
+/// takes 3 ms for each of the others.
+class RecordingBackend final : public RenderBackend {
+  public:
+    struct Log {
+        std::mutex mutex;
+        std::vector<int> widths;
+        std::promise<void> release;
+        std::shared_future<void> released{release.get_future().share()};
+    };
+    explicit RecordingBackend(std::shared_ptr<Log> log) : log_(std::move(log)) {}
+    BackendInfo info() const override { return {"recording", "", "test", "none"}; }
+    std::expected<std::uint64_t, std::string> prepare(const DatasetLease&) override { return 0; }
+    std::expected<Image, std::string> render(const DatasetLease&, const protocol::Scene& scene,
+                                             const protocol::Camera&, BackendTimings&) override {
+        bool first = false;
+        {
+            std::lock_guard lock(log_->mutex);
+            first = log_->widths.empty();
+            log_->widths.push_back(scene.viewport.width);
+        }
+        if (first)
+            log_->released.wait();
+        else
+            std::this_thread::sleep_for(3ms);
+        Image img;
+        img.width = scene.viewport.width;
+        img.height = scene.viewport.height;
+        img.rgba.assign(static_cast<std::size_t>(img.width) * img.height * 4, 0);
+        return img;
+    }
+
+  private:
+    std::shared_ptr<Log> log_;
+};
+
+TEST_F(Fairness, AConnectionThatWaitsForEachFrameGoesRightAfterTheFrameBeingRendered) {
+    // The scheduler alone, with a backend that renders nothing: eight owners keep frames queued
+    // (twelve each), and a ninth asks for its next frame only when its last one is done, six
+    // times. Each of its frames is served right after the frame being rendered when it asked
+    // (sparse: a head start of its own cost and one tile budget). Plain fair queuing would
+    // put each behind one frame of every other owner (its last frame's cost is its debt).
+    auto log = std::make_shared<RecordingBackend::Log>();
+    auto svc = RenderService::start(
+        [log] {
+            return std::expected<std::unique_ptr<RenderBackend>, std::string>(
+                std::make_unique<RecordingBackend>(log));
+        },
+        *store_, 1);
+    ASSERT_TRUE(svc) << svc.error();
+    auto ds = store_->get("small");
+    ASSERT_TRUE(ds);
+    std::vector<std::shared_ptr<int>> owners;
+    for (int i = 0; i < 10; ++i)
+        owners.push_back(std::make_shared<int>(i));
+    {
+        // The first encode loads the encoder (tens of ms): done before, not during, the test.
+        auto img = std::make_shared<Image>();
+        img->width = img->height = 4;
+        img->rgba.assign(64, 0);
+        std::promise<void> encoded;
+        (*svc)->encode(img, {}, {}, RenderService::Clock::now(), 0, owners[0],
+                       [&encoded](auto) { encoded.set_value(); });
+        encoded.get_future().wait();
+    }
+    std::atomic<int> done{0}, ninth_left{6};
+    std::function<void(int)> ask = [&](int who) {
+        RenderService::FrameRequest req;
+        req.state.dataset = *ds;
+        req.state.scene.viewport = {100 + who, 10};
+        req.state.arrival = RenderService::Clock::now();
+        req.owner = owners[static_cast<std::size_t>(who)];
+        (*svc)->render(std::move(req), [&, who](auto) {
+            ++done;
+            if (who == 9 && --ninth_left > 0)
+                ask(9);  // the next one only now
+        });
+    };
+    ask(0);  // held by the backend
+    while (true) {
+        std::lock_guard lock(log->mutex);
+        if (!log->widths.empty())
+            break;
+    }
+    for (int round = 0; round < 12; ++round)
+        for (int who = 1; who <= 8; ++who)
+            ask(who);
+    ask(9);
+    log->release.set_value();
+    const int total = 1 + 12 * 8 + 6;
+    for (int i = 0; i < 20000 && done.load() < total; ++i)
+        std::this_thread::sleep_for(1ms);
+    (*svc)->stop();
+    std::vector<int> order;
+    {
+        std::lock_guard lock(log->mutex);
+        order = log->widths;
+    }
+    ASSERT_EQ(order.size(), static_cast<std::size_t>(total));
+    // Between two frames of the ninth: the frame being rendered when it asked, and at most one
+    // more (its done callback runs on an encoder thread, racing the render thread's next pick).
+    // Except after its first: the others' first frames were sparse too (nothing of theirs was
+    // queued when each asked), so they go first, once each.
+    std::vector<int> gaps;
+    int since = -1;
+    for (std::size_t i = 0; i < order.size(); ++i) {
+        if (order[i] != 109) {
+            if (since >= 0)
+                ++since;
+            continue;
+        }
+        if (since >= 0)
+            gaps.push_back(since);
+        since = 0;
+    }
+    ASSERT_EQ(gaps.size(), 5u);
+    EXPECT_LE(gaps[0], 9) << ::testing::PrintToString(gaps);
+    for (std::size_t i = 1; i < gaps.size(); ++i)
+        EXPECT_LE(gaps[i], 2) << "the ninth waited behind " << gaps[i]
+                              << " frames of the others; gaps " << ::testing::PrintToString(gaps);
 }
 
 TEST_F(Fairness, EachRoleHasACostLimit) {
