@@ -126,32 +126,42 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
                 job = std::move(own_jobs_.front());
                 own_jobs_.pop_front();
             } else {
-                // Start-time fair queuing: the queued job with the smallest start tag; a
-                // sparse job's less its own cost and the head start (so it goes before the
-                // others' next jobs even when it costs more than a budget).
-                const double credit = sparse_credit();
-                const auto key = [credit](const Tagged& t) {
-                    return t.sparse ? t.start - t.cost - credit : t.start;
-                };
-                auto best = lanes_.end();
+                // Two classes, each by start-time fair queuing (the smallest start tag first):
+                // sparse jobs (connections that wait for each frame) go before the others
+                // while they have had less than kSparseShare of the render time lately.
+                const auto now = Clock::now();
+                auto best = lanes_.end(), best_sparse = lanes_.end();
                 for (auto it = lanes_.begin(); it != lanes_.end();) {
                     if (it->second.jobs.empty()) {
                         // Forget idle lanes whose credit is spent (a new job of theirs would
-                        // start at the virtual time anyway).
-                        if (it->second.last_finish <= virtual_time_) {
+                        // start at the virtual time anyway), or that have asked for nothing
+                        // for 10 s.
+                        const auto r = recent_.find(it->first);
+                        if (it->second.last_finish <= virtual_time_ || r == recent_.end() ||
+                            now - r->second.posted > std::chrono::seconds(10)) {
                             it = lanes_.erase(it);
                             continue;
                         }
-                    } else if (best == lanes_.end() ||
-                               key(it->second.jobs.front()) < key(best->second.jobs.front())) {
-                        best = it;
+                    } else {
+                        const Tagged& head = it->second.jobs.front();
+                        auto& b = head.sparse ? best_sparse : best;
+                        if (b == lanes_.end() || head.start < b->second.jobs.front().start)
+                            b = it;
                     }
                     ++it;
                 }
+                const bool sparse_first =
+                    best_sparse != lanes_.end() &&
+                    (best == lanes_.end() || sparse_ms_ < kSparseShare * all_ms_);
+                if (sparse_first)
+                    best = best_sparse;
                 Tagged t = std::move(best->second.jobs.front());
                 best->second.jobs.pop_front();
                 --queued_;
-                virtual_time_ = std::max(virtual_time_, t.start);
+                // The virtual time is the fair queuing's among the others: a sparse job, served
+                // out of turn, does not move it.
+                if (!t.sparse)
+                    virtual_time_ = std::max(virtual_time_, t.start);
                 job = std::move(t.job);
                 lane = best->first;
                 serving_lane_ = lane;
@@ -171,6 +181,14 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
         if (lane) {
             std::lock_guard lock(mutex_);
             serving_lane_ = nullptr;
+            // The render time of the last second or so (decaying), and the sparse jobs' part.
+            const auto end = Clock::now();
+            const double decay =
+                std::exp(-std::chrono::duration<double>(end - accounted_).count() / 1.0);
+            const double ms = std::chrono::duration<double, std::milli>(end - t0).count();
+            accounted_ = end;
+            all_ms_ = all_ms_ * decay + ms;
+            sparse_ms_ = sparse_ms_ * decay + (serving_sparse_ ? ms : 0.0);
             if (served_samples_ > 0.0) {
                 // Time per sample, measured: what makes one lane's samples dearer than
                 // another's (precision, the MRI layer, empty space) for the band sizes.

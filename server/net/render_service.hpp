@@ -209,10 +209,12 @@ class RenderService {
     // tagged max(virtual time, its owner's last finish tag) and costs its samples; the job with
     // the smallest tag goes next). Owners that keep many frames queued share the thread equally
     // by cost. An owner with nothing queued and nothing rendering when it asks, nor when it
-    // asked in the last second (a client that waits for each frame), is "sparse": its job is served
-    // as if tagged its own cost and one tile budget earlier, so it goes after the job being
-    // rendered, not behind everyone's queue, and only the first tile budget of its frame has that
-    // head start (the fq_codel idea). Loads' uploads and releases go first.
+    // asked in the last second (a client that waits for each frame), is "sparse". Sparse jobs go
+    // before the others (fq_codel's new flows), by their own fair queuing, so such a client
+    // waits for the band being rendered, not behind everyone's queue. Only the first tile budget
+    // of a frame is sparse, and while other jobs wait sparse ones get at most kSparseShare of
+    // the render time (over about a second), so they cannot starve the others. The virtual time
+    // moves with the others' jobs only. Loads' uploads and releases go first.
     //
     // Tiles: a frame is rendered in horizontal bands, each band one job, when its cost is over
     // the tile budget, or, while other owners asked for frames in the last second, over half of
@@ -257,13 +259,13 @@ class RenderService {
     /// other lanes' frames.
     void post(Job job, const void* lane = nullptr, double cost = 0.0, double frame_samples = 0.0);
     /// Queues the next part of a job at the front of its lane's queue, tagged as a new job of
-    /// that lane (so the other lanes' jobs with earlier tags go first); `sparse`: it keeps the
-    /// head start of a sparse lane.
+    /// that lane (so the other lanes' jobs with earlier tags go first); `sparse`: it stays in the
+    /// sparse class.
     void post_continuation(Job job, const void* lane, double cost, bool sparse);
     /// On the render thread: the samples a band of a frame of `lane` may cost now (see
     /// "Tiles" above).
     double band_budget(const void* lane) const;
-    /// The head start of a sparse job, in samples.
+    /// How much of a frame is sparse (its first bands), in samples.
     double sparse_credit() const;
     /// The samples a frame job renders (the frame, or its first band).
     double job_cost(const Snapshot& state, const FrameSpec& spec) const;
@@ -287,7 +289,7 @@ class RenderService {
         double start = 0.0;  // start tag (virtual time)
         double cost = 0.0;   // samples
         Job job;
-        bool sparse = false;  // served as if tagged cost + sparse_credit() earlier
+        bool sparse = false;  // in the class served first
     };
     struct Lane {
         std::deque<Tagged> jobs;
@@ -302,7 +304,11 @@ class RenderService {
         Clock::time_point busy{};    // when it last asked with a job queued or rendering
     };
     std::unordered_map<const void*, Recent> recent_;
-    double ns_per_sample_ = 0.0;          // over all lanes' jobs (moving average)
+    double ns_per_sample_ = 0.0;  // over all lanes' jobs (moving average)
+    /// The most of the render time that sparse jobs take while other jobs wait.
+    static constexpr double kSparseShare = 0.75;
+    double all_ms_ = 0.0, sparse_ms_ = 0.0;  // render time lately (decaying over ~1 s)
+    Clock::time_point accounted_{};
     const void* serving_lane_ = nullptr;  // the lane whose job is rendering
     // Render thread only: the job being rendered.
     bool serving_sparse_ = false;

@@ -1873,6 +1873,12 @@ TEST_F(Robustness, AnAnnotationFloodStopsAtTheSessionsCap) {
 TEST_F(Robustness, APointerFloodIsRateLimitedAndTheOthersKeepTheirConnection) {
     ServerConfig config = base_config();
     config.rejoin_grace = 0ms;
+    // A limit the flood exceeds however slowly this machine sends (the default 240/s with a
+    // burst of 480 is not exceeded when 600 sends take over half a second, as under the
+    // sanitizers beside a build), and no closing for flooding while it lasts.
+    config.rate_per_s = 40;
+    config.rate_burst = 200;
+    config.flood_after = 60s;
     auto& s = server(config);
     auto& p = connect(s);
     start(p);
@@ -1883,7 +1889,7 @@ TEST_F(Robustness, APointerFloodIsRateLimitedAndTheOthersKeepTheirConnection) {
     send(f, {{"type", "session_join"}, {"id", id}});
     read_type(f, "session");
     read_until(p, [](const json& j) { return j.value("event", "") == "joined"; });
-    // 600 pointers at once from the follower, over the burst of 480: the rest are dropped with
+    // 600 pointers at once from the follower, over the burst of 200: the rest are dropped with
     // rate_limited (not fatal); the driver, reading all the while, gets pointers (a newer one
     // replaces an older one still queued for it, so not necessarily all of those let through)
     // and keeps its connection.
