@@ -189,6 +189,7 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
             accounted_ = end;
             all_ms_ = all_ms_ * decay + ms;
             sparse_ms_ = sparse_ms_ * decay + (serving_sparse_ ? ms : 0.0);
+            recent_[lane].served = end;
             if (served_samples_ > 0.0) {
                 // Time per sample, measured: what makes one lane's samples dearer than
                 // another's (precision, the MRI layer, empty space) for the band sizes.
@@ -256,11 +257,17 @@ double RenderService::band_budget(const void* lane) const {
     const double own_ns = own != recent_.end() && own->second.ns_per_sample > 0.0
                               ? own->second.ns_per_sample
                               : ns_per_sample_;
-    // The smallest frame another lane asked for in the last second, in time where measured.
+    // The smallest frame of another lane that is asking for frames (it has one queued, or
+    // asked or was served in the last second), in time where measured.
     double others_ns = 0.0, others_samples = 0.0;
     bool others = false;
     for (const auto& [l, r] : recent_) {
-        if (l == lane || r.frame_samples <= 0.0 || now - r.posted > std::chrono::seconds(1))
+        if (l == lane || r.frame_samples <= 0.0)
+            continue;
+        const auto queued = lanes_.find(l);
+        const bool asking = now - std::max(r.posted, r.served) <= std::chrono::seconds(1) ||
+                            (queued != lanes_.end() && !queued->second.jobs.empty());
+        if (!asking)
             continue;
         const double ns = r.ns_per_sample > 0.0 ? r.ns_per_sample : ns_per_sample_;
         if (!others || r.frame_samples * ns < others_ns ||

@@ -217,10 +217,11 @@ class RenderService {
     // moves with the others' jobs only. Loads' uploads and releases go first.
     //
     // Tiles: a frame is rendered in horizontal bands, each band one job, when its cost is over
-    // the tile budget, or, while other owners asked for frames in the last second, over half of
-    // the smallest of their frames (in estimated time: each owner's measured time per sample).
-    // So another connection waits for at most about half of its own frame. Bands are at least
-    // 1/16 of the budget, and a band has at most twice the rows of the band before it (the
+    // the tile budget, or, while other owners are asking for frames (one queued, or asked or
+    // served in the last second), over half of the smallest of their frames (in estimated
+    // time: each owner's measured time per sample). So another connection waits for at most
+    // about half of its own frame. Bands are at least 1/16 of the budget, and a band has at
+    // most twice the rows of the band before it (the
     // first rows are often empty background, and cheap).
 
     /// A frame's cost, known before rendering: the ray samples it may take at most, i.e. the
@@ -302,6 +303,7 @@ class RenderService {
         double frame_samples = 0.0;  // its last frame's cost
         double ns_per_sample = 0.0;  // measured (moving average); 0: not yet
         Clock::time_point busy{};    // when it last asked with a job queued or rendering
+        Clock::time_point served{};  // when a job of it last finished rendering
     };
     std::unordered_map<const void*, Recent> recent_;
     double ns_per_sample_ = 0.0;  // over all lanes' jobs (moving average)
