@@ -202,8 +202,8 @@ def phantom_script():
     return msgs
 
 
-def schema_words():
-    """Property names, and enum and const strings, of both schemas."""
+def schema_words(schemas=("messages.schema.json", "scene.schema.json"), consts=True):
+    """Property names, and enum (and, with `consts`, const) strings, of the schemas."""
     names, values = set(), set()
 
     def walk(node):
@@ -213,14 +213,14 @@ def schema_words():
                     names.update(v.keys())
                 elif k == "enum" and isinstance(v, list):
                     values.update(x for x in v if isinstance(x, str))
-                elif k == "const" and isinstance(v, str):
+                elif consts and k == "const" and isinstance(v, str):
                     values.add(v)
                 walk(v)
         elif isinstance(node, list):
             for v in node:
                 walk(v)
 
-    for schema in ("messages.schema.json", "scene.schema.json"):
+    for schema in schemas:
         with open(os.path.join(ROOT, "protocol", schema)) as f:
             walk(json.load(f))
     return sorted(names), sorted(values)
@@ -249,29 +249,9 @@ def write_dict(target, header, names, values, extra=()):
         f.write("\n".join(lines) + "\n")
 
 
-def scene_names():
-    names, values = set(), set()
-
-    def walk(node):
-        if isinstance(node, dict):
-            for k, v in node.items():
-                if k == "properties" and isinstance(v, dict):
-                    names.update(v.keys())
-                elif k == "enum" and isinstance(v, list):
-                    values.update(x for x in v if isinstance(x, str))
-                walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v)
-
-    with open(os.path.join(ROOT, "protocol", "scene.schema.json")) as f:
-        walk(json.load(f))
-    return sorted(names), sorted(values)
-
-
 st = schema_test()
 all_names, all_values = schema_words()
-scene_n, scene_v = scene_names()
+scene_n, scene_v = schema_words(("scene.schema.json",), consts=False)
 write_dict("fuzz_messages", "Client and server message members, types and enum values.",
            all_names, all_values)
 write_dict("fuzz_scene_patch", "Scene document members and enum values.", scene_n, scene_v)
