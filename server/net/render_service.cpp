@@ -224,7 +224,7 @@ void RenderService::post(Job job, const void* lane, double cost, double frame_sa
             if (busy)
                 r.busy = now;
             const bool sparse = !busy && now - r.busy > std::chrono::seconds(1);
-            l.jobs.push_back({start, cost, std::move(job), sparse});
+            l.jobs.push_back({start, std::move(job), sparse});
             ++queued_;
             r.posted = now;
             if (frame_samples > 0.0)
@@ -297,7 +297,7 @@ void RenderService::post_continuation(Job job, const void* lane, double cost, bo
         for (Tagged& t : l.jobs)
             t.start += cost;
         l.last_finish = std::max(l.last_finish, start) + cost;
-        l.jobs.push_front({start, cost, std::move(job), sparse});
+        l.jobs.push_front({start, std::move(job), sparse});
         ++queued_;
     }
     cv_.notify_one();

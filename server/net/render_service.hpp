@@ -288,7 +288,6 @@ class RenderService {
     std::deque<Job> own_jobs_;  // uploads, releases: before any frame
     struct Tagged {
         double start = 0.0;  // start tag (virtual time)
-        double cost = 0.0;   // samples
         Job job;
         bool sparse = false;  // in the class served first
     };
