@@ -1986,7 +1986,8 @@ TEST_F(Robustness, BookmarkNamesWithSqlMetacharactersAreStoredAsTheyAre) {
           json{{"session", id + "' OR '1'='1"}}}) {
         json m = {{"type", "bookmark_list"}, {"seq", 101}};
         m.update(filter);
-        const json r = roundtrip(p, m);
+        send(p, m);  // the session's frames may come first: read past them
+        const json r = read_until(p, [](const json& j) { return j.value("seq", 0) == 101; });
         ASSERT_EQ(r.value("type", ""), "bookmarks") << r.dump();
         EXPECT_EQ(r["items"].size(), 0u) << filter.dump();
     }
