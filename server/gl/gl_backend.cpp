@@ -125,6 +125,7 @@ class GlBackend final : public RenderBackend {
         }
         timings.render_ms = t.render_ms;
         timings.readback_ms = t.readback_ms;
+        timings.deferred = t.deferred;
         return img;
     }
 
@@ -259,7 +260,11 @@ std::expected<std::unique_ptr<RenderBackend>, std::string> make_gl_backend(
         return std::unexpected(platform.error());
     log_info("OpenGL via {}: GL_RENDERER = {}; GL_VERSION = {}", platform->description(),
              platform->renderer(), platform->gl_version());
-    auto renderer = Renderer::create(ShaderLibrary::embedded(), gpu.renderer);
+    // The render service parks a deferred frame and serves others while its variant is
+    // prepared (RendererConfig::defer_new_variants).
+    RendererConfig config = gpu.renderer;
+    config.defer_new_variants = true;
+    auto renderer = Renderer::create(ShaderLibrary::embedded(), config);
     if (!renderer)
         return std::unexpected(renderer.error());
     log_info("program cache: up to {} variants and {} MiB; new variants compiled {}",

@@ -195,7 +195,8 @@ std::expected<Renderer, std::string> Renderer::create(const ShaderLibrary& libra
 }
 
 std::expected<GLuint, std::string> Renderer::program_for(const Variant& v, Variant* drawn,
-                                                         std::vector<WarmRequest>* warm) {
+                                                         std::vector<WarmRequest>* warm,
+                                                         bool defer) {
     const std::string key = v.key();
     if (drawn)
         *drawn = v;
@@ -228,8 +229,11 @@ std::expected<GLuint, std::string> Renderer::program_for(const Variant& v, Varia
                 *drawn = best->variant;
             return best->program.name();
         }
-        // None: compiled here. A family that varies (another member is cached) gets its
-        // broadest variant prepared, so that its next new member has something to draw with.
+        // None: compiled here, or (deferred) prepared by the compile thread first. A family
+        // that varies (another member is cached) gets its broadest variant prepared, so that
+        // its next new member has something to draw with.
+        if (defer)
+            warm->push_back({v, false});
         const Variant broadest = family_broadest(v);
         if (broadest.key() != key) {
             for (const auto& [k, c] : programs_) {
@@ -239,12 +243,15 @@ std::expected<GLuint, std::string> Renderer::program_for(const Variant& v, Varia
                 }
             }
         }
+        if (defer)
+            return 0u;
     }
     return compile_variant(v);
 }
 
 std::expected<GLuint, std::string> Renderer::compile_variant(const Variant& v) {
     const std::string key = v.key();
+    deferred_since_.erase(key);
     double warmed_ms = 0.0;
     if (auto w = warm_.find(key); w != warm_.end()) {
         warmed_ms = w->second;
@@ -342,16 +349,19 @@ void Renderer::take_warmed() {
     }
 }
 
-void Renderer::submit_warm(const WarmRequest& request, const DrawState& state) {
+bool Renderer::submit_warm(const WarmRequest& request, const DrawState& state) {
     if (!warmer_ || !async_active_)
-        return;
+        return false;
     const Variant& v = request.variant;
     const std::string key = v.key();
     if (programs_.count(key) || warm_.count(key))
-        return;
-    if (warmer_->submit({key, "fullscreen.vert", "raycast.frag", defines_of(v), state}) &&
-        request.adopt)
-        adopt_.insert_or_assign(key, v);
+        return false;  // compiled, or prepared (or failed there): nothing for the thread
+    if (warmer_->submit({key, "fullscreen.vert", "raycast.frag", defines_of(v), state})) {
+        if (request.adopt)
+            adopt_.insert_or_assign(key, v);
+        return true;
+    }
+    return warmer_->busy_with(key);
 }
 
 void Renderer::wait_for_compile_thread() {
@@ -879,6 +889,8 @@ std::expected<Image, std::string> Renderer::render(
     const auto t_prepare = std::chrono::steady_clock::now();
     frame_start_ = use_clock_ + 1;  // what this frame looks up is not evicted while it lasts
     take_warmed();
+    if (timings)
+        timings->deferred = false;
     const int fw = s.viewport.width, fh = s.viewport.height;
     const float scale = std::clamp(s.quality.resolution_scale, protocol::kMinResolutionScale, 1.0f);
     const int w = std::max(1, static_cast<int>(std::floor(fw * scale)));
@@ -945,8 +957,10 @@ std::expected<Image, std::string> Renderer::render(
     std::vector<GLuint> programs;
     std::vector<Variant> drawn(passes.size());
     std::vector<std::vector<WarmRequest>> to_warm(passes.size());
+    // Deferring needs timings to say so; the warm-up render at upload passes none.
+    const bool defer = config_.defer_new_variants && timings != nullptr;
     for (std::size_t k = 0; k < passes.size(); ++k) {
-        auto p = program_for(passes[k], &drawn[k], &to_warm[k]);
+        auto p = program_for(passes[k], &drawn[k], &to_warm[k], defer);
         if (!p)
             return std::unexpected(p.error());
         programs.push_back(*p);
@@ -971,6 +985,91 @@ std::expected<Image, std::string> Renderer::render(
 
     glDisable(GL_DEPTH_TEST);
     glDisable(GL_BLEND);
+    // A pass's textures, framebuffer and the uniforms that go with them (none for p = 0: the
+    // bindings alone, for the compile thread's copy of the draw state).
+    const auto bind_pass = [&](std::size_t k, GLuint p) {
+        auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
+        if (tensors) {
+            glBindTextureUnit(0, tensors->a.name());
+            glBindTextureUnit(1, tensors->b.name());
+        }
+        if (base.layer_mri && d.mri) {
+            const GpuScalarVolume& m = *d.mri;
+            glBindTextureUnit(2, m.values.name());
+            if (m.gradient)
+                glBindTextureUnit(3, m.gradient.name());
+            if (p) {
+                const glm::mat4 mw2t(m.grid.world_to_texture());
+                glProgramUniformMatrix4fv(p, loc("u_mri_world_to_tex"), 1, GL_FALSE,
+                                          glm::value_ptr(mw2t));
+                glProgramUniform2f(p, loc("u_mri_norm"), (m.offset - m.min_value) / m.range,
+                                   m.scale / m.range);
+            }
+            if (d.mri_occupancy) {
+                glBindTextureUnit(7, d.mri_occupancy->grid.name());
+                const glm::vec3 bpt = glm::vec3(m.grid.dims) / static_cast<float>(kOccupancyBlock);
+                if (p)
+                    glProgramUniform3f(p, loc("u_mri_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
+            }
+        }
+        glBindTextureUnit(4, tf1d_.name());
+        if (tf2d_)
+            glBindTextureUnit(5, tf2d_.name());
+        if (base.ess && d.dti_occupancy.count(s.dti.measure)) {
+            const GpuOccupancy& o = d.dti_occupancy.at(s.dti.measure);
+            glBindTextureUnit(6, o.grid.name());
+            const glm::vec3 bpt = glm::vec3(dti_grid.dims) / static_cast<float>(kOccupancyBlock);
+            if (p)
+                glProgramUniform3f(p, loc("u_dti_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
+        }
+        if (passes[k].pass == 1) {
+            glBindFramebuffer(GL_FRAMEBUFFER, first_fbo_.name());
+        } else {
+            glBindFramebuffer(GL_FRAMEBUFFER, fbo_.name());
+            if (passes[k].pass == 2)
+                glBindTextureUnit(8, first_colour_.name());
+        }
+        glViewport(0, 0, w, h);
+    };
+    if (std::find(programs.begin(), programs.end(), 0u) != programs.end()) {
+        // Deferred (RendererConfig::defer_new_variants): a pass whose variant nothing cached
+        // can draw goes to the compile thread with this frame's draw state, and the frame is
+        // not drawn. Compiled here if the thread cannot take it or has had it for too long.
+        bool waiting = false;
+        const auto now = std::chrono::steady_clock::now();
+        for (std::size_t k = 0; k < passes.size(); ++k) {
+            if (programs[k] != 0)
+                continue;
+            bind_pass(k, 0);
+            const DrawState state =
+                capture_draw_state(9, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
+            const std::string key = passes[k].key();
+            bool queued = false;
+            for (const WarmRequest& request : to_warm[k]) {
+                const bool has = submit_warm(request, state);
+                if (request.variant.key() == key)
+                    queued = has;
+            }
+            to_warm[k].clear();
+            const auto since = deferred_since_.try_emplace(key, now).first->second;
+            if (queued && now - since < kMaxDeferral) {
+                waiting = true;
+                continue;
+            }
+            auto p = compile_variant(passes[k]);
+            if (!p)
+                return std::unexpected(p.error());
+            programs[k] = *p;
+            drawn[k] = passes[k];
+        }
+        if (waiting) {
+            // What an earlier pass compiled stays cached; nothing is drawn.
+            ++stats_.deferred_frames;
+            timings->deferred = true;
+            timings->prepare_ms = ms_since(t_prepare);
+            return Image{};
+        }
+    }
     if (region) {
         // Rows are stored top first, so the region's rows are the framebuffer's rows.
         glEnable(GL_SCISSOR_TEST);
@@ -1035,43 +1134,7 @@ std::expected<Image, std::string> Renderer::render(
         glProgramUniform3f(p, loc("u_light_dir"), light.x, light.y, light.z);
         glProgramUniform1i(p, loc("u_headlight"), sh.headlight ? 1 : 0);
         glProgramUniform1f(p, loc("u_importance_strength"), s.importance_strength);
-        if (tensors) {
-            glBindTextureUnit(0, tensors->a.name());
-            glBindTextureUnit(1, tensors->b.name());
-        }
-        if (base.layer_mri && d.mri) {
-            const GpuScalarVolume& m = *d.mri;
-            glBindTextureUnit(2, m.values.name());
-            if (m.gradient)
-                glBindTextureUnit(3, m.gradient.name());
-            const glm::mat4 mw2t(m.grid.world_to_texture());
-            glProgramUniformMatrix4fv(p, loc("u_mri_world_to_tex"), 1, GL_FALSE,
-                                      glm::value_ptr(mw2t));
-            glProgramUniform2f(p, loc("u_mri_norm"), (m.offset - m.min_value) / m.range,
-                               m.scale / m.range);
-            if (d.mri_occupancy) {
-                glBindTextureUnit(7, d.mri_occupancy->grid.name());
-                const glm::vec3 bpt = glm::vec3(m.grid.dims) / static_cast<float>(kOccupancyBlock);
-                glProgramUniform3f(p, loc("u_mri_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
-            }
-        }
-        glBindTextureUnit(4, tf1d_.name());
-        if (tf2d_)
-            glBindTextureUnit(5, tf2d_.name());
-        if (base.ess && d.dti_occupancy.count(s.dti.measure)) {
-            const GpuOccupancy& o = d.dti_occupancy.at(s.dti.measure);
-            glBindTextureUnit(6, o.grid.name());
-            const glm::vec3 bpt = glm::vec3(dti_grid.dims) / static_cast<float>(kOccupancyBlock);
-            glProgramUniform3f(p, loc("u_dti_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
-        }
-        if (passes[k].pass == 1) {
-            glBindFramebuffer(GL_FRAMEBUFFER, first_fbo_.name());
-        } else {
-            glBindFramebuffer(GL_FRAMEBUFFER, fbo_.name());
-            if (passes[k].pass == 2)
-                glBindTextureUnit(8, first_colour_.name());
-        }
-        glViewport(0, 0, w, h);
+        bind_pass(k, p);
         if (!to_warm[k].empty()) {
             const DrawState state =
                 capture_draw_state(9, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);

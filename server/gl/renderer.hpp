@@ -9,6 +9,7 @@
 // image or through pixel pack buffers (Readback).
 
 #include <array>
+#include <chrono>
 #include <cstdint>
 #include <deque>
 #include <expected>
@@ -151,6 +152,9 @@ struct FrameTimings {
     double render_ms = 0.0;
     double readback_ms = 0.0;
     double prepare_ms = 0.0;  // lazy resources, table baking, occupancy, program compilation
+    /// Not drawn (RendererConfig::defer_new_variants): the frame needs a variant that the
+    /// compile thread is preparing; the image is empty. Render it again later.
+    bool deferred = false;
 };
 
 /// The features a scene enables, as the program variant sees them.
@@ -196,7 +200,16 @@ struct RendererConfig {
     /// the render thread (the driver's shader cache is off), and where
     /// MESA_SHADER_CACHE_DISABLE is set.
     bool async_compile = true;
+    /// With the compile thread: a frame (with FrameTimings given) whose variant is neither
+    /// cached nor covered by a broader cached one is not drawn while the compile thread
+    /// prepares it (FrameTimings::deferred), instead of compiling it here and stalling the
+    /// render thread for the 1-2.5 s of llvmpipe's code generation; the caller renders it again
+    /// later (RenderService parks the job and serves others meanwhile). A variant still not
+    /// ready after kMaxDeferral is compiled here.
+    bool defer_new_variants = false;
 };
+/// How long a frame is deferred for one variant at most (a compile thread that is stuck).
+inline constexpr std::chrono::seconds kMaxDeferral{20};
 
 /// What the program cache holds and has done (Renderer::program_cache_stats).
 struct ProgramCacheStats {
@@ -207,6 +220,7 @@ struct ProgramCacheStats {
     std::uint64_t evictions = 0;
     std::uint64_t hits = 0;                 // look-ups that found their variant
     std::uint64_t fallback_passes = 0;      // passes drawn with a broader variant
+    std::uint64_t deferred_frames = 0;      // frames not drawn while their variant was prepared
     std::uint64_t warmed = 0;               // variants the compile thread prepared
     std::uint64_t warm_handoff_misses = 0;  // prepared, yet slow on the render thread
     bool async_compile = false;             // the compile thread is in use
@@ -289,14 +303,18 @@ class Renderer {
         Variant variant;
         bool adopt = false;
     };
+    /// With `defer`, where neither the variant nor a broader one is cached, it returns 0 (the
+    /// variant is in `warm`, for the compile thread) instead of compiling it here.
     std::expected<GLuint, std::string> program_for(const Variant& v, Variant* drawn = nullptr,
-                                                   std::vector<WarmRequest>* warm = nullptr);
+                                                   std::vector<WarmRequest>* warm = nullptr,
+                                                   bool defer = false);
     std::expected<GLuint, std::string> compile_variant(const Variant& v);
     std::expected<GLuint, std::string> occupancy_program(int kind);
     void evict_to_fit();
     void draw_pass(const Variant& drawn);
     void take_warmed();
-    void submit_warm(const WarmRequest& request, const DrawState& state);
+    /// Whether the compile thread has the variant now (queued or being prepared).
+    bool submit_warm(const WarmRequest& request, const DrawState& state);
     std::expected<void, std::string> bake_tables(const protocol::Scene& scene);
     std::expected<void, std::string> ensure_occupancy(GpuDataset& d, const protocol::Scene& scene,
                                                       bool dti, bool mri);
@@ -324,6 +342,8 @@ class Renderer {
     std::deque<std::string> warm_order_;
     std::map<std::string, double> warm_;    // key -> the compile thread's milliseconds
     std::map<std::string, Variant> adopt_;  // submitted to be compiled here once prepared
+    /// Variants frames were deferred for, since when (kMaxDeferral).
+    std::map<std::string, std::chrono::steady_clock::time_point> deferred_since_;
     bool async_active_ = false;
     int handoff_misses_in_a_row_ = 0;
     VertexArray empty_vao_;

@@ -118,7 +118,15 @@ void RenderService::run(BackendFactory factory, std::promise<std::string>& ready
         const void* lane = nullptr;
         {
             std::unique_lock lock(mutex_);
-            cv_.wait(lock, [&] { return stopping_ || !own_jobs_.empty() || queued_ > 0; });
+            for (;;) {
+                const auto due = requeue_parked_locked(Clock::now());
+                if (stopping_ || !own_jobs_.empty() || queued_ > 0)
+                    break;
+                if (due == Clock::time_point::max())
+                    cv_.wait(lock);
+                else
+                    cv_.wait_until(lock, due);
+            }
             if (stopping_)
                 break;
             serving_sparse_ = false;
@@ -289,18 +297,46 @@ void RenderService::post_continuation(Job job, const void* lane, double cost, bo
         std::lock_guard lock(mutex_);
         if (stopping_)
             return;
-        Lane& l = lanes_[lane];
-        // It goes first in its lane, tagged where the lane's next job was; the lane's queued
-        // jobs move back by its cost, so their order and spacing stay.
-        const double start =
-            std::max(virtual_time_, l.jobs.empty() ? l.last_finish : l.jobs.front().start);
-        for (Tagged& t : l.jobs)
-            t.start += cost;
-        l.last_finish = std::max(l.last_finish, start) + cost;
-        l.jobs.push_front({start, std::move(job), sparse});
-        ++queued_;
+        push_front_locked(std::move(job), lane, cost, sparse);
     }
     cv_.notify_one();
+}
+
+void RenderService::push_front_locked(Job job, const void* lane, double cost, bool sparse) {
+    Lane& l = lanes_[lane];
+    // It goes first in its lane, tagged where the lane's next job was; the lane's queued jobs
+    // move back by its cost, so their order and spacing stay.
+    const double start =
+        std::max(virtual_time_, l.jobs.empty() ? l.last_finish : l.jobs.front().start);
+    for (Tagged& t : l.jobs)
+        t.start += cost;
+    l.last_finish = std::max(l.last_finish, start) + cost;
+    l.jobs.push_front({start, std::move(job), sparse});
+    ++queued_;
+}
+
+void RenderService::park(Job job, const void* lane, bool sparse) {
+    ++deferred_;
+    served_samples_ = 0.0;  // nothing rendered: no time per sample to learn
+    std::lock_guard lock(mutex_);
+    if (stopping_ || !lane)
+        return;  // stopping, or its owner has gone
+    parked_.push_back({Clock::now() + kDeferRetry, lane, sparse, std::move(job)});
+}
+
+RenderService::Clock::time_point RenderService::requeue_parked_locked(Clock::time_point now) {
+    auto next = Clock::time_point::max();
+    for (auto it = parked_.begin(); it != parked_.end();) {
+        if (it->due <= now) {
+            // Its cost was counted when it was first queued.
+            push_front_locked(std::move(it->job), it->lane, 0.0, it->sparse);
+            it = parked_.erase(it);
+        } else {
+            next = std::min(next, it->due);
+            ++it;
+        }
+    }
+    return next;
 }
 
 double RenderService::frame_samples(const Dataset& dataset, const protocol::Scene& scene,
@@ -400,7 +436,7 @@ void RenderService::encode_loop() {
 
 std::size_t RenderService::queued_renders() const {
     std::lock_guard lock(mutex_);
-    return queued_ + own_jobs_.size();
+    return queued_ + own_jobs_.size() + parked_.size();
 }
 
 std::size_t RenderService::queued_encodes() const {
@@ -466,10 +502,12 @@ struct RenderService::Tiled {
     BackendTimings timings;
 };
 
-void RenderService::render_now(RenderBackend& backend, Snapshot state, const FrameSpec& spec,
-                               bool keep_image, std::weak_ptr<const void> owner, FrameDone done) {
+bool RenderService::render_now(RenderBackend& backend, const Snapshot& requested,
+                               const FrameSpec& spec, bool keep_image,
+                               std::weak_ptr<const void>& owner, FrameDone& done) {
     const double queue_ms =
-        std::chrono::duration<double, std::milli>(Clock::now() - state.arrival).count();
+        std::chrono::duration<double, std::milli>(Clock::now() - requested.arrival).count();
+    Snapshot state = requested;
     protocol::Scene& sc = state.scene;  // our own copy: the preset may replace its quality
     if (spec.preset)
         sc.quality = protocol::preset_quality(*spec.preset);
@@ -487,7 +525,7 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
         if (abandon_tiled_) {
             done(std::unexpected(error(protocol::ErrorCode::shutting_down,
                                        "the server is shutting down: this frame was not started")));
-            return;
+            return true;
         }
         auto t = std::make_shared<Tiled>();
         t->state = std::move(state);
@@ -507,7 +545,7 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
         t->image.rgba.assign(static_cast<std::size_t>(w) * static_cast<std::size_t>(h) * 4, 0);
         ++tiled_frames_;
         render_tile(backend, std::move(t));
-        return;
+        return true;
     }
     served_samples_ = samples;
     BackendTimings t;
@@ -520,10 +558,13 @@ void RenderService::render_now(RenderBackend& backend, Snapshot state, const Fra
     }();
     if (!img) {
         done(std::unexpected(error(protocol::ErrorCode::render_failed, img.error())));
-        return;
+        return true;
     }
+    if (t.deferred)
+        return false;
     finish_frame(std::move(*img), t, state, spec, keep_image, queue_ms, std::move(owner),
                  std::move(done));
+    return true;
 }
 
 void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t) {
@@ -547,6 +588,13 @@ void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t
             return std::unexpected(std::string(e.what()));
         }
     }();
+    if (part && bt.deferred) {
+        const void* lane = t->lane;
+        const bool sparse = t->sparse && t->rendered < sparse_credit();
+        park([this, t = std::move(t)](RenderBackend& b) mutable { render_tile(b, std::move(t)); },
+             lane, sparse);
+        return;
+    }
     if (part && (part->width != region.width || part->height != region.height))
         part = std::unexpected(fmt::format("a tile came back {}x{}, not {}x{}", part->width,
                                            part->height, region.width, region.height));
@@ -628,12 +676,20 @@ void RenderService::render(FrameRequest req, FrameDone done) {
     const double whole = frame_samples(req.state, req.spec);
     post(
         [this, req = std::move(req), done = std::move(done)](RenderBackend& backend) mutable {
-            if (req.owner.expired())
-                return;  // nobody is waiting for this frame any more
-            render_now(backend, std::move(req.state), req.spec, req.keep_image,
-                       std::move(req.owner), std::move(done));
+            frame_job(backend, std::move(req), std::move(done));
         },
         lane, cost, whole);
+}
+
+void RenderService::frame_job(RenderBackend& backend, FrameRequest req, FrameDone done) {
+    if (req.owner.expired())
+        return;  // nobody is waiting for this frame any more
+    if (render_now(backend, req.state, req.spec, req.keep_image, req.owner, done))
+        return;
+    const void* lane = req.owner.lock().get();
+    park([this, req = std::move(req), done = std::move(done)](
+             RenderBackend& b) mutable { frame_job(b, std::move(req), std::move(done)); },
+         lane, serving_sparse_);
 }
 
 void RenderService::Latest::set(Snapshot s, std::optional<Clock::time_point> motion) {
@@ -659,19 +715,34 @@ void RenderService::render_stream(std::shared_ptr<const Latest> latest, StreamLe
     post(
         [this, latest = std::move(latest), levels = std::move(levels), owner = std::move(owner),
          done = std::move(done)](RenderBackend& backend) mutable {
-            if (owner.expired())
-                return;
-            auto taken = latest->take();
-            if (!taken.state.dataset) {
-                done(std::unexpected(error(protocol::ErrorCode::no_dataset, "no dataset loaded")));
-                return;
-            }
-            const bool moving = Clock::now() - taken.last_motion < levels.settle;
-            const FrameSpec& spec = moving ? levels.interactive : levels.full;
-            render_now(backend, std::move(taken.state), spec, levels.keep_image || !moving,
-                       std::move(owner), std::move(done));
+            stream_job(backend, std::move(latest), std::move(levels), std::move(owner),
+                       std::move(done));
         },
         lane, cost, whole);
+}
+
+void RenderService::stream_job(RenderBackend& backend, std::shared_ptr<const Latest> latest,
+                               StreamLevels levels, std::weak_ptr<const void> owner,
+                               FrameDone done) {
+    if (owner.expired())
+        return;
+    const auto taken = latest->take();
+    if (!taken.state.dataset) {
+        done(std::unexpected(error(protocol::ErrorCode::no_dataset, "no dataset loaded")));
+        return;
+    }
+    const bool moving = Clock::now() - taken.last_motion < levels.settle;
+    const FrameSpec& spec = moving ? levels.interactive : levels.full;
+    if (render_now(backend, taken.state, spec, levels.keep_image || !moving, owner, done))
+        return;
+    // Tried again with the newest state then.
+    const void* lane = owner.lock().get();
+    park(
+        [this, latest = std::move(latest), levels = std::move(levels), owner = std::move(owner),
+         done = std::move(done)](RenderBackend& b) mutable {
+            stream_job(b, std::move(latest), std::move(levels), std::move(owner), std::move(done));
+        },
+        lane, serving_sparse_);
 }
 
 void RenderService::encode(std::shared_ptr<const Image> image, protocol::FrameHeader header,
@@ -699,11 +770,13 @@ void RenderService::stop() {
     }
     std::deque<Job> dropped;
     std::unordered_map<const void*, Lane> dropped_lanes;
+    std::vector<Parked> dropped_parked;
     {
         std::lock_guard lock(mutex_);
         stopping_ = true;
         dropped.swap(own_jobs_);
         dropped_lanes.swap(lanes_);
+        dropped_parked.swap(parked_);
         queued_ = 0;
     }
     cv_.notify_all();

@@ -40,6 +40,10 @@ struct BackendInfo {
 struct BackendTimings {
     double render_ms = 0.0;
     double readback_ms = 0.0;
+    /// Not rendered yet (the image is empty): the backend is preparing what the frame needs
+    /// (a shader variant) off the render thread. The service renders it again a little later
+    /// and serves other jobs meanwhile.
+    bool deferred = false;
 };
 
 /// A rectangle of a frame's pixels: x, y from the top-left corner, at the viewport's size.
@@ -242,6 +246,8 @@ class RenderService {
     /// Frames rendered in tiles, and tiles rendered, since start.
     std::uint64_t tiled_frames() const { return tiled_frames_.load(); }
     std::uint64_t tiles_rendered() const { return tiles_rendered_.load(); }
+    /// Times a frame was deferred by the backend (a shader variant being prepared) and parked.
+    std::uint64_t deferred_frames() const { return deferred_.load(); }
 
   private:
     explicit RenderService(DatasetStore& store) : store_(store) {}
@@ -277,9 +283,22 @@ class RenderService {
                       std::weak_ptr<const void> owner, FrameDone done);
     void post_encode(std::function<void()> job);
     void encode_loop();
-    /// On the render thread: renders, then queues the encoding.
-    void render_now(RenderBackend& backend, Snapshot state, const FrameSpec& spec, bool keep_image,
-                    std::weak_ptr<const void> owner, FrameDone done);
+    /// On the render thread: renders (or starts the frame's bands), then queues the encoding.
+    /// False when the backend deferred the frame: `owner` and `done` are left as they were, for
+    /// the caller to park its job.
+    bool render_now(RenderBackend& backend, const Snapshot& state, const FrameSpec& spec,
+                    bool keep_image, std::weak_ptr<const void>& owner, FrameDone& done);
+    void frame_job(RenderBackend& backend, FrameRequest request, FrameDone done);
+    void stream_job(RenderBackend& backend, std::shared_ptr<const Latest> latest,
+                    StreamLevels levels, std::weak_ptr<const void> owner, FrameDone done);
+    /// On the render thread: a job whose frame the backend deferred goes back to the front of
+    /// `lane`'s queue after kDeferRetry (its other jobs keep their places; others' jobs are
+    /// served meanwhile).
+    void park(Job job, const void* lane, bool sparse);
+    /// With mutex_ held: moves the parked jobs that are due back into their lanes; returns the
+    /// earliest time one is due of those left (max() when none).
+    Clock::time_point requeue_parked_locked(Clock::time_point now);
+    void push_front_locked(Job job, const void* lane, double cost, bool sparse);
 
     DatasetStore& store_;
     BackendInfo info_;
@@ -316,6 +335,15 @@ class RenderService {
     double served_samples_ = 0.0;  // set by the frame job: the samples it rendered
     double virtual_time_ = 0.0;    // the start tag of the job last taken
     std::size_t queued_ = 0;       // frame jobs in lanes_
+    struct Parked {
+        Clock::time_point due;
+        const void* lane = nullptr;
+        bool sparse = false;
+        Job job;
+    };
+    std::vector<Parked> parked_;  // deferred frames' jobs, waiting to be tried again
+    static constexpr std::chrono::milliseconds kDeferRetry{20};
+    std::atomic<std::uint64_t> deferred_{0};
     bool stopping_ = false;
     std::atomic<double> tile_samples_{32e6};
     std::atomic<bool> abandon_tiled_{false};

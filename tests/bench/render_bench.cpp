@@ -425,7 +425,11 @@ BENCHMARK(BM_ProgramCacheRss)
 // The render thread's stall per new variant: a user adding directional filters (1-4) and clip
 // planes (0-2) one at a time, 12 variants of one family, each new scene followed by four
 // frames of it 100 ms apart (dragging). 0: compiled on the render thread; 1: the compile thread
-// with the broader-variant fallback. Counters: the new-variant frames' median and largest
+// with the broader-variant fallback; 2: that, and a frame with nothing to draw it with deferred
+// (RendererConfig::defer_new_variants, as the server runs): tried again every 20 ms as the
+// render service does, the render thread free between tries. For 2 a new-variant frame's
+// figure is its longest single render call (what another client's frame waits behind), and its
+// latency (until drawn) is printed apart. Counters: the new-variant frames' median and largest
 // render-thread time (prepare + draw + readback), the frames drawn with a broader variant and
 // the steady frame of the exact variants against that of the fallback frames.
 void BM_ProgramCacheNewVariantStall(benchmark::State& state) {
@@ -434,16 +438,18 @@ void BM_ProgramCacheNewVariantStall(benchmark::State& state) {
         state.SkipWithError("no GL context");
         return;
     }
-    const bool async = state.range(0) == 1;
+    const bool async = state.range(0) >= 1;
+    const bool defer = state.range(0) == 2;
     tc::gl::RendererConfig config;
     config.async_compile = async;
+    config.defer_new_variants = defer;
     for (auto _ : state) {
         auto r = tc::gl::Renderer::create(tc::ShaderLibrary::embedded(), config);
         if (!r) {
             state.SkipWithError(r.error().c_str());
             return;
         }
-        std::vector<double> new_frames, fallback_frames, exact_frames;
+        std::vector<double> new_frames, fallback_frames, exact_frames, latencies;
         std::vector<tc::protocol::Scene> scenes;
         for (int clips = 0; clips <= 2; ++clips) {
             for (int filters = 1; filters <= 4; ++filters) {
@@ -451,7 +457,10 @@ void BM_ProgramCacheNewVariantStall(benchmark::State& state) {
                 tc::protocol::Scene s = variant_scene(0, false);
                 s.viewport = {256, 256};
                 s.quality.solver = tc::protocol::Solver::hasan;
-                s.dti.measure = async ? tc::protocol::Measure::md : tc::protocol::Measure::cs;
+                const tc::protocol::Measure measures[] = {tc::protocol::Measure::cs,
+                                                          tc::protocol::Measure::md,
+                                                          tc::protocol::Measure::cl};
+                s.dti.measure = measures[state.range(0)];
                 s.dti.filters = variant_scene(filters, false).dti.filters;
                 s.clip_planes = variant_scene(5 * clips, false).clip_planes;
                 scenes.push_back(s);
@@ -462,12 +471,25 @@ void BM_ProgramCacheNewVariantStall(benchmark::State& state) {
                 const std::uint64_t fallbacks = r->program_cache_stats().fallback_passes;
                 const double first_draws = r->program_cache_stats().first_draw_ms;
                 tc::gl::FrameTimings t;
-                if (auto img = r->render(*w->volume, s, orbit(3), &t); !img) {
-                    state.SkipWithError(img.error().c_str());
-                    return;
+                double longest = 0.0;
+                const auto asked = std::chrono::steady_clock::now();
+                for (;;) {
+                    t = {};
+                    if (auto img = r->render(*w->volume, s, orbit(3), &t); !img) {
+                        state.SkipWithError(img.error().c_str());
+                        return;
+                    }
+                    longest = std::max(longest, t.prepare_ms + t.render_ms + t.readback_ms);
+                    if (!t.deferred)
+                        break;
+                    std::this_thread::sleep_for(std::chrono::milliseconds(20));
                 }
-                if (k == 0)
-                    new_frames.push_back(t.prepare_ms + t.render_ms + t.readback_ms);
+                if (k == 0) {
+                    new_frames.push_back(longest);
+                    latencies.push_back(std::chrono::duration<double, std::milli>(
+                                            std::chrono::steady_clock::now() - asked)
+                                            .count());
+                }
                 // The draw alone, where no variant's first draw (code generation) is in it.
                 if (r->program_cache_stats().first_draw_ms > first_draws + 1.0)
                     continue;
@@ -491,23 +513,34 @@ void BM_ProgramCacheNewVariantStall(benchmark::State& state) {
         state.counters["fallback_passes"] = static_cast<double>(st.fallback_passes);
         state.counters["fallback_draw_ms"] = median(fallback_frames);
         state.counters["exact_draw_ms"] = median(exact_frames);
+        state.counters["new_variant_latency_ms"] = median(latencies);
+        state.counters["new_variant_latency_max_ms"] =
+            *std::max_element(latencies.begin(), latencies.end());
+        state.counters["deferred_tries"] = static_cast<double>(st.deferred_frames);
+        const char* mode = defer   ? "compile thread + fallback + deferral"
+                           : async ? "compile thread + fallback"
+                                   : "render-thread compiles";
         std::printf(
-            "%s: new-variant frames median %.0f ms, max %.0f ms (of %zu); %llu passes "
-            "drawn broader (draw median %.1f ms vs %.1f ms exact); render thread %.2f s "
-            "compiling, %.2f s in first draws; %llu variants prepared off the thread, "
-            "%llu slow hand-overs\n",
-            async ? "compile thread + fallback" : "render-thread compiles", median(new_frames),
-            *std::max_element(new_frames.begin(), new_frames.end()), new_frames.size(),
+            "%s: new-variant frames hold the render thread median %.0f ms, max %.0f ms (of "
+            "%zu), drawn after median %.0f ms, max %.0f ms (%llu deferred tries); %llu passes "
+            "drawn broader "
+            "(draw median %.1f ms vs %.1f ms exact); render thread %.2f s compiling, %.2f s in "
+            "first draws; %llu variants prepared off the thread, %llu slow hand-overs\n",
+            mode, median(new_frames), *std::max_element(new_frames.begin(), new_frames.end()),
+            new_frames.size(), median(latencies),
+            *std::max_element(latencies.begin(), latencies.end()),
+            static_cast<unsigned long long>(st.deferred_frames),
             static_cast<unsigned long long>(st.fallback_passes), median(fallback_frames),
             median(exact_frames), st.compile_ms / 1000.0, st.first_draw_ms / 1000.0,
             static_cast<unsigned long long>(st.warmed),
             static_cast<unsigned long long>(st.warm_handoff_misses));
     }
-    state.SetLabel(async ? "compile thread" : "render thread");
+    state.SetLabel(defer ? "compile thread, deferred" : async ? "compile thread" : "render thread");
 }
 BENCHMARK(BM_ProgramCacheNewVariantStall)
     ->Arg(0)
     ->Arg(1)
+    ->Arg(2)
     ->Iterations(1)
     ->Unit(benchmark::kSecond)
     ->UseRealTime();

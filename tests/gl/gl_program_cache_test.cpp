@@ -270,6 +270,46 @@ TEST(GlProgramCache, AFamilyThatVariesGetsItsBroadestVariantPrepared) {
     EXPECT_EQ(fallback.rgba, exact.rgba) << "max difference " << max_difference(fallback, exact);
 }
 
+TEST(GlProgramCache, ADeferredFrameIsDrawnOnceItsVariantIsPreparedAndMatchesOneCompiledAtOnce) {
+    // RendererConfig::defer_new_variants (what the server's backend uses): a frame whose variant
+    // nothing cached can draw is not drawn (FrameTimings::deferred, an empty image) while the
+    // compile thread prepares it; drawn again once prepared, it is the image of a renderer that
+    // compiled the variant at once, byte for byte (the same program text and driver). A render
+    // without timings (the warm-up at upload) is never deferred.
+    REQUIRE_GL();
+    RendererConfig config;
+    config.defer_new_variants = true;
+    auto made = Renderer::create(ShaderLibrary::embedded(), config);
+    ASSERT_TRUE(made) << made.error();
+    Renderer& r = *made;
+    REQUIRE_ASYNC(r);
+    Renderer direct = make_renderer({}, false);
+    for (const Scene& s : {dti_scene(2, 1, 0.2f), both_layers(1, 1, true)}) {
+        FrameTimings t;
+        auto first = r.render(*world().dataset, s, oblique(), &t);
+        ASSERT_TRUE(first) << first.error();
+        EXPECT_TRUE(t.deferred);
+        EXPECT_EQ(first->width, 0);
+        EXPECT_FALSE(r.has_program(variant(s))) << "not compiled on the render thread";
+        r.wait_for_compile_thread();
+        FrameTimings again;
+        auto drawn = r.render(*world().dataset, s, oblique(), &again);
+        ASSERT_TRUE(drawn) << drawn.error();
+        EXPECT_FALSE(again.deferred);
+        EXPECT_TRUE(r.has_program(variant(s)));
+        const Image expected = frame(direct, s);
+        EXPECT_GT(lit(expected), 20);
+        EXPECT_EQ(drawn->rgba, expected.rgba)
+            << "max difference " << max_difference(*drawn, expected);
+    }
+    EXPECT_GE(r.program_cache_stats().deferred_frames, 2u);
+    // No timings: drawn at once (compiled here, or with a broader variant prepared meanwhile).
+    const Scene plain = dti_scene(3, 0);
+    const Image at_once = frame(r, plain);
+    EXPECT_GT(lit(at_once), 20);
+    EXPECT_EQ(at_once.rgba, frame(direct, plain).rgba);
+}
+
 TEST(GlProgramCache, BoundsHoldWithTheCompileThreadToo) {
     REQUIRE_GL();
     Renderer r = make_renderer({3, kUnbounded}, true);

@@ -241,10 +241,26 @@ TEST_F(Fairness, ConnectionsTakeTurnsOnTheRenderThread) {
     EXPECT_LE(worst, 16) << "the ninth client waited behind " << worst << " frames of the others";
 }
 
+/// A backend for the scheduler alone: its frames are blank images of the scene's viewport.
+class BlankBackend : public RenderBackend {
+  public:
+    BackendInfo info() const override { return {"blank", "", "test", "none"}; }
+    std::expected<std::uint64_t, std::string> prepare(const DatasetLease&) override { return 0; }
+
+  protected:
+    static Image blank(const protocol::Scene& scene) {
+        Image img;
+        img.width = scene.viewport.width;
+        img.height = scene.viewport.height;
+        img.rgba.assign(static_cast<std::size_t>(img.width) * img.height * 4, 0);
+        return img;
+    }
+};
+
 /// A backend that renders nothing: it records each frame's viewport width (the test's name for
 /// who asked), holds its first frame until `release` (so the queue fills up behind it), and
 /// takes 3 ms for each of the others.
-class RecordingBackend final : public RenderBackend {
+class RecordingBackend final : public BlankBackend {
   public:
     struct Log {
         std::mutex mutex;
@@ -253,8 +269,6 @@ class RecordingBackend final : public RenderBackend {
         std::shared_future<void> released{release.get_future().share()};
     };
     explicit RecordingBackend(std::shared_ptr<Log> log) : log_(std::move(log)) {}
-    BackendInfo info() const override { return {"recording", "", "test", "none"}; }
-    std::expected<std::uint64_t, std::string> prepare(const DatasetLease&) override { return 0; }
     std::expected<Image, std::string> render(const DatasetLease&, const protocol::Scene& scene,
                                              const protocol::Camera&, BackendTimings&) override {
         bool first = false;
@@ -267,11 +281,7 @@ class RecordingBackend final : public RenderBackend {
             log_->released.wait();
         else
             std::this_thread::sleep_for(3ms);
-        Image img;
-        img.width = scene.viewport.width;
-        img.height = scene.viewport.height;
-        img.rgba.assign(static_cast<std::size_t>(img.width) * img.height * 4, 0);
-        return img;
+        return blank(scene);
     }
 
   private:
@@ -366,6 +376,130 @@ TEST_F(Fairness, AConnectionThatWaitsForEachFrameGoesRightAfterTheFrameBeingRend
     for (std::size_t i = 1; i < gaps.size(); ++i)
         EXPECT_LE(gaps[i], 2) << "the ninth waited behind " << gaps[i]
                               << " frames of the others; gaps " << ::testing::PrintToString(gaps);
+}
+
+/// A backend that defers (BackendTimings::deferred, as the GL backend does while a shader variant
+/// is prepared on its compile thread) every frame at least 500 pixels wide until `ready`, and
+/// renders the others (blank) in 2 ms. It records each call's width.
+class DeferringBackend final : public BlankBackend {
+  public:
+    struct Log {
+        std::mutex mutex;
+        std::vector<int> widths;
+        std::atomic<bool> ready{false};
+    };
+    explicit DeferringBackend(std::shared_ptr<Log> log) : log_(std::move(log)) {}
+    std::expected<Image, std::string> render(const DatasetLease&, const protocol::Scene& scene,
+                                             const protocol::Camera&,
+                                             BackendTimings& timings) override {
+        {
+            std::lock_guard lock(log_->mutex);
+            log_->widths.push_back(scene.viewport.width);
+        }
+        if (scene.viewport.width >= 500 && !log_->ready) {
+            timings.deferred = true;
+            return Image{};
+        }
+        std::this_thread::sleep_for(2ms);
+        return blank(scene);
+    }
+
+  private:
+    std::shared_ptr<Log> log_;
+};
+
+TEST_F(Fairness, AFrameWhoseShaderIsBeingPreparedWaitsAsideWhileOthersAreServed) {
+    // The GL backend does not stall the render thread compiling a new shader variant: it defers
+    // the frame, and the service parks it and tries it again every 20 ms. Meanwhile another
+    // connection's frames go on; the parked frame is rendered once ready, exactly once; a
+    // stream's parked frame shows its newest state when it is finally rendered; a parked frame
+    // whose connection left is dropped.
+    auto log = std::make_shared<DeferringBackend::Log>();
+    auto svc = RenderService::start(
+        [log] {
+            return std::expected<std::unique_ptr<RenderBackend>, std::string>(
+                std::make_unique<DeferringBackend>(log));
+        },
+        *store_, 1);
+    ASSERT_TRUE(svc) << svc.error();
+    auto ds = store_->get("small");
+    ASSERT_TRUE(ds);
+    auto a = std::make_shared<int>(1), b = std::make_shared<int>(2), c = std::make_shared<int>(3),
+         gone = std::make_shared<int>(4);
+    std::mutex m;
+    std::vector<int> a_widths, stream_widths;
+    std::atomic<int> a_calls{0}, b_done{0}, gone_calls{0};
+    const auto request = [&](int width, std::shared_ptr<int> owner) {
+        RenderService::FrameRequest req;
+        req.state.dataset = *ds;
+        req.state.scene.viewport = {width, 10};
+        req.state.arrival = RenderService::Clock::now();
+        req.owner = owner;
+        return req;
+    };
+    (*svc)->render(request(500, a), [&](auto r) {
+        ++a_calls;
+        ASSERT_TRUE(r) << r.error().message;
+        std::lock_guard lock(m);
+        a_widths.push_back(static_cast<int>(r->header.width));
+    });
+    (*svc)->render(request(600, gone), [&](auto) { ++gone_calls; });
+    // A stream whose newest state changes while its frame is parked.
+    auto latest = std::make_shared<RenderService::Latest>();
+    RenderService::Snapshot first;
+    first.dataset = *ds;
+    first.scene.viewport = {501, 10};
+    latest->set(first, std::nullopt);
+    RenderService::StreamLevels levels;
+    (*svc)->render_stream(latest, levels, c, [&](auto r) {
+        ASSERT_TRUE(r) << r.error().message;
+        std::lock_guard lock(m);
+        stream_widths.push_back(static_cast<int>(r->header.width));
+    });
+    // Another connection that waits for each frame: ten of them, one after the other.
+    std::function<void()> ask_b = [&] {
+        (*svc)->render(request(100, b), [&](auto r) {
+            EXPECT_TRUE(r);
+            if (++b_done < 10)
+                ask_b();
+        });
+    };
+    ask_b();
+    for (int i = 0; i < 5000 && b_done.load() < 10; ++i)
+        std::this_thread::sleep_for(1ms);
+    EXPECT_EQ(b_done.load(), 10) << "the other connection's frames waited for the parked ones";
+    EXPECT_EQ(a_calls.load(), 0) << "a deferred frame was delivered before it was ready";
+    gone.reset();
+    RenderService::Snapshot newer = first;
+    newer.scene.viewport = {502, 10};
+    latest->set(newer, std::nullopt);
+    std::this_thread::sleep_for(60ms);  // every parked frame is tried again (deferred) meanwhile
+    EXPECT_GE((*svc)->deferred_frames(), 6u) << "each parked frame tried more than once";
+    log->ready = true;
+    for (int i = 0; i < 5000; ++i) {
+        std::this_thread::sleep_for(1ms);
+        std::lock_guard lock(m);
+        if (!a_widths.empty() && !stream_widths.empty())
+            break;
+    }
+    std::this_thread::sleep_for(50ms);  // nothing else arrives
+    (*svc)->stop();
+    std::lock_guard lock(m);
+    EXPECT_EQ(a_widths, std::vector<int>{500}) << "rendered once, when ready";
+    EXPECT_EQ(stream_widths, std::vector<int>{502}) << "the stream's newest state";
+    EXPECT_EQ(gone_calls.load(), 0);
+    std::lock_guard log_lock(log->mutex);
+    const int gone_tries =
+        static_cast<int>(std::count(log->widths.begin(), log->widths.end(), 600));
+    const int b_renders = static_cast<int>(std::count(log->widths.begin(), log->widths.end(), 100));
+    EXPECT_GE(gone_tries, 1);
+    EXPECT_EQ(b_renders, 10);
+    // After its connection left, the 600-wide frame was not tried again: its tries all came
+    // before the 502-wide ones.
+    const auto last_gone = std::find(log->widths.rbegin(), log->widths.rend(), 600);
+    const auto first_502 = std::find(log->widths.begin(), log->widths.end(), 502);
+    ASSERT_NE(first_502, log->widths.end());
+    EXPECT_LT(log->widths.rend() - last_gone - 1, first_502 - log->widths.begin());
 }
 
 TEST_F(Fairness, EachRoleHasACostLimit) {
