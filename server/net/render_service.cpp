@@ -255,14 +255,15 @@ double RenderService::sparse_credit() const {
     return budget > 0.0 ? budget : 32e6;
 }
 
-double RenderService::band_budget(const void* lane) const {
+double RenderService::band_budget(const void* lane, double expected_ns) const {
     const double budget = tile_samples_.load();
     if (budget <= 0.0)
         return 0.0;
     std::lock_guard lock(mutex_);
     const auto now = Clock::now();
     const auto own = recent_.find(lane);
-    const double own_ns = own != recent_.end() && own->second.ns_per_sample > 0.0
+    const double own_ns = expected_ns > 0.0 ? expected_ns
+                          : own != recent_.end() && own->second.ns_per_sample > 0.0
                               ? own->second.ns_per_sample
                               : ns_per_sample_;
     // The smallest frame of another lane that is asking for frames (it has one queued, or
@@ -499,6 +500,7 @@ struct RenderService::Tiled {
     int next_row = 0;
     bool sparse = false;    // its first job was sparse
     double rendered = 0.0;  // the samples of the bands rendered
+    double band_ns = 0.0;   // the last band's render time per sample
     BackendTimings timings;
 };
 
@@ -581,6 +583,7 @@ void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t
     const int w = t->image.width, h = t->image.height;
     const PixelRegion region{0, t->next_row, w, std::min(t->band_rows, h - t->next_row)};
     BackendTimings bt;
+    const auto t0 = Clock::now();
     auto part = [&]() -> std::expected<Image, std::string> {
         try {
             return backend.render_region(t->state.dataset, t->state.scene, t->camera, region, bt);
@@ -588,6 +591,7 @@ void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t
             return std::unexpected(std::string(e.what()));
         }
     }();
+    const double band_ns = std::chrono::duration<double, std::nano>(Clock::now() - t0).count();
     if (part && bt.deferred) {
         const void* lane = t->lane;
         const bool sparse = t->sparse && t->rendered < sparse_credit();
@@ -612,10 +616,16 @@ void RenderService::render_tile(RenderBackend& backend, std::shared_ptr<Tiled> t
     t->timings.render_ms += bt.render_ms;
     t->timings.readback_ms += bt.readback_ms;
     t->next_row += region.height;
+    // This band's time per sample, and the next band's expected: rows differ in cost (empty
+    // background, then the head), so where the cost per row is rising it is expected to go on
+    // rising as fast (at most 4 times per band); where it falls, to stay.
+    const double ns = band_ns / std::max(1.0, served_samples_);
+    const double rise = t->band_ns > 0.0 ? std::clamp(ns / t->band_ns, 1.0, 4.0) : 1.0;
+    t->band_ns = ns;
     if (t->next_row < h) {
         // The next band: the budget now (others may have come or gone), at most twice the
         // rows of this one.
-        const double budget = band_budget(t->lane);
+        const double budget = band_budget(t->lane, ns * rise);
         const int rows =
             static_cast<int>(std::floor((budget > 0.0 ? budget : 32e6) / t->row_samples));
         t->band_rows = std::clamp(rows, 1, std::max(1, 2 * region.height));

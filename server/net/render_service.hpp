@@ -225,8 +225,9 @@ class RenderService {
     // served in the last second), over half of the smallest of their frames (in estimated
     // time: each owner's measured time per sample). So another connection waits for at most
     // about half of its own frame. Bands are at least 1/16 of the budget, and a band has at
-    // most twice the rows of the band before it (the
-    // first rows are often empty background, and cheap).
+    // most twice the rows of the band before it (the first rows are often empty background, and
+    // cheap). A band's time per sample is expected to be the last band's, times the last rise
+    // (1 to 4): where the rays enter the head each row costs more than the one before.
 
     /// A frame's cost, known before rendering: the ray samples it may take at most, i.e. the
     /// pixels rendered (the viewport at the quality's resolution scale) times the samples along
@@ -271,7 +272,8 @@ class RenderService {
     void post_continuation(Job job, const void* lane, double cost, bool sparse);
     /// On the render thread: the samples a band of a frame of `lane` may cost now (see
     /// "Tiles" above).
-    double band_budget(const void* lane) const;
+    /// `own_ns` > 0: the time per sample to expect of this lane's next band (else its average).
+    double band_budget(const void* lane, double own_ns = 0.0) const;
     /// How much of a frame is sparse (its first bands), in samples.
     double sparse_credit() const;
     /// The samples a frame job renders (the frame, or its first band).
