@@ -288,9 +288,9 @@ double RenderService::band_budget(const void* lane, double expected_ns) const {
     }
     if (!others)
         return budget;
-    const double half =
-        own_ns > 0.0 && others_ns > 0.0 ? 0.5 * others_ns / own_ns : 0.5 * others_samples;
-    return std::clamp(half, budget / 16.0, budget);
+    const double share = own_ns > 0.0 && others_ns > 0.0 ? kBandShare * others_ns / own_ns
+                                                         : kBandShare * others_samples;
+    return std::clamp(share, budget / 16.0, budget);
 }
 
 void RenderService::post_continuation(Job job, const void* lane, double cost, bool sparse) {

@@ -329,6 +329,8 @@ class RenderService {
     double ns_per_sample_ = 0.0;  // over all lanes' jobs (moving average)
     /// The most of the render time that sparse jobs take while other jobs wait.
     static constexpr double kSparseShare = 0.75;
+    /// A band's target while others ask for frames: this share of the smallest of their frames.
+    static constexpr double kBandShare = 0.5;
     double all_ms_ = 0.0, sparse_ms_ = 0.0;  // render time lately (decaying over ~1 s)
     Clock::time_point accounted_{};
     const void* serving_lane_ = nullptr;  // the lane whose job is rendering
