@@ -21,7 +21,7 @@
 
 namespace tc::cli {
 
-// Exit codes, the same for every subcommand (README "The client").
+// Exit codes, the same for every subcommand (docs/client.md).
 inline constexpr int kExitOk = 0;
 inline constexpr int kExitFailed = 1;       // a failed expectation (script), a benchmark problem
 inline constexpr int kExitUsage = 2;        // bad command line or input file

@@ -4,7 +4,7 @@
 //
 // A script is JSON Lines: one step per line, a JSON object whose "step" names it; blank lines
 // and lines starting with # are ignored. Steps: load, update, render, stream, wait, expect
-// (see script_format_help() and README "The client").
+// (see script_format_help() and docs/client.md, "script").
 
 #include <cstdint>
 #include <expected>

@@ -190,7 +190,7 @@ if(NOT TENSORCAST_SANITIZE)
         set_tests_properties(bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
 
         # Speed against accuracy (presets, knob sweep, feature costs, scaling) against the CPU
-        # reference; the full run writes tests/bench/results (see README "Quality and speed").
+        # reference; the full run writes tests/bench/results (see docs/performance.md).
         add_executable(quality_bench bench/quality_bench.cpp)
         target_link_libraries(quality_bench PRIVATE tensorcast_gl)
         target_compile_definitions(quality_bench PRIVATE

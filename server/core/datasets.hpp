@@ -71,8 +71,8 @@ bool anisotropic_bounds(const TensorVolume& volume, double min_fa, glm::dvec3& l
 /// The built-in default dataset.
 DatasetEntry builtin_phantom_entry();
 
-/// Reads a catalogue (JSON, see README "Catalogue"). Relative data roots are relative to the
-/// catalogue's folder. Every path must name an existing file inside the data root: absolute
+/// Reads a catalogue (JSON, see docs/server.md "Catalogue"). Relative data roots are relative to
+/// the catalogue's folder. Every path must name an existing file inside the data root: absolute
 /// paths, ".." and symlinks that lead outside are refused. Errors name the file and the entry.
 std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::string& path);
 

@@ -206,7 +206,7 @@ class RenderService {
     /// Stops the threads; queued jobs are dropped (their callbacks are never called).
     void stop();
 
-    // ---- scheduling (docs: README "Sharing the render thread") ---------------------------------
+    // ---- scheduling (docs/security.md, "Sharing the render thread") ----------------------------
     //
     // The render thread serves its queue fairly by cost: jobs are kept per owner (a connection, a
     // review session) and served by start-time fair queuing over their ray samples (each job is

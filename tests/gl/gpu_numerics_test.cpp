@@ -105,7 +105,7 @@ TEST(GpuNumerics, RobustSolverAtTheExtremes) {
     for (const auto& [k, w] : table) {
         std::printf("%-18s | %9.2e %9.2f %9.2e %d\n", k.c_str(), w.eig, w.angle_in_eps_per_gap,
                     w.fa, w.bad);
-        // Bounds (README "Tensor numerics"): as the CPU float solver, with a wider angle
+        // Bounds (docs/numerics.md): as the CPU float solver, with a wider angle
         // margin because GPU division and inversesqrt are not correctly rounded (measured on
         // llvmpipe: eigenvalues 1.1e-6, e1 6.9 eps / gap, FA 1.0e-6).
         EXPECT_EQ(w.bad, 0) << k;

@@ -616,7 +616,7 @@ TEST(BookmarkStore, LimitsAreNoneByDefaultAndTheServersAreDocumented) {
     EXPECT_EQ(store->limits().per_session, 0u);
     EXPECT_EQ(store->limits().rate_per_s, 0.0);
     EXPECT_EQ(store->limits().max_db_bytes, 0u);
-    // README.md and PROTOCOL.md give these (tensorcast-server serve's defaults).
+    // docs/server.md and PROTOCOL.md give these (tensorcast-server serve's defaults).
     const BookmarkLimits d = BookmarkLimits::server_defaults();
     EXPECT_EQ(d.per_user, 1000u);
     EXPECT_EQ(d.per_session, 500u);

@@ -133,7 +133,7 @@ TEST(Numerics, SolversAtTheExtremes) {
             rd.angle_in_eps_per_gap, rd.fa, hf.eig, hf.invalid + hf.nonfinite, hf.n, hd.eig,
             hd.invalid + hd.nonfinite, hd.n);
         // The robust solver: never a non-finite number, never invalid for finite input, and
-        // the bounds stated in README "Tensor numerics" (measured worst case, then a margin
+        // the bounds stated in docs/numerics.md (measured worst case, then a margin
         // of about 4x): eigenvalues within 5e-6 (float) / 5e-15 (double) of the largest
         // |eigenvalue|, FA within the same, and the major eigenvector within 16 eps / gap
         // radians wherever (l1 - l2) / |l|max = gap exceeds 1e-3 (float) / 1e-6 (double).
