@@ -165,6 +165,8 @@ struct BookmarkStore::Impl {
     std::deque<std::function<void()>> jobs;
     bool stopping = false;
     std::thread worker;
+    /// The store was destroyed from one of its own callbacks: the worker frees this at its end.
+    bool delete_on_exit = false;
 
     bool on_store_thread() const { return std::this_thread::get_id() == worker.get_id(); }
 
@@ -633,7 +635,11 @@ struct BookmarkStore::Impl {
 
 BookmarkStore::BookmarkStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {
     Impl* p = impl_.get();
-    impl_->worker = std::thread([p] { p->run(); });
+    impl_->worker = std::thread([p] {
+        p->run();
+        if (p->delete_on_exit)
+            delete p;
+    });
 }
 
 BookmarkStore::~BookmarkStore() {
@@ -642,6 +648,15 @@ BookmarkStore::~BookmarkStore() {
         impl_->stopping = true;
     }
     impl_->wake.notify_all();
+    if (impl_->on_store_thread()) {
+        // The last owner let go in a callback on the store's own thread (a connection whose
+        // last reference a bookmark reply held): the thread cannot join itself. It runs what is
+        // queued, closes the database and frees the store when run() returns.
+        impl_->delete_on_exit = true;
+        impl_->worker.detach();
+        (void)impl_.release();
+        return;
+    }
     if (impl_->worker.joinable())
         impl_->worker.join();
 }

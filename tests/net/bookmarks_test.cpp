@@ -535,6 +535,41 @@ TEST(BookmarkStore, SyncCallFromACallbackRunsInline) {
     EXPECT_EQ((*g)->name, "inline");
 }
 
+TEST(BookmarkStore, TheLastOwnerMayLetGoInOneOfItsCallbacks) {
+    // A connection holds the store (through its server config) and a bookmark reply holds the
+    // connection: when that reply is the last owner, the store is destroyed on its own thread,
+    // which cannot join itself (std::thread::join threw EDEADLK: "Resource deadlock avoided",
+    // and the process terminated). The jobs queued after it still run; then the store is freed.
+    TempDir dir;
+    const std::string path = dir.file("b.db");
+    std::shared_ptr<BookmarkStore> store = open_or_fail(path);
+    ASSERT_TRUE(store);
+    std::promise<void> main_let_go, released, later;
+    auto last_owner = store;
+    store->save(make("s", "d", "first"),
+                [owner = std::move(last_owner), go = main_let_go.get_future().share(),
+                 &released](auto r) mutable {
+                    EXPECT_TRUE(r);
+                    go.wait();
+                    owner.reset();  // the last reference, on the store's thread
+                    released.set_value();
+                });
+    store->save(make("s", "d", "second"), [&later](auto r) {
+        EXPECT_TRUE(r) << "queued before the store was released, it still runs";
+        later.set_value();
+    });
+    store.reset();  // the callback's copy is the last owner now
+    main_let_go.set_value();
+    EXPECT_EQ(released.get_future().wait_for(10s), std::future_status::ready);
+    EXPECT_EQ(later.get_future().wait_for(10s), std::future_status::ready);
+    // Both saves are in the database.
+    auto reopened = open_or_fail(path);
+    ASSERT_TRUE(reopened);
+    auto all = reopened->list_sync({.limit = 10});
+    ASSERT_TRUE(all);
+    EXPECT_EQ(all->size(), 2u);
+}
+
 TEST(BookmarkStore, ConcurrentSavesGetDistinctIdsAndAllArePresent) {
     TempDir dir;
     auto store = open_or_fail(dir.file("b.db"));
