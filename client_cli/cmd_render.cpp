@@ -24,7 +24,8 @@ int render_main(int argc, char** argv) {
     opts.add_options()("help,h", "show this help")(
         "out,o", po::value(&out)->required(),
         "output file: .png, .jpg, .tif or .exr (the extension picks the format; a frame in that "
-        "encoding is written as sent, others through OpenImageIO)")(
+        "encoding is written as sent, others decoded and written; .tif and .exr through "
+        "OpenImageIO, loaded then)")(
         "encoding", po::value(&encoding),
         "png or jpeg: the frame's encoding (default: the --level's, else jpeg for a .jpg file "
         "and png for the others)")("quality", po::value(&quality)->default_value(quality),

@@ -1,17 +1,19 @@
 #include "frame_output.hpp"
 
+#include <dlfcn.h>
 #include <fmt/format.h>
-
-#include <OpenImageIO/imageio.h>
 
 #include <algorithm>
 #include <cctype>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <limits>
+#include <vector>
 
 #include "core/encoder.hpp"
+#include "oiio_module.hpp"
 
 namespace tc::cli {
 
@@ -111,6 +113,69 @@ std::expected<void, std::string> make_parent(const std::string& path) {
     return {};
 }
 
+struct OiioModule {
+    tc_oiio_write_fn write = nullptr;
+    tc_oiio_read_fn read = nullptr;
+    tc_oiio_free_fn free = nullptr;
+};
+
+/// libtensorcast_oiio.so, loaded on first use: from $TENSORCAST_OIIO_MODULE, else beside the
+/// executable, else where the build put it.
+std::expected<const OiioModule*, std::string> oiio_module() {
+    static const std::expected<OiioModule, std::string> loaded =
+        []() -> std::expected<OiioModule, std::string> {
+        std::vector<std::string> candidates;
+        if (const char* env = std::getenv("TENSORCAST_OIIO_MODULE"); env && *env)
+            candidates.emplace_back(env);
+        std::error_code ec;
+        const auto exe = std::filesystem::read_symlink("/proc/self/exe", ec);
+        if (!ec)
+            candidates.push_back((exe.parent_path() / "libtensorcast_oiio.so").string());
+#ifdef TENSORCAST_OIIO_MODULE_BUILD_PATH
+        candidates.emplace_back(TENSORCAST_OIIO_MODULE_BUILD_PATH);
+#endif
+        std::string tried;
+        for (const std::string& c : candidates) {
+            if (void* h = dlopen(c.c_str(), RTLD_NOW | RTLD_LOCAL)) {
+                OiioModule m;
+                m.write = reinterpret_cast<tc_oiio_write_fn>(dlsym(h, TC_OIIO_WRITE));
+                m.read = reinterpret_cast<tc_oiio_read_fn>(dlsym(h, TC_OIIO_READ));
+                m.free = reinterpret_cast<tc_oiio_free_fn>(dlsym(h, TC_OIIO_FREE));
+                if (m.write && m.read && m.free)
+                    return m;  // kept loaded for the process
+                tried += fmt::format("\n  {}: not the tensorcast OpenImageIO module", c);
+                dlclose(h);
+                continue;
+            }
+            const char* why = dlerror();
+            tried += fmt::format("\n  {}: {}", c, why ? why : "cannot be loaded");
+        }
+        return std::unexpected(fmt::format(
+            "TIFF and OpenEXR files need OpenImageIO, through libtensorcast_oiio.so (built with "
+            "tensorcast; TENSORCAST_OIIO_MODULE names it), which could not be loaded:{}",
+            tried));
+    }();
+    if (!loaded)
+        return std::unexpected(loaded.error());
+    return &*loaded;
+}
+
+bool is_png_or_jpeg(std::span<const std::uint8_t> b) {
+    return (b.size() >= 8 && b[0] == 0x89 && b[1] == 'P' && b[2] == 'N' && b[3] == 'G') ||
+           (b.size() >= 3 && b[0] == 0xFF && b[1] == 0xD8 && b[2] == 0xFF);
+}
+
+std::expected<void, std::string> write_bytes(std::span<const std::uint8_t> bytes,
+                                             const std::string& path) {
+    std::ofstream f(path, std::ios::binary);
+    f.write(reinterpret_cast<const char*>(bytes.data()),
+            static_cast<std::streamsize>(bytes.size()));
+    f.close();
+    if (!f)
+        return std::unexpected(fmt::format("cannot write {}", path));
+    return {};
+}
+
 }  // namespace
 
 std::expected<void, std::string> write_image(const Image& image, const std::string& path) {
@@ -119,10 +184,25 @@ std::expected<void, std::string> write_image(const Image& image, const std::stri
         return std::unexpected(format.error());
     if (auto ok = make_parent(path); !ok)
         return ok;
+    if (*format == FileFormat::png || *format == FileFormat::jpeg) {
+        // tensorcast_codecs: PNG lossless (RGB when opaque), JPEG at quality 95, full chroma.
+        EncodeOptions o;
+        o.encoding =
+            *format == FileFormat::png ? protocol::Encoding::png : protocol::Encoding::jpeg;
+        o.jpeg_quality = 95;
+        o.png_level = 6;
+        auto bytes = encode_image(image, o);
+        if (!bytes)
+            return std::unexpected(fmt::format("cannot write {}: {}", path, bytes.error()));
+        return write_bytes(*bytes, path);
+    }
+    auto oiio = oiio_module();
+    if (!oiio)
+        return std::unexpected(fmt::format("cannot write {}: {}", path, oiio.error()));
     bool opaque = true;
     for (std::size_t p = 3; p < image.rgba.size() && opaque; p += 4)
         opaque = image.rgba[p] == 255;
-    const int channels = (*format == FileFormat::jpeg || opaque) ? 3 : 4;
+    const int channels = opaque ? 3 : 4;
     std::vector<std::uint8_t> pixels;
     const std::uint8_t* data = image.rgba.data();
     if (channels == 3) {
@@ -134,24 +214,10 @@ std::expected<void, std::string> write_image(const Image& image, const std::stri
         }
         data = pixels.data();
     }
-    auto out = OIIO::ImageOutput::create(path);
-    if (!out)
-        return std::unexpected(fmt::format("cannot write {}: {}", path, OIIO::geterror()));
-    OIIO::ImageSpec spec(image.width, image.height, channels,
-                         *format == FileFormat::exr ? OIIO::TypeDesc::HALF : OIIO::TypeDesc::UINT8);
-    if (channels == 4) {
-        spec.alpha_channel = 3;
-        spec.attribute("oiio:UnassociatedAlpha", 1);
-    }
-    if (*format == FileFormat::jpeg)
-        spec.attribute("Compression", "jpeg:95");
-    if (*format == FileFormat::exr) {
-        // 8-bit sRGB-encoded levels stored as 0..1 values (not linearised).
-        spec.attribute("oiio:ColorSpace", "sRGB");
-    }
-    if (!out->open(path, spec) || !out->write_image(OIIO::TypeDesc::UINT8, data) || !out->close()) {
-        return std::unexpected(fmt::format("cannot write {}: {}", path, out->geterror()));
-    }
+    char error[512] = {};
+    if ((*oiio)->write(data, image.width, image.height, channels,
+                       *format == FileFormat::exr ? 1 : 0, path.c_str(), error, sizeof error) != 0)
+        return std::unexpected(std::string(error));
     return {};
 }
 
@@ -170,40 +236,34 @@ std::expected<void, std::string> save_frame(std::span<const std::uint8_t> payloa
     }
     if (auto ok = make_parent(path); !ok)
         return ok;
-    std::ofstream f(path, std::ios::binary);
-    f.write(reinterpret_cast<const char*>(payload.data()),
-            static_cast<std::streamsize>(payload.size()));
-    f.close();
-    if (!f)
-        return std::unexpected(fmt::format("cannot write {}", path));
-    return {};
+    return write_bytes(payload, path);  // as it arrived
 }
 
 std::expected<Image, std::string> read_image(const std::string& path) {
-    auto in = OIIO::ImageInput::open(path);
-    if (!in)
-        return std::unexpected(fmt::format("cannot read {}: {}", path, OIIO::geterror()));
-    const OIIO::ImageSpec& spec = in->spec();
-    if (spec.nchannels < 1)
-        return std::unexpected(fmt::format("{}: no channels", path));
-    Image img;
-    img.width = spec.width;
-    img.height = spec.height;
-    const int nc = std::min(spec.nchannels, 4);
-    std::vector<std::uint8_t> raw(static_cast<std::size_t>(spec.width) * spec.height * nc);
-    if (!in->read_image(0, 0, 0, nc, OIIO::TypeDesc::UINT8, raw.data()))
-        return std::unexpected(fmt::format("cannot read {}: {}", path, in->geterror()));
-    img.rgba.assign(static_cast<std::size_t>(spec.width) * spec.height * 4, 255);
-    for (std::size_t p = 0, q = 0; q < raw.size(); p += 4, q += static_cast<std::size_t>(nc)) {
-        if (nc < 3) {
-            img.rgba[p] = img.rgba[p + 1] = img.rgba[p + 2] = raw[q];
-            if (nc == 2)
-                img.rgba[p + 3] = raw[q + 1];
-        } else {
-            for (int c = 0; c < nc; ++c)
-                img.rgba[p + static_cast<std::size_t>(c)] = raw[q + static_cast<std::size_t>(c)];
-        }
+    std::ifstream f(path, std::ios::binary);
+    if (!f)
+        return std::unexpected(fmt::format("cannot read {}", path));
+    std::vector<std::uint8_t> head(8);
+    f.read(reinterpret_cast<char*>(head.data()), static_cast<std::streamsize>(head.size()));
+    head.resize(static_cast<std::size_t>(f.gcount()));
+    if (is_png_or_jpeg(head)) {
+        std::vector<std::uint8_t> bytes = head;
+        bytes.insert(bytes.end(), std::istreambuf_iterator<char>(f), {});
+        auto img = decode_image(bytes);
+        if (!img)
+            return std::unexpected(fmt::format("cannot read {}: {}", path, img.error()));
+        return img;
     }
+    auto oiio = oiio_module();
+    if (!oiio)
+        return std::unexpected(fmt::format("cannot read {}: {}", path, oiio.error()));
+    unsigned char* rgba = nullptr;
+    Image img;
+    char error[512] = {};
+    if ((*oiio)->read(path.c_str(), &rgba, &img.width, &img.height, error, sizeof error) != 0)
+        return std::unexpected(std::string(error));
+    img.rgba.assign(rgba, rgba + static_cast<std::size_t>(img.width) * img.height * 4);
+    (*oiio)->free(rgba);
     return img;
 }
 

@@ -1,7 +1,8 @@
 #pragma once
-// Frames to files: numbered names for sequences, saving in the format the extension names
-// (PNG, JPEG, TIFF, OpenEXR through OpenImageIO), and image statistics and comparisons for the
-// script's expectations.
+// Frames to files: numbered names for sequences, saving in the format the extension names (PNG
+// and JPEG through tensorcast_codecs, TIFF and OpenEXR through OpenImageIO in a module loaded on
+// first use: oiio_module.hpp), and image statistics and comparisons for the script's
+// expectations.
 
 #include <array>
 #include <cstdint>
@@ -27,12 +28,14 @@ std::expected<FileFormat, std::string> format_for_path(const std::string& path);
 std::string_view to_string(FileFormat f);
 
 /// Writes an encoded frame payload to `path`: as sent when the file's format is the payload's
-/// encoding, else decoded and written through OpenImageIO. Creates missing parent folders.
+/// encoding, else decoded and written as write_image does. Creates missing parent folders.
 std::expected<void, std::string> save_frame(std::span<const std::uint8_t> payload,
                                             protocol::Encoding encoding, const std::string& path);
-/// Writes a decoded image (RGB when every alpha is 255, else RGBA; JPEG always RGB, quality 95).
+/// Writes a decoded image (RGB when every alpha is 255, else RGBA; JPEG always RGB, quality 95,
+/// 4:4:4). TIFF and OpenEXR need the OpenImageIO module (an error names where it was looked for).
 std::expected<void, std::string> write_image(const Image& image, const std::string& path);
-/// Reads an image file of any format OpenImageIO reads, as 8-bit RGBA.
+/// Reads an image file as 8-bit RGBA: PNG and JPEG directly, any other format OpenImageIO reads
+/// through the module.
 std::expected<Image, std::string> read_image(const std::string& path);
 
 struct ImageStats {

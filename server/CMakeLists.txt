@@ -4,19 +4,26 @@ pkg_check_modules(TurboJPEG REQUIRED IMPORTED_TARGET GLOBAL libturbojpeg)
 pkg_check_modules(LibDeflate REQUIRED IMPORTED_TARGET GLOBAL libdeflate)
 
 # tensorcast_core: everything without GL or networking (tests link it under the sanitizers).
+# tensorcast_codecs: the frame encoders and decoders (TurboJPEG, the PNG writer over libdeflate,
+# libpng to decode), the one part of the server's core that the client needs: no OpenImageIO.
+find_package(PNG REQUIRED)
+add_library(tensorcast_codecs STATIC core/encoder.cpp core/jpeg_turbo.cpp core/png_writer.cpp)
+target_include_directories(tensorcast_codecs PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
+target_link_libraries(tensorcast_codecs
+    PUBLIC tensorcast_protocol Threads::Threads
+    PRIVATE PkgConfig::TurboJPEG PkgConfig::LibDeflate ZLIB::ZLIB PNG::PNG)
+
 add_library(tensorcast_core STATIC
     core/camera.cpp
     core/cpu_raycast.cpp
     core/datasets.cpp
     core/dti_fit.cpp
-    core/encoder.cpp
-    core/jpeg_turbo.cpp
+    core/image_files.cpp
     core/log.cpp
     core/nifti_io.cpp
     core/nrrd_io.cpp
     core/occupancy.cpp
     core/phantom.cpp
-    core/png_writer.cpp
     core/shader_source.cpp
     core/volume.cpp
     core/volume_file.cpp
@@ -30,9 +37,8 @@ if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
 endif()
 target_include_directories(tensorcast_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_core
-    PUBLIC tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
-    PRIVATE PkgConfig::OpenImageIO PkgConfig::TurboJPEG PkgConfig::LibDeflate ZLIB::ZLIB
-            tensorcast_nifti tensorcast_teem)
+    PUBLIC tensorcast_codecs tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
+    PRIVATE PkgConfig::OpenImageIO ZLIB::ZLIB tensorcast_nifti tensorcast_teem)
 
 # tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL), with
 # tokens and roles (auth), Prometheus metrics and rate limits.

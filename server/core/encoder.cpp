@@ -5,8 +5,10 @@
 
 #include <algorithm>
 
-#include <OpenImageIO/filesystem.h>
-#include <OpenImageIO/imageio.h>
+#include <png.h>
+#include <turbojpeg.h>
+
+#include <memory>
 
 namespace tc {
 
@@ -15,43 +17,6 @@ namespace {
 // Chosen by tests/bench/encode_bench (tests/bench/results/encode.txt).
 constexpr png::Filter kPngFilter = png::Filter::average;
 constexpr int kAutoPngThreads = 1;
-
-std::expected<std::vector<std::uint8_t>, std::string> encode_oiio(const Image& image,
-                                                                  const EncodeOptions& options) {
-    const bool jpeg = options.encoding == protocol::Encoding::jpeg;
-    const char* fake_name = jpeg ? "frame.jpg" : "frame.png";
-    std::vector<unsigned char> bytes;
-    OIIO::Filesystem::IOVecOutput proxy(bytes);
-    auto out = OIIO::ImageOutput::create(fake_name, &proxy);
-    if (!out) {
-        return std::unexpected(
-            fmt::format("encode: no {} writer: {}", fake_name, OIIO::geterror()));
-    }
-    // JPEG has no alpha: send RGB, the alpha of a frame is always opaque over the background.
-    const int channels = jpeg ? 3 : 4;
-    OIIO::ImageSpec spec(image.width, image.height, channels, OIIO::TypeDesc::UINT8);
-    // Our pixels have straight alpha: OpenImageIO must not un-premultiply them.
-    spec.attribute("oiio:UnassociatedAlpha", 1);
-    if (jpeg) {
-        spec.attribute("Compression", fmt::format("jpeg:{}", options.jpeg_quality));
-        spec.attribute("jpeg:subsampling",
-                       options.subsampling == Subsampling::s420 ? "4:2:0" : "4:4:4");
-    } else {
-        spec.attribute("png:compressionLevel", options.png_level);
-    }
-    if (!out->open(fake_name, spec)) {
-        return std::unexpected(fmt::format("encode: {}", out->geterror()));
-    }
-    const OIIO::stride_t xstride = 4;  // read RGB out of RGBA for JPEG
-    if (!out->write_image(OIIO::TypeDesc::UINT8, image.rgba.data(), xstride,
-                          static_cast<OIIO::stride_t>(image.width) * 4)) {
-        return std::unexpected(fmt::format("encode: {}", out->geterror()));
-    }
-    if (!out->close()) {
-        return std::unexpected(fmt::format("encode: {}", out->geterror()));
-    }
-    return std::vector<std::uint8_t>(bytes.begin(), bytes.end());
-}
 
 }  // namespace
 
@@ -65,8 +30,7 @@ png::Params png_params(const EncodeOptions& options) {
     return p;
 }
 
-std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
-                                                                   const EncodeOptions& options) {
+std::expected<void, std::string> check_encode(const Image& image, const EncodeOptions& options) {
     if (image.width <= 0 || image.height <= 0 ||
         image.rgba.size() != static_cast<std::size_t>(image.width) * image.height * 4) {
         return std::unexpected("encode: image is empty or its size is inconsistent");
@@ -81,57 +45,66 @@ std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& 
     if (!jpeg && options.png_threads < 0)
         return std::unexpected(
             fmt::format("encode: PNG threads {} is negative", options.png_threads));
+    return {};
+}
+
+std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
+                                                                   const EncodeOptions& options) {
+    if (auto ok = check_encode(image, options); !ok)
+        return std::unexpected(ok.error());
+    const bool jpeg = options.encoding == protocol::Encoding::jpeg;
     if (options.backend == EncoderBackend::oiio)
-        return encode_oiio(image, options);
+        return std::unexpected("encode: the OpenImageIO backend is encode_any's (tensorcast_core)");
     if (jpeg)
         return turbo::encode_jpeg(image, options.jpeg_quality, options.subsampling);
     return png::encode(image, png_params(options));
 }
 
 std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes) {
-    OIIO::Filesystem::IOMemReader proxy(bytes.data(), bytes.size());
-    const bool png = bytes.size() >= 8 && bytes[0] == 0x89 && bytes[1] == 'P';
-    const char* fake_name = png ? "frame.png" : "frame.jpg";
-    // Create the reader for the known format (never probe others on an in-memory proxy),
-    // then open it with the proxy and keep straight alpha as stored.
-    auto in = OIIO::ImageInput::create(png ? "png" : "jpeg");
-    if (!in) {
-        return std::unexpected(fmt::format("decode: {}", OIIO::geterror()));
+    if (bytes.size() >= 8 && png_sig_cmp(bytes.data(), 0, 8) == 0) {
+        png_image png{};
+        png.version = PNG_IMAGE_VERSION;
+        if (!png_image_begin_read_from_memory(&png, bytes.data(), bytes.size()))
+            return std::unexpected(fmt::format("decode: PNG: {}", png.message));
+        // 8-bit sRGB RGBA: straight alpha (the simplified API premultiplies only linear output).
+        png.format = PNG_FORMAT_RGBA;
+        Image img;
+        img.width = static_cast<int>(png.width);
+        img.height = static_cast<int>(png.height);
+        if (png.width == 0 || png.height == 0 || png.width > 1u << 15 || png.height > 1u << 15) {
+            png_image_free(&png);
+            return std::unexpected(
+                fmt::format("decode: PNG of {}x{} pixels is refused", png.width, png.height));
+        }
+        img.rgba.resize(PNG_IMAGE_SIZE(png));
+        if (!png_image_finish_read(&png, nullptr, img.rgba.data(), 0, nullptr)) {
+            const std::string message = png.message;
+            png_image_free(&png);
+            return std::unexpected(fmt::format("decode: PNG: {}", message));
+        }
+        return img;
     }
-    OIIO::ImageSpec config;
-    config.attribute("oiio:UnassociatedAlpha", 1);
-    OIIO::Filesystem::IOProxy* proxy_ptr = &proxy;  // a PTR attribute copies the pointer value
-    config.attribute("oiio:ioproxy", OIIO::TypeDesc::PTR, &proxy_ptr);
-    OIIO::ImageSpec opened;
-    if (!in->open(fake_name, opened, config)) {
-        return std::unexpected(fmt::format("decode: {}", in->geterror()));
-    }
-    const OIIO::ImageSpec& spec = in->spec();
-    if (spec.nchannels < 3 || spec.nchannels > 4) {
-        return std::unexpected(fmt::format("decode: {} channels", spec.nchannels));
-    }
+    if (bytes.size() < 3 || bytes[0] != 0xFF || bytes[1] != 0xD8 || bytes[2] != 0xFF)
+        return std::unexpected("decode: neither PNG nor JPEG");
+    const std::unique_ptr<void, int (*)(tjhandle)> tj(tjInitDecompress(), tjDestroy);
+    if (!tj)
+        return std::unexpected(fmt::format("decode: JPEG: {}", tjGetErrorStr2(nullptr)));
+    int width = 0, height = 0, subsampling = 0, colourspace = 0;
+    if (tjDecompressHeader3(tj.get(), bytes.data(), static_cast<unsigned long>(bytes.size()),
+                            &width, &height, &subsampling, &colourspace) != 0)
+        return std::unexpected(fmt::format("decode: JPEG: {}", tjGetErrorStr2(tj.get())));
+    if (width <= 0 || height <= 0 || width > 1 << 15 || height > 1 << 15)
+        return std::unexpected(
+            fmt::format("decode: JPEG of {}x{} pixels is refused", width, height));
     Image img;
-    img.width = spec.width;
-    img.height = spec.height;
-    img.rgba.assign(static_cast<std::size_t>(spec.width) * spec.height * 4, 255);
-    if (!in->read_image(0, 0, 0, spec.nchannels, OIIO::TypeDesc::UINT8, img.rgba.data(), 4)) {
-        return std::unexpected(fmt::format("decode: {}", in->geterror()));
-    }
+    img.width = width;
+    img.height = height;
+    img.rgba.resize(static_cast<std::size_t>(width) * static_cast<std::size_t>(height) * 4);
+    // TJPF_RGBA: the alpha bytes are 255.
+    if (tjDecompress2(tj.get(), bytes.data(), static_cast<unsigned long>(bytes.size()),
+                      img.rgba.data(), width, 0, height, TJPF_RGBA, TJFLAG_ACCURATEDCT) != 0)
+        return std::unexpected(fmt::format("decode: JPEG: {}", tjGetErrorStr2(tj.get())));
     return img;
-}
-
-std::expected<void, std::string> write_image_file(const Image& image, const std::string& path) {
-    auto out = OIIO::ImageOutput::create(path);
-    if (!out) {
-        return std::unexpected(fmt::format("cannot write {}: {}", path, OIIO::geterror()));
-    }
-    OIIO::ImageSpec spec(image.width, image.height, 4, OIIO::TypeDesc::UINT8);
-    spec.attribute("oiio:UnassociatedAlpha", 1);
-    if (!out->open(path, spec) || !out->write_image(OIIO::TypeDesc::UINT8, image.rgba.data()) ||
-        !out->close()) {
-        return std::unexpected(fmt::format("cannot write {}: {}", path, out->geterror()));
-    }
-    return {};
 }
 
 }  // namespace tc

@@ -1,7 +1,9 @@
 #pragma once
-// In-memory frame encoding: JPEG through libjpeg-turbo (TurboJPEG) and PNG through the project's
-// own PNG writer (core/png_writer.hpp) by default, OpenImageIO on request (EncoderBackend::oiio)
-// for comparison. Files are written through OpenImageIO. Every function is thread-safe.
+// In-memory frame encoding and decoding (library tensorcast_codecs, which the client links
+// too): JPEG through libjpeg-turbo (TurboJPEG), PNG through the project's own PNG writer
+// (core/png_writer.hpp) and libpng to decode. No OpenImageIO here: its encoders, for
+// comparison (EncoderBackend::oiio), and image files are in core/image_files.hpp
+// (tensorcast_core). Every function is thread-safe.
 
 #include <cstdint>
 #include <expected>
@@ -19,7 +21,8 @@ namespace tc {
 /// (4:4:4); 4:2:0 (chroma at half resolution both ways) is an explicit, lossy-in-colour choice.
 enum class Subsampling { s444, s420 };
 
-/// fast: TurboJPEG for JPEG, core/png_writer for PNG. oiio: OpenImageIO (libjpeg / libpng).
+/// fast: TurboJPEG for JPEG, core/png_writer for PNG. oiio: OpenImageIO (libjpeg / libpng),
+/// through encode_any (core/image_files.hpp) only.
 enum class EncoderBackend { fast, oiio };
 
 struct EncodeOptions {
@@ -42,17 +45,19 @@ struct EncodeOptions {
 };
 
 /// Encodes an RGBA frame. JPEG drops alpha (frames are opaque). PNG is lossless: RGB when every
-/// alpha is 255 (decoders give alpha 255 back), RGBA with straight alpha otherwise.
+/// alpha is 255 (decoders give alpha 255 back), RGBA with straight alpha otherwise. The fast
+/// backend only (EncoderBackend::oiio is an error here: encode_any has it).
 std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& image,
                                                                    const EncodeOptions& options);
+
+/// What encode_image refuses: an empty or inconsistent image, options out of range.
+std::expected<void, std::string> check_encode(const Image& image, const EncodeOptions& options);
 
 /// The PNG writer's parameters that encode_image uses for `options` (fast backend).
 png::Params png_params(const EncodeOptions& options);
 
-/// Decodes PNG or JPEG bytes into RGBA (alpha 255 when the file has none).
+/// Decodes PNG (libpng) or JPEG (TurboJPEG) bytes into RGBA with straight alpha (255 when the
+/// file has none).
 std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes);
-
-/// Writes an image file; the format follows the extension (OpenImageIO).
-std::expected<void, std::string> write_image_file(const Image& image, const std::string& path);
 
 }  // namespace tc

@@ -39,6 +39,7 @@
 
 #include "core/datasets.hpp"
 #include "core/encoder.hpp"
+#include "core/image_files.hpp"
 #include "core/png_writer.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/renderer.hpp"
@@ -296,9 +297,9 @@ bool oiio_default_is_level6(const tc::Image& img) {
     if (!out || !out->open("frame.png", spec) ||
         !out->write_image(OIIO::TypeDesc::UINT8, img.rgba.data()) || !out->close())
         return false;
-    auto six = tc::encode_image(img, {.encoding = tc::protocol::Encoding::png,
-                                      .backend = tc::EncoderBackend::oiio,
-                                      .png_level = 6});
+    auto six = tc::encode_any(img, {.encoding = tc::protocol::Encoding::png,
+                                    .backend = tc::EncoderBackend::oiio,
+                                    .png_level = 6});
     return six && Bytes(bytes.begin(), bytes.end()) == *six;
 }
 
@@ -314,7 +315,7 @@ struct Candidate {
 };
 
 std::expected<Bytes, std::string> via_encode_image(const tc::Image& img, tc::EncodeOptions o) {
-    return tc::encode_image(img, o);
+    return tc::encode_any(img, o);
 }
 
 std::string writer_name(const tc::png::Params& p) {

@@ -1,4 +1,5 @@
 #include "core/encoder.hpp"
+#include "core/image_files.hpp"
 
 #include <fmt/format.h>
 #include <gtest/gtest.h>
@@ -158,7 +159,7 @@ TEST(Encoder, PngEncodeImageLevelsAndThreads) {
     EXPECT_EQ(png_colour_type(*bytes), 6);
     expect_png_round_trip(img, *bytes, "one translucent pixel");
     auto oiio =
-        encode_image(img, {.encoding = protocol::Encoding::png, .backend = EncoderBackend::oiio});
+        encode_any(img, {.encoding = protocol::Encoding::png, .backend = EncoderBackend::oiio});
     ASSERT_TRUE(oiio) << oiio.error();
     expect_png_round_trip(img, *oiio, "oiio backend");
 }
@@ -192,10 +193,10 @@ TEST(Encoder, JpegBackendsAndSubsampling) {
                           Case{EncoderBackend::fast, Subsampling::s420, 2.0, 8},
                           Case{EncoderBackend::oiio, Subsampling::s444, 1.5, 6},
                           Case{EncoderBackend::oiio, Subsampling::s420, 2.0, 8}}) {
-        auto bytes = encode_image(img, {.encoding = protocol::Encoding::jpeg,
-                                        .jpeg_quality = 95,
-                                        .subsampling = c.sub,
-                                        .backend = c.backend});
+        auto bytes = encode_any(img, {.encoding = protocol::Encoding::jpeg,
+                                      .jpeg_quality = 95,
+                                      .subsampling = c.sub,
+                                      .backend = c.backend});
         ASSERT_TRUE(bytes) << bytes.error();
         auto back = decode_image(*bytes);
         ASSERT_TRUE(back) << back.error();
@@ -277,15 +278,15 @@ TEST(Encoder, RejectsInconsistentImagesAndGarbage) {
     for (auto enc : {protocol::Encoding::png, protocol::Encoding::jpeg}) {
         for (auto backend : {EncoderBackend::fast, EncoderBackend::oiio}) {
             const EncodeOptions o{.encoding = enc, .jpeg_quality = 90, .backend = backend};
-            EXPECT_FALSE(encode_image(Image{}, o));  // empty
+            EXPECT_FALSE(encode_any(Image{}, o));  // empty
             Image wrong = gradient(8, 8);
             wrong.height = 9;  // the pixels of 8x8
-            EXPECT_FALSE(encode_image(wrong, o));
+            EXPECT_FALSE(encode_any(wrong, o));
             Image negative;
             negative.width = -2;
             negative.height = -2;
             negative.rgba.resize(16);
-            EXPECT_FALSE(encode_image(negative, o));
+            EXPECT_FALSE(encode_any(negative, o));
         }
     }
     const Image ok = gradient(8, 8);
