@@ -39,6 +39,7 @@ add_executable(tensorcast
     cmd_script.cpp
     frame_window.cpp
     scene_flags.cpp
+    stream_view.cpp
     terminal.cpp)
 target_link_libraries(tensorcast PRIVATE tensorcast_client tensorcast_cli_core Boost::program_options)
 # Only the libraries the client calls are loaded at start (Debian's linker keeps every one named).

@@ -26,6 +26,7 @@
 #include "spacemouse.hpp"
 #include "spacemouse_usb.hpp"
 #include "stats.hpp"
+#include "stream_view.hpp"
 #include "terminal.hpp"
 
 namespace tc::cli {
@@ -63,14 +64,14 @@ class Driver final : public DriveControl {
   public:
     Driver(Connection& c, DriveScene scene, const DriveOptions& o, std::uint64_t first_seq,
            bool log_lines)
-        : conn_(c), scene_(std::move(scene)), opt_(o), seq_(first_seq), log_lines_(log_lines) {}
+        : view_(c, first_seq, o.max_rate, log_lines), scene_(std::move(scene)), opt_(o) {}
 
     // ---- DriveControl ----
     const protocol::Camera& camera() const override { return scene_.camera(); }
     void apply_camera(const protocol::Camera& camera) override {
         if (!may_drive())
             return;
-        pending_.merge_patch(scene_.set_camera(camera));
+        view_.change(scene_.set_camera(camera));
     }
     void apply(Action a) override {
         if (session_action(a))
@@ -104,23 +105,23 @@ class Driver final : public DriveControl {
             default: {
                 auto patch = scene_.apply(a);
                 if (!patch.is_null())
-                    pending_.merge_patch(patch);
+                    view_.change(patch);
             }
         }
-        if (log_lines_) {
+        if (view_.log_lines()) {
             const auto& e = scene_.camera().eye;
             log(fmt::format("action {}: {}; eye [{:.1f}, {:.1f}, {:.1f}] | {}", to_string(a),
                             describe(a), e.x, e.y, e.z, scene_.describe()));
         }
     }
-    bool caught_up() const override { return pending_.is_null() && tracker_.pending() == 0; }
+    bool caught_up() const override { return view_.caught_up(); }
 
     // ---- review sessions (--share) ----
     /// The session is created: from now on the frames are its shared frames. The first update
     /// is part of the session's scene, whose frames show state seq 0 until the next one.
     void start_session(const json& session) {
         session_.emplace(session);
-        tracker_ = LatencyTracker{};
+        view_.reset_latency();
         if (scene_.lossless())
             stream_changed_ = true;  // as view {lossless}
     }
@@ -143,65 +144,38 @@ class Driver final : public DriveControl {
     /// A SpaceMouse button asked for a snapshot: a lossless render of the view, saved.
     void request_snapshot() {
         snapshot_seq_ = ++ctl_seq_;
-        outbox_.push_back({{"type", "render"}, {"level", "lossless"}, {"seq", snapshot_seq_}});
+        view_.queue({{"type", "render"}, {"level", "lossless"}, {"seq", snapshot_seq_}});
     }
 
     // ---- the loop's side ----
     bool quit_requested() const { return quit_; }
     /// An update sent by the caller (the first one).
-    void sent(std::uint64_t seq, Clock::time_point t) { tracker_.sent(seq, t); }
+    void sent(std::uint64_t seq, Clock::time_point t) { view_.sent(seq, t); }
     void set_viewport(int w, int h) {
-        pending_.merge_patch(
-            {{"viewport",
-              {{"width", std::clamp(w, 1, 4096)}, {"height", std::clamp(h, 1, 4096)}}}});
+        view_.change({{"viewport",
+                       {{"width", std::clamp(w, 1, 4096)}, {"height", std::clamp(h, 1, 4096)}}}});
     }
     /// The last frame shows the newest state at its final quality.
     bool settled() const {
-        if (!caught_up() || !last_)
+        const auto& last = view_.last();
+        if (!caught_up() || !last)
             return false;
         const auto want = scene_.lossless() ? protocol::Level::lossless : protocol::Level::full;
-        return last_->level == want && last_->state_seq >= tracker_.last_sent();
+        return last->level == want && last->state_seq >= view_.tracker().last_sent();
     }
     /// Sends what changed (at most one update per 1/max_rate s).
     std::expected<void, Failure> flush(Clock::time_point now) {
-        for (const auto& m : outbox_) {
-            if (auto ok = conn_.send(m); !ok)
-                return ok;
-        }
-        outbox_.clear();
         if (stream_changed_) {
             stream_changed_ = false;
             // In a session the stream is the session's: lossless is a view setting.
-            const json m =
+            view_.queue(
                 session_
                     ? json{{"type", "view"}, {"lossless", scene_.lossless()}}
-                    : json{{"type", "stream"}, {"enabled", true}, {"lossless", scene_.lossless()}};
-            if (auto ok = conn_.send(m); !ok)
-                return ok;
+                    : json{{"type", "stream"}, {"enabled", true}, {"lossless", scene_.lossless()}});
         }
-        if (pending_.is_null())
-            return {};
-        const auto interval = std::chrono::duration<double>(1.0 / opt_.max_rate);
-        if (last_update_ && now - *last_update_ < interval)
-            return {};
         // Above every seq the session has shown, so that frames of another driver's updates
         // (before the floor came back) never count as showing ours.
-        if (session_)
-            seq_ = std::max(seq_, session_->state_seq());
-        ++seq_;
-        tracker_.sent(seq_, Clock::now());  // before the send: the server may read it at once
-        if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
-            return ok;
-        if (log_lines_) {
-            std::string what;
-            for (const auto& [k, v] : pending_.items())
-                what += (what.empty() ? "" : ", ") + k;
-            log(fmt::format("update seq {}: {}", seq_, what));
-        }
-        ++updates_;
-        last_update_ = now;
-        pending_ = nullptr;
-        return {};
+        return view_.flush(now, session_ ? session_->state_seq() : 0);
     }
     /// One frame: acknowledge, measure, show or save, status.
     std::expected<void, Failure> frame(const client::Message& m, FrameWindow* window) {
@@ -210,10 +184,7 @@ class Driver final : public DriveControl {
         if (!f)
             return std::unexpected(f.error());
         const auto& h = f->header;
-        if (h.streamed) {
-            if (auto ok = conn_.send({{"type", "ack"}, {"frame", h.frame_number}}); !ok)
-                return ok;
-        } else if (snapshot_seq_ != 0 && h.request_seq == snapshot_seq_) {
+        if (!h.streamed && snapshot_seq_ != 0 && h.request_seq == snapshot_seq_) {
             snapshot_seq_ = 0;
             const std::string dir = opt_.out_dir.empty() ? "." : opt_.out_dir;
             const std::string path =
@@ -225,36 +196,21 @@ class Driver final : public DriveControl {
                 true);
             return {};
         }
-        std::optional<double> latency;  // of the newest update this frame shows first
-        for (double ms : tracker_.frame(h.state_seq, now))
-            latency = last_latency_ = ms;
-        rate_.tick(now);
-        last_ = h;
-        ++frames_;
-        levels_[static_cast<int>(h.level) - 1]++;
-        if (window) {
-            if (auto img = decode_image(f->payload))
-                window->show(*img);
-        }
-        std::string saved;
         const bool settled_frame = h.level != protocol::Level::interactive;
-        if (!opt_.out_dir.empty() && (opt_.save == "all" || settled_frame)) {
-            auto path = save_numbered_frame(opt_.out_dir, opt_.pattern, h.frame_number, f->payload,
-                                            h.encoding);
-            if (!path)
-                return std::unexpected(path.error());
-            ++saved_;
-            saved = ", saved " + *path;
-        }
-        if (log_lines_) {
-            log(fmt::format(
-                "frame {}: {} {}x{}, state seq {}, latency {}, fps {:.1f}, server "
-                "{:.1f} ms{}",
-                h.frame_number, describe_quality(h), h.width, h.height, h.state_seq,
-                latency ? fmt::format("{:.1f} ms", *latency) : "-", rate_.rate(now), h.server_ms,
-                (h.shared ? fmt::format(", shared tier {}", protocol::to_string(h.tier))
-                          : std::string()) +
-                    saved));
+        auto shown = view_.frame(*f, now, window, opt_.out_dir, opt_.pattern,
+                                 opt_.save == "all" || settled_frame);
+        if (!shown)
+            return std::unexpected(shown.error());
+        if (view_.log_lines()) {
+            log(
+                fmt::format("frame {}: {} {}x{}, state seq {}, latency {}, fps {:.1f}, server "
+                            "{:.1f} ms{}",
+                            h.frame_number, describe_quality(h), h.width, h.height, h.state_seq,
+                            shown->latency ? fmt::format("{:.1f} ms", *shown->latency) : "-",
+                            view_.fps(now), h.server_ms,
+                            (h.shared ? fmt::format(", shared tier {}", protocol::to_string(h.tier))
+                                      : std::string()) +
+                                shown->saved));
         }
         if (window)
             window->set_title("tensorcast drive - " + status(now, true));
@@ -262,12 +218,12 @@ class Driver final : public DriveControl {
     }
     /// The status line: fps, latency, level, lossy or lossless, and the scene's toggles.
     std::string status(Clock::time_point now, bool brief = false) {
-        std::string s = fmt::format(
-            "fps {:4.1f} | latency {}", rate_.rate(now),
-            last_latency_ ? fmt::format("{:4.0f} ms", *last_latency_) : std::string("   - ms"));
-        if (last_)
-            s +=
-                fmt::format(" | {} | {}x{}", describe_quality(*last_), last_->width, last_->height);
+        std::string s =
+            fmt::format("fps {:4.1f} | latency {}", view_.fps(now),
+                        view_.last_latency() ? fmt::format("{:4.0f} ms", *view_.last_latency())
+                                             : std::string("   - ms"));
+        if (const auto& last = view_.last())
+            s += fmt::format(" | {} | {}x{}", describe_quality(*last), last->width, last->height);
         if (!brief)
             s += " | " + scene_.describe();
         if (session_ && !brief)
@@ -277,21 +233,18 @@ class Driver final : public DriveControl {
     }
     /// One line on standard output when it is not a terminal; `always`: on a terminal too
     /// (on standard error, over the status line).
-    void log(const std::string& line, bool always = false) {
-        if (log_lines_)
-            std::cout << line << "\n" << std::flush;
-        else if (always)
-            std::cerr << "\r\x1b[K" << line << "\n";
-    }
+    void log(const std::string& line, bool always = false) const { view_.log(line, always); }
 
     void summary(std::ostream& os) {
-        const Summary lat = summarize(tracker_.latencies());
+        const Summary lat = summarize(view_.tracker().latencies());
         os << fmt::format(
             "tensorcast drive: {} frames (interactive {}, full {}, lossless {}), {} updates; "
             "latency p50 {:.1f} ms, p95 {:.1f} ms, p99 {:.1f} ms\n",
-            frames_, levels_[0], levels_[1], levels_[2], updates_, lat.p50, lat.p95, lat.p99);
+            view_.frames(), view_.level_count(0), view_.level_count(1), view_.level_count(2),
+            view_.updates(), lat.p50, lat.p95, lat.p99);
         if (!opt_.out_dir.empty())
-            os << fmt::format("tensorcast drive: saved {} frame(s) in {}\n", saved_, opt_.out_dir);
+            os << fmt::format("tensorcast drive: saved {} frame(s) in {}\n", view_.saved(),
+                              opt_.out_dir);
         if (session_)
             os << "tensorcast drive: " << session_->describe() << "\n";
     }
@@ -319,7 +272,7 @@ class Driver final : public DriveControl {
         if (a == Action::save_bookmark) {
             const std::string base = session_->name().empty() ? "bookmark" : session_->name();
             const std::string name = fmt::format("{} {}", base, ++bookmarks_);
-            outbox_.push_back({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
+            view_.queue({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
             log(fmt::format("action save_bookmark: \"{}\"", name), true);
         } else if (a == Action::grant_floor) {
             auto to = session_->oldest_requester();
@@ -327,39 +280,28 @@ class Driver final : public DriveControl {
                 log("action grant_floor: nobody has asked for the floor", true);
                 return true;
             }
-            outbox_.push_back({{"type", "floor"},
-                               {"action", "grant"},
-                               {"participant", *to},
-                               {"seq", ++ctl_seq_}});
+            view_.queue({{"type", "floor"},
+                         {"action", "grant"},
+                         {"participant", *to},
+                         {"seq", ++ctl_seq_}});
             log(fmt::format("action grant_floor: to {}", session_->who(*to)), true);
         } else {
             if (session_->driving()) {
                 log("action take_floor: you hold the floor already", true);
                 return true;
             }
-            outbox_.push_back({{"type", "floor"}, {"action", "take"}, {"seq", ++ctl_seq_}});
+            view_.queue({{"type", "floor"}, {"action", "take"}, {"seq", ++ctl_seq_}});
             log("action take_floor", true);
         }
         return true;
     }
 
-    Connection& conn_;
+    StreamView view_;  // updates, frames, acks, latency, saving, the log
     DriveScene scene_;
     DriveOptions opt_;
-    std::uint64_t seq_;
-    bool log_lines_;
-    json pending_;  // the patch not yet sent (null: none)
     bool stream_changed_ = false;
     bool quit_ = false;
-    std::optional<Clock::time_point> last_update_;
-    LatencyTracker tracker_;
-    RateMeter rate_;
-    std::optional<double> last_latency_;
-    std::optional<protocol::FrameHeader> last_;
-    std::size_t frames_ = 0, updates_ = 0, saved_ = 0;
-    std::size_t levels_[3] = {0, 0, 0};
     std::optional<SessionState> session_;
-    std::vector<json> outbox_;      // control messages for the next flush
     std::uint64_t ctl_seq_ = 1000;  // seqs of control messages (bookmarks, floor, snapshots)
     std::uint64_t snapshot_seq_ = 0;
     int bookmarks_ = 0, snapshots_ = 0;

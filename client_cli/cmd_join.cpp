@@ -23,6 +23,7 @@
 #include "keyboard_input.hpp"
 #include "session_events.hpp"
 #include "stats.hpp"
+#include "stream_view.hpp"
 #include "terminal.hpp"
 
 namespace tc::cli {
@@ -54,7 +55,7 @@ struct JoinOptions {
 class Joiner final : public DriveControl {
   public:
     Joiner(Connection& c, const JoinOptions& o, const json& session, bool log_lines)
-        : conn_(c), opt_(o), session_(session), log_lines_(log_lines), detached_(o.detach) {
+        : view_(c, 0, o.max_rate, log_lines), opt_(o), session_(session), detached_(o.detach) {
         if (session_.camera())
             scene_.emplace(*session_.camera(), opt_.steps);
     }
@@ -67,7 +68,7 @@ class Joiner final : public DriveControl {
     void apply_camera(const protocol::Camera& camera) override {
         if (!may_change(true))
             return;
-        pending_.merge_patch(scene_->set_camera(camera));
+        view_.change(scene_->set_camera(camera));
     }
     void apply(Action a) override {
         switch (a) {
@@ -79,17 +80,17 @@ class Joiner final : public DriveControl {
                 return;
             case Action::toggle_lossless:
                 lossless_ = !lossless_;
-                outbox_.push_back({{"type", "view"}, {"lossless", lossless_}});
+                view_.queue({{"type", "view"}, {"lossless", lossless_}});
                 log(fmt::format("action toggle_lossless: lossless {}", lossless_ ? "on" : "off"),
                     true);
                 return;
             case Action::save_bookmark:
-                save_bookmark(fmt::format("{} {}", conn_.welcome().user, ++bookmarks_));
+                save_bookmark(
+                    fmt::format("{} {}", view_.connection().welcome().user, ++bookmarks_));
                 return;
             case Action::grant_floor:
                 if (auto to = session_.oldest_requester(); to && session_.driving()) {
-                    outbox_.push_back(
-                        {{"type", "floor"}, {"action", "grant"}, {"participant", *to}});
+                    view_.queue({{"type", "floor"}, {"action", "grant"}, {"participant", *to}});
                     log(fmt::format("action grant_floor: to {}", session_.who(*to)), true);
                 } else {
                     log("action grant_floor: you do not hold the floor, or nobody asked for it",
@@ -97,7 +98,7 @@ class Joiner final : public DriveControl {
                 }
                 return;
             case Action::take_floor:
-                outbox_.push_back({{"type", "floor"}, {"action", "take"}});
+                view_.queue({{"type", "floor"}, {"action", "take"}});
                 log("action take_floor (presenters only)", true);
                 return;
             default:
@@ -106,15 +107,15 @@ class Joiner final : public DriveControl {
         if (is_camera_action(a)) {
             if (!may_change(true))
                 return;
-            pending_.merge_patch(scene_->set_camera(scene_->moved(a)));
+            view_.change(scene_->set_camera(scene_->moved(a)));
         } else if (may_change(false)) {
             auto patch = scene_->apply(a);
             if (!patch.is_null())
-                pending_.merge_patch(patch);
+                view_.change(patch);
         } else {
             return;
         }
-        if (log_lines_ && scene_) {
+        if (view_.log_lines() && scene_) {
             const auto& e = scene_->camera().eye;
             log(fmt::format("action {}: {}; eye [{:.1f}, {:.1f}, {:.1f}]", to_string(a),
                             describe(a), e.x, e.y, e.z));
@@ -125,19 +126,19 @@ class Joiner final : public DriveControl {
     bool caught_up() const override {
         if (opt_.request_floor && !had_floor_)
             return false;
-        return pending_.is_null() && tracker_.pending() == 0;
+        return view_.caught_up();
     }
 
     // ---- the loop's side ----
     bool quit_requested() const { return quit_; }
-    std::uint64_t frames() const { return frames_; }
+    std::uint64_t frames() const { return view_.frames(); }
     SessionState& session() { return session_; }
 
     void save_bookmark(const std::string& name) {
-        outbox_.push_back({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
+        view_.queue({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
         log(fmt::format("action save_bookmark: \"{}\"", name), true);
     }
-    void queue(json message) { outbox_.push_back(std::move(message)); }
+    void queue(json message) { view_.queue(std::move(message)); }
 
     /// A session message: told, and the shared camera followed (when not detached and not
     /// driving: then the camera is this participant's).
@@ -159,29 +160,8 @@ class Joiner final : public DriveControl {
     }
 
     std::expected<void, Failure> flush(Clock::time_point now) {
-        for (const auto& m : outbox_) {
-            if (auto ok = conn_.send(m); !ok)
-                return ok;
-        }
-        outbox_.clear();
-        if (pending_.is_null())
-            return {};
-        const auto interval = std::chrono::duration<double>(1.0 / opt_.max_rate);
-        if (last_update_ && now - *last_update_ < interval)
-            return {};
         // Above every seq the session has shown: frames of others' updates never count as ours.
-        seq_ = std::max(seq_, session_.state_seq()) + 1;
-        tracker_.sent(seq_, Clock::now());
-        if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
-            return ok;
-        std::string what;
-        for (const auto& [k, v] : pending_.items())
-            what += (what.empty() ? "" : ", ") + k;
-        log(fmt::format("update seq {}: {}", seq_, what));
-        ++updates_;
-        last_update_ = now;
-        pending_ = nullptr;
-        return {};
+        return view_.flush(now, session_.state_seq());
     }
 
     std::expected<void, Failure> frame(const client::Message& m, FrameWindow* window) {
@@ -190,43 +170,23 @@ class Joiner final : public DriveControl {
         if (!f)
             return std::unexpected(f.error());
         const auto& h = f->header;
-        if (h.streamed) {  // flow control: every stream frame, shared or the detached view's own
-            if (auto ok = conn_.send({{"type", "ack"}, {"frame", h.frame_number}}); !ok)
-                return ok;
-        }
-        std::optional<double> latency;
-        for (double ms : tracker_.frame(h.state_seq, now))
-            latency = last_latency_ = ms;
-        rate_.tick(now);
-        last_ = h;
-        ++frames_;
-        levels_[static_cast<int>(h.level) - 1]++;
+        // Every stream frame is acked, shared or the detached view's own.
+        auto shown = view_.frame(*f, now, window, opt_.out_dir, opt_.pattern, true);
+        if (!shown)
+            return std::unexpected(shown.error());
         if (h.shared) {
             ++shared_;
             tiers_[static_cast<int>(h.tier) % 3]++;
         }
         server_ms_.push_back(h.server_ms);
-        if (window) {
-            if (auto img = decode_image(f->payload))
-                window->show(*img);
-        }
-        std::string saved;
-        if (!opt_.out_dir.empty()) {
-            auto path = save_numbered_frame(opt_.out_dir, opt_.pattern, h.frame_number, f->payload,
-                                            h.encoding);
-            if (!path)
-                return std::unexpected(path.error());
-            ++saved_;
-            saved = ", saved " + *path;
-        }
-        log(
-            fmt::format("frame {}: {} {}x{}, {}, state seq {}, latency {}, fps {:.1f}, server "
-                        "{:.1f} ms{}",
-                        h.frame_number, describe_quality(h), h.width, h.height,
-                        h.shared ? fmt::format("shared tier {}", protocol::to_string(h.tier))
-                                 : std::string("own view"),
-                        h.state_seq, latency ? fmt::format("{:.1f} ms", *latency) : "-",
-                        rate_.rate(now), h.server_ms, saved));
+        log(fmt::format(
+            "frame {}: {} {}x{}, {}, state seq {}, latency {}, fps {:.1f}, server "
+            "{:.1f} ms{}",
+            h.frame_number, describe_quality(h), h.width, h.height,
+            h.shared ? fmt::format("shared tier {}", protocol::to_string(h.tier))
+                     : std::string("own view"),
+            h.state_seq, shown->latency ? fmt::format("{:.1f} ms", *shown->latency) : "-",
+            view_.fps(now), h.server_ms, shown->saved));
         if (window)
             window->set_title(fmt::format("tensorcast {} {} - {}", opt_.watch ? "watch" : "join",
                                           session_.id(), status(now)));
@@ -234,13 +194,13 @@ class Joiner final : public DriveControl {
     }
 
     std::string status(Clock::time_point now) {
-        std::string s = fmt::format("frames {} | fps {:4.1f}", frames_, rate_.rate(now));
-        if (last_) {
-            s += fmt::format(" | {} {}x{} | tier {}", describe_quality(*last_), last_->width,
-                             last_->height, protocol::to_string(last_->tier));
+        std::string s = fmt::format("frames {} | fps {:4.1f}", view_.frames(), view_.fps(now));
+        if (const auto& last = view_.last()) {
+            s += fmt::format(" | {} {}x{} | tier {}", describe_quality(*last), last->width,
+                             last->height, protocol::to_string(last->tier));
         }
-        if (last_latency_)
-            s += fmt::format(" | latency {:.0f} ms", *last_latency_);
+        if (view_.last_latency())
+            s += fmt::format(" | latency {:.0f} ms", *view_.last_latency());
         s += fmt::format(" | {} present | floor {}", session_.present(),
                          session_.driving()  ? "yours"
                          : session_.holder() ? session_.who(*session_.holder())
@@ -249,29 +209,24 @@ class Joiner final : public DriveControl {
             s += " | detached";
         return s;
     }
-    void log(const std::string& line, bool always = false) {
-        if (log_lines_)
-            std::cout << line << "\n" << std::flush;
-        else if (always)
-            std::cerr << "\r\x1b[K" << line << "\n";
-    }
+    void log(const std::string& line, bool always = false) const { view_.log(line, always); }
     void summary(std::ostream& os, const std::string& cmd) {
         os << fmt::format(
             "tensorcast {}: {} frames (interactive {}, full {}, lossless {}; shared {}: tier "
             "full {}, low {}, small {})",
-            cmd, frames_, levels_[0], levels_[1], levels_[2], shared_, tiers_[0], tiers_[1],
-            tiers_[2]);
+            cmd, view_.frames(), view_.level_count(0), view_.level_count(1), view_.level_count(2),
+            shared_, tiers_[0], tiers_[1], tiers_[2]);
         if (!server_ms_.empty())
             os << fmt::format("; server time p50 {:.1f} ms", summarize(server_ms_).p50);
         os << "\n";
-        if (updates_ > 0) {
-            const Summary lat = summarize(tracker_.latencies());
+        if (view_.updates() > 0) {
+            const Summary lat = summarize(view_.tracker().latencies());
             os << fmt::format(
                 "tensorcast {}: {} updates; latency p50 {:.1f} ms, p95 {:.1f} ms, p99 {:.1f} ms\n",
-                cmd, updates_, lat.p50, lat.p95, lat.p99);
+                cmd, view_.updates(), lat.p50, lat.p95, lat.p99);
         }
         if (!opt_.out_dir.empty())
-            os << fmt::format("tensorcast {}: saved {} frame(s) in {}\n", cmd, saved_,
+            os << fmt::format("tensorcast {}: saved {} frame(s) in {}\n", cmd, view_.saved(),
                               opt_.out_dir);
         os << "tensorcast " << cmd << ": " << session_.describe() << "\n";
     }
@@ -298,28 +253,18 @@ class Joiner final : public DriveControl {
         return false;
     }
 
-    Connection& conn_;
+    StreamView view_;  // updates, frames, acks, latency, saving, the log
     JoinOptions opt_;
     SessionState session_;
-    bool log_lines_;
     bool detached_;
     bool lossless_ = false;
     std::optional<DriveScene> scene_;
-    json pending_;
-    std::uint64_t seq_ = 0;
     std::uint64_t ctl_seq_ = 1000;
     bool quit_ = false;
     bool refused_ = false;
     bool had_floor_ = false;
     int bookmarks_ = 0;
-    std::vector<json> outbox_;
-    std::optional<Clock::time_point> last_update_;
-    LatencyTracker tracker_;
-    RateMeter rate_;
-    std::optional<double> last_latency_;
-    std::optional<protocol::FrameHeader> last_;
-    std::uint64_t frames_ = 0, shared_ = 0, updates_ = 0, saved_ = 0;
-    std::uint64_t levels_[3] = {0, 0, 0};
+    std::uint64_t shared_ = 0;
     std::uint64_t tiers_[3] = {0, 0, 0};
     std::vector<double> server_ms_;
 };

@@ -1,0 +1,93 @@
+#pragma once
+// What `drive` and `join` share over one connection's stream of frames: the control messages
+// queued for the next flush, the scene patch not yet sent and its rate limit, the update seqs,
+// acks of streamed frames, latency (from each update to the first frame that shows it), the
+// frame rate, counts per ladder level, showing frames in a window and saving them, and the log
+// lines (on standard output when it is not a terminal). Each command keeps what is its own: the
+// scene, the keys, the session and the text of its lines.
+
+#include <chrono>
+#include <cstdint>
+#include <expected>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "cli_common.hpp"
+#include "stats.hpp"
+#include "tensorcast/protocol/frame.hpp"
+
+namespace tc::cli {
+
+class FrameWindow;
+
+class StreamView {
+  public:
+    using Clock = std::chrono::steady_clock;
+    StreamView(Connection& c, std::uint64_t first_seq, double max_rate, bool log_lines)
+        : conn_(c), seq_(first_seq), max_rate_(max_rate), log_lines_(log_lines) {}
+
+    Connection& connection() { return conn_; }
+    /// A control message for the next flush (sent before the update).
+    void queue(nlohmann::json message) { outbox_.push_back(std::move(message)); }
+    /// Merges `patch` into the update not yet sent.
+    void change(const nlohmann::json& patch) { pending_.merge_patch(patch); }
+    bool has_pending() const { return !pending_.is_null(); }
+    /// Nothing unsent and every update sent shown by a frame.
+    bool caught_up() const { return pending_.is_null() && tracker_.pending() == 0; }
+
+    /// Sends the queued messages, then the pending patch as one update if 1/max_rate s has
+    /// passed since the last one. Its seq goes above `above` (a session's newest state seq: a
+    /// frame of another driver's update never counts as showing ours). The update is logged as
+    /// "update seq N: its top-level members".
+    std::expected<void, Failure> flush(Clock::time_point now, std::uint64_t above = 0);
+
+    struct Shown {
+        std::optional<double> latency;  // of the newest update this frame is the first to show
+        std::string saved;              // ", saved PATH" or empty
+    };
+    /// A frame of the stream (or a render's reply): acknowledged when streamed, measured,
+    /// shown in `window` (if any) and saved as `pattern` under `out_dir` (if not empty) unless
+    /// `save` is false.
+    std::expected<Shown, Failure> frame(const protocol::DecodedFrame& f, Clock::time_point now,
+                                        FrameWindow* window, const std::string& out_dir,
+                                        const std::string& pattern, bool save);
+
+    /// An update the caller sent itself (the first one, with the scene's load).
+    void sent(std::uint64_t seq, Clock::time_point t) { tracker_.sent(seq, t); }
+    /// Forgets the latencies measured so far (a new session: its frames show its own seqs).
+    void reset_latency() { tracker_ = LatencyTracker{}; }
+    /// One line on standard output when it is not a terminal; `always`: on a terminal too (on
+    /// standard error, over the status line).
+    void log(const std::string& line, bool always = false) const;
+    bool log_lines() const { return log_lines_; }
+
+    const LatencyTracker& tracker() const { return tracker_; }
+    double fps(Clock::time_point now) { return rate_.rate(now); }
+    const std::optional<double>& last_latency() const { return last_latency_; }
+    const std::optional<protocol::FrameHeader>& last() const { return last_; }
+    std::uint64_t frames() const { return frames_; }
+    std::uint64_t updates() const { return updates_; }
+    std::uint64_t saved() const { return saved_; }
+    /// Frames per level: interactive, full, lossless.
+    std::uint64_t level_count(int k) const { return levels_[k]; }
+
+  private:
+    Connection& conn_;
+    std::uint64_t seq_;
+    double max_rate_;
+    bool log_lines_;
+    std::vector<nlohmann::json> outbox_;
+    nlohmann::json pending_;  // the patch not yet sent (null: none)
+    std::optional<Clock::time_point> last_update_;
+    LatencyTracker tracker_;
+    RateMeter rate_;
+    std::optional<double> last_latency_;
+    std::optional<protocol::FrameHeader> last_;
+    std::uint64_t frames_ = 0, updates_ = 0, saved_ = 0;
+    std::uint64_t levels_[3] = {0, 0, 0};
+};
+
+}  // namespace tc::cli
