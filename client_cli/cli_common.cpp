@@ -9,6 +9,7 @@
 #include <iostream>
 #include <sstream>
 
+#include "drive_control.hpp"
 #include "frame_output.hpp"
 
 namespace tc::cli {
@@ -46,6 +47,62 @@ void add_connect_options(po::options_description& opts, ConnectOptions& o) {
         "wss://: do not verify the server's certificate (development only; a warning is "
         "printed)")("timeout", po::value(&o.timeout_s)->default_value(o.timeout_s),
                     "seconds to wait for each network step");
+}
+
+std::optional<int> parse_command_line(std::string_view command, int argc, char** argv,
+                                      const po::options_description& opts, po::variables_map& vm,
+                                      const CommandHelp& help,
+                                      const po::positional_options_description* positional) {
+    try {
+        po::command_line_parser parser(argc, argv);
+        parser.options(opts);
+        if (positional)
+            parser.positional(*positional);
+        po::store(parser.run(), vm);
+        if (vm.count("help")) {
+            std::cout << help.before << opts << "\n"
+                      << connect_help() << "\n"
+                      << exit_codes_help() << help.after;
+            return kExitOk;
+        }
+        po::notify(vm);
+    } catch (const po::error& e) {
+        return usage_error(command, e.what());
+    }
+    return std::nullopt;
+}
+
+void add_step_options(po::options_description& opts, DriveSteps& steps) {
+    opts.add_options()("orbit-step", po::value(&steps.orbit_deg)->default_value(steps.orbit_deg),
+                       "degrees per orbit key")("pan-step",
+                                                po::value(&steps.pan)->default_value(steps.pan),
+                                                "fraction of the view per pan key")(
+        "zoom-step", po::value(&steps.zoom)->default_value(steps.zoom), "zoom factor per key");
+}
+
+void add_frame_save_options(po::options_description& opts, std::string& out_dir,
+                            std::string& pattern, bool& no_window, std::string_view what) {
+    opts.add_options()("out", po::value(&out_dir),
+                       fmt::format("save {} into this folder (default without a window: "
+                                   "./tensorcast-frames)",
+                                   what)
+                           .c_str())(
+        "pattern", po::value(&pattern)->default_value(pattern),
+        "file names of saved frames, numbered by frame (%05d: the frame number); the extension "
+        "picks the format: .png, .jpg, .tif, .exr")(
+        "no-window", po::bool_switch(&no_window),
+        "do not open a window even where a display exists (save frames instead)");
+}
+
+std::expected<Loaded, int> connect_and_load(std::string_view command, const ConnectOptions& o,
+                                            const std::string& dataset) {
+    auto c = Connection::open(o, std::string(command));
+    if (!c)
+        return std::unexpected(report(command, c.error()));
+    auto loaded = (*c)->load(dataset, 1);
+    if (!loaded)
+        return std::unexpected(report(command, loaded.error()));
+    return Loaded{std::move(*c), std::move(*loaded)};
 }
 
 std::string connect_help() {

@@ -67,6 +67,30 @@ void add_connect_options(boost::program_options::options_description& opts, Conn
 /// The token and TLS paragraph of every --help.
 std::string connect_help();
 
+/// What a subcommand's --help says around its options: `before` (the usage line and what it
+/// does, ending in a blank line) and `after` (after the exit codes: what this command's own
+/// exit codes mean).
+struct CommandHelp {
+    std::string before;
+    std::string after;
+};
+/// Parses a subcommand's command line into `vm` (notified). --help prints `help.before`, the
+/// options, the connection paragraph, the exit codes and `help.after`, and returns kExitOk; a
+/// bad command line prints a usage error and returns kExitUsage; nullopt: go on.
+std::optional<int> parse_command_line(
+    std::string_view command, int argc, char** argv,
+    const boost::program_options::options_description& opts,
+    boost::program_options::variables_map& vm, const CommandHelp& help,
+    const boost::program_options::positional_options_description* positional = nullptr);
+
+struct DriveSteps;
+/// --orbit-step, --pan-step, --zoom-step: how far one key moves the camera (drive, join).
+void add_step_options(boost::program_options::options_description& opts, DriveSteps& steps);
+/// --out DIR, --pattern and --no-window: where a stream's frames are saved (drive, join).
+/// `what`: which frames ("frames", "every frame").
+void add_frame_save_options(boost::program_options::options_description& opts, std::string& out_dir,
+                            std::string& pattern, bool& no_window, std::string_view what);
+
 /// The token for hello: --token-file (first line), else $TENSORCAST_TOKEN, else none.
 std::expected<std::optional<std::string>, Failure> read_token(const ConnectOptions& o);
 
@@ -76,6 +100,16 @@ std::string describe_error(const nlohmann::json& error);
 Failure server_failure(const nlohmann::json& error);
 
 /// One connection that has said hello.
+class Connection;
+/// A connection (Connection::open) with `dataset` loaded (seq 1) and its `loaded` reply; on a
+/// failure it is reported as `command`'s and its exit code is the error.
+struct Loaded {
+    std::unique_ptr<Connection> connection;
+    protocol::Loaded loaded;
+};
+std::expected<Loaded, int> connect_and_load(std::string_view command, const ConnectOptions& o,
+                                            const std::string& dataset);
+
 class Connection {
   public:
     /// Connects, says hello (with the token) and reads the welcome. `command` names the

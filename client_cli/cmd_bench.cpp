@@ -92,33 +92,24 @@ int bench_main(int argc, char** argv) {
     add_scene_options(opts, scene_flags);
     add_connect_options(opts, conn);
     po::variables_map vm;
-    try {
-        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
-        if (vm.count("help")) {
-            std::cout
-                << "Usage: tensorcast bench [options]\n\n"
-                   "Loads a dataset, turns the stream on and sends a fixed camera path: --steps\n"
-                   "updates at --rate per second orbiting the view's target (--turns, --pitch),\n"
-                   "from the server's default view or --eye. Every stream frame is acknowledged.\n"
-                   "Latency (motion to photon) of update S is the time from sending it to the\n"
-                   "first frame whose state seq is S or later; fps counts the frames from the\n"
-                   "first update to the frame showing the last. Also reported: the frames'\n"
-                   "server time (header server_ms: from the update's arrival to the end of\n"
-                   "encoding), render and encode times, the rest (net+client: each frame's newest\n"
-                   "update's latency less the frame's server time), levels and bytes.\n\n"
-                   "Example:\n"
-                   "  tensorcast bench --size 512x512 --steps 120 --rate 30 --json\n\n"
-                << opts << "\n"
-                << connect_help() << "\n"
-                << exit_codes_help()
-                << "bench exits 1 when no frame came, when the last update was never shown, or\n"
-                   "when --max-p95-ms is exceeded.\n";
-            return kExitOk;
-        }
-        po::notify(vm);
-    } catch (const po::error& e) {
-        return usage_error(kCmd, e.what());
-    }
+    if (auto done = parse_command_line(
+            kCmd, argc, argv, opts, vm,
+            {std::string(
+                 "Usage: tensorcast bench [options]\n\n"
+                 "Loads a dataset, turns the stream on and sends a fixed camera path: --steps\n"
+                 "updates at --rate per second orbiting the view's target (--turns, --pitch),\n"
+                 "from the server's default view or --eye. Every stream frame is acknowledged.\n"
+                 "Latency (motion to photon) of update S is the time from sending it to the\n"
+                 "first frame whose state seq is S or later; fps counts the frames from the\n"
+                 "first update to the frame showing the last. Also reported: the frames'\n"
+                 "server time (header server_ms: from the update's arrival to the end of\n"
+                 "encoding), render and encode times, the rest (net+client: each frame's newest\n"
+                 "update's latency less the frame's server time), levels and bytes.\n\n"
+                 "Example:\n"
+                 "  tensorcast bench --size 512x512 --steps 120 --rate 30 --json\n\n"),
+             "bench exits 1 when no frame came, when the last update was never shown, or\n"
+             "when --max-p95-ms is exceeded.\n"}))
+        return *done;
     if (steps < 1 || steps > 1000000)
         return usage_error(kCmd, "--steps must be in 1..1000000");
     if (!(rate > 0.0 && rate <= 1000.0))
@@ -127,13 +118,10 @@ int bench_main(int argc, char** argv) {
     if (!scene)
         return usage_error(kCmd, scene.error());
 
-    auto c = Connection::open(conn, std::string(kCmd));
-    if (!c)
-        return report(kCmd, c.error());
-    Connection& cn = **c;
-    auto loaded = cn.load(scene_flags.dataset, 1);
+    auto loaded = connect_and_load(kCmd, conn, scene_flags.dataset);
     if (!loaded)
-        return report(kCmd, loaded.error());
+        return loaded.error();
+    Connection& cn = *loaded->connection;
     // Each update and each frame's ack is a message; the server drops those over its limit.
     if (const double limit = cn.welcome().capabilities.rate_per_s; limit > 0 && 2 * rate > limit) {
         std::cerr << fmt::format(
@@ -142,7 +130,8 @@ int bench_main(int argc, char** argv) {
             rate, limit);
     }
     const int width = scene->scene.viewport.width, height = scene->scene.viewport.height;
-    protocol::Camera home = fit_aspect(loaded->default_camera, static_cast<double>(width) / height);
+    protocol::Camera home =
+        fit_aspect(loaded->loaded.default_camera, static_cast<double>(width) / height);
     if (scene->scene.camera)
         home = *scene->scene.camera;
     home = orbit(home, 0.0, pitch);

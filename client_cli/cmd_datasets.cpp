@@ -23,24 +23,16 @@ int datasets_main(int argc, char** argv) {
         "print a JSON array of {\"id\", \"title\"} instead of a table");
     add_connect_options(opts, conn);
     po::variables_map vm;
-    try {
-        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
-        if (vm.count("help")) {
-            std::cout
-                << "Usage: tensorcast datasets [options]\n\n"
-                   "Lists the datasets the server offers (ids for --dataset and the script's\n"
-                   "load step) with their titles, and the server and its renderer.\n\n"
-                   "Example:\n"
-                   "  tensorcast datasets --server wss://dti.example.org:8700 --ca ca.pem\n\n"
-                << opts << "\n"
-                << connect_help() << "\n"
-                << exit_codes_help();
-            return kExitOk;
-        }
-        po::notify(vm);
-    } catch (const po::error& e) {
-        return usage_error(kCmd, e.what());
-    }
+    if (auto done = parse_command_line(
+            kCmd, argc, argv, opts, vm,
+            {std::string(
+                 "Usage: tensorcast datasets [options]\n\n"
+                 "Lists the datasets the server offers (ids for --dataset and the script's\n"
+                 "load step) with their titles, and the server and its renderer.\n\n"
+                 "Example:\n"
+                 "  tensorcast datasets --server wss://dti.example.org:8700 --ca ca.pem\n\n"),
+             ""}))
+        return *done;
     auto c = Connection::open(conn, std::string(kCmd));
     if (!c)
         return report(kCmd, c.error());

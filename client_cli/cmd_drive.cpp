@@ -390,26 +390,16 @@ int drive_main(int argc, char** argv) {
     SceneFlags scene_flags;
     DriveOptions opt;
     po::options_description opts("drive options");
-    opts.add_options()("help,h", "show this help")(
-        "out", po::value(&opt.out_dir),
-        "save frames into this folder (default without a window: ./tensorcast-frames)")(
-        "pattern", po::value(&opt.pattern)->default_value(opt.pattern),
-        "file names of saved frames, numbered by frame (%05d: the frame number); the extension "
-        "picks the format: .png, .jpg, .tif, .exr")(
-        "save", po::value(&opt.save)->default_value(opt.save),
-        "which frames to save: all, or settled (full and lossless only)")(
-        "no-window", po::bool_switch(&opt.no_window),
-        "do not open a window even where a display exists (save frames instead)")(
+    opts.add_options()("help,h", "show this help");
+    add_frame_save_options(opts, opt.out_dir, opt.pattern, opt.no_window, "frames");
+    opts.add_options()("save", po::value(&opt.save)->default_value(opt.save),
+                       "which frames to save: all, or settled (full and lossless only)")(
         "lossless", po::bool_switch(&opt.lossless),
         "ask for a lossless PNG after each settled frame (key z toggles it)")(
         "max-rate", po::value(&opt.max_rate)->default_value(opt.max_rate),
-        "at most this many updates a second (camera moves in between are merged)")(
-        "orbit-step", po::value(&opt.steps.orbit_deg)->default_value(opt.steps.orbit_deg),
-        "degrees per orbit key")("pan-step",
-                                 po::value(&opt.steps.pan)->default_value(opt.steps.pan),
-                                 "fraction of the view per pan key")(
-        "zoom-step", po::value(&opt.steps.zoom)->default_value(opt.steps.zoom),
-        "zoom factor per key")(
+        "at most this many updates a second (camera moves in between are merged)");
+    add_step_options(opts, opt.steps);
+    opts.add_options()(
         "share", po::bool_switch(&opt.share),
         "after loading, create a review session (needs a presenter or admin token), print its "
         "id as a line 'session ID' on standard output, and drive it: the frames are the "
@@ -426,40 +416,31 @@ int drive_main(int argc, char** argv) {
     add_scene_options(opts, scene_flags);
     add_connect_options(opts, conn);
     po::variables_map vm;
-    try {
-        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
-        if (vm.count("help")) {
-            std::cout
-                << "Usage: tensorcast drive [options]\n\n"
-                   "Drives the view from the keyboard. Frames come over the stream (each one\n"
-                   "acknowledged) and are shown in a window where a display exists (SDL2), else\n"
-                   "saved, numbered, into --out. A status line tells fps, the latency of the\n"
-                   "last update (from the frames' echoed state seq), the quality level and\n"
-                   "whether the frame is lossy or lossless.\n"
-                   "On a terminal the keys act at once (raw mode, restored on exit). When\n"
-                   "standard input is not a terminal it is read as keys, one at a time, each\n"
-                   "once the frame of the one before has come; after the last key (or q) drive\n"
-                   "waits for the settled frame and quits (with a window open, only q quits):\n"
-                   "  printf 'aaww+q' | tensorcast drive --out frames\n"
-                   "Then one line per frame and per key goes to standard output.\n\n"
-                   "With --share drive presents: it creates a review session of its view and\n"
-                   "prints 'session ID'; others follow with 'tensorcast join --session ID' (or\n"
-                   "watch). Keys b (bookmark), g (grant the floor to the oldest request) and t\n"
-                   "(take it back) work then; participants, floor changes, pointers,\n"
-                   "annotations and bookmarks are told one line each. While someone else holds\n"
-                   "the floor drive follows their camera and changes nothing.\n\n"
-                << key_help() << "\n"
-                << opts << "\n"
-                << connect_help() << "\n"
-                << exit_codes_help()
-                << "drive exits 0 when told to quit (q, Escape in the window, closing it,\n"
-                   "Ctrl-C).\n";
-            return kExitOk;
-        }
-        po::notify(vm);
-    } catch (const po::error& e) {
-        return usage_error(kCmd, e.what());
-    }
+    if (auto done = parse_command_line(
+            kCmd, argc, argv, opts, vm,
+            {std::string(
+                 "Usage: tensorcast drive [options]\n\n"
+                 "Drives the view from the keyboard. Frames come over the stream (each one\n"
+                 "acknowledged) and are shown in a window where a display exists (SDL2), else\n"
+                 "saved, numbered, into --out. A status line tells fps, the latency of the\n"
+                 "last update (from the frames' echoed state seq), the quality level and\n"
+                 "whether the frame is lossy or lossless.\n"
+                 "On a terminal the keys act at once (raw mode, restored on exit). When\n"
+                 "standard input is not a terminal it is read as keys, one at a time, each\n"
+                 "once the frame of the one before has come; after the last key (or q) drive\n"
+                 "waits for the settled frame and quits (with a window open, only q quits):\n"
+                 "  printf 'aaww+q' | tensorcast drive --out frames\n"
+                 "Then one line per frame and per key goes to standard output.\n\n"
+                 "With --share drive presents: it creates a review session of its view and\n"
+                 "prints 'session ID'; others follow with 'tensorcast join --session ID' (or\n"
+                 "watch). Keys b (bookmark), g (grant the floor to the oldest request) and t\n"
+                 "(take it back) work then; participants, floor changes, pointers,\n"
+                 "annotations and bookmarks are told one line each. While someone else holds\n"
+                 "the floor drive follows their camera and changes nothing.\n\n") +
+                 key_help() + "\n",
+             "drive exits 0 when told to quit (q, Escape in the window, closing it,\n"
+             "Ctrl-C).\n"}))
+        return *done;
     if (opt.save != "all" && opt.save != "settled")
         return usage_error(kCmd, "--save must be all or settled");
     if (!(opt.max_rate > 0.0 && opt.max_rate <= 240.0))
@@ -484,13 +465,10 @@ int drive_main(int argc, char** argv) {
         return usage_error(kCmd, scene.error());
     const int width = scene->scene.viewport.width, height = scene->scene.viewport.height;
 
-    auto c = Connection::open(conn, std::string(kCmd));
-    if (!c)
-        return report(kCmd, c.error());
-    Connection& cn = **c;
-    auto loaded = cn.load(scene_flags.dataset, 1);
+    auto loaded = connect_and_load(kCmd, conn, scene_flags.dataset);
     if (!loaded)
-        return report(kCmd, loaded.error());
+        return loaded.error();
+    Connection& cn = *loaded->connection;
     handle_quit_signals();  // from here on Ctrl-C ends the loop, which restores the terminal
 
     // The window, or where frames go instead.
@@ -520,7 +498,8 @@ int drive_main(int argc, char** argv) {
 
     // The starting view: the flags' camera, else the dataset's default view (fitted to the
     // viewport), which the server also shows while no camera has been sent.
-    protocol::Camera home = fit_aspect(loaded->default_camera, static_cast<double>(width) / height);
+    protocol::Camera home =
+        fit_aspect(loaded->loaded.default_camera, static_cast<double>(width) / height);
     if (scene->scene.camera)
         home = *scene->scene.camera;
     DriveScene ds(home, opt.steps);

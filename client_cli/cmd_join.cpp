@@ -303,14 +303,8 @@ int join_or_watch(int argc, char** argv, bool watch) {
         "lossless", po::bool_switch(&opt.lossless),
         "also a lossless PNG once the scene is still (needs a fast link)")(
         "frames", po::value(&opt.frames), "stop after this many frames")(
-        "duration", po::value(&opt.duration_s), "stop after this many seconds")(
-        "out", po::value(&opt.out_dir),
-        "save every frame into this folder (default without a window: ./tensorcast-frames)")(
-        "pattern", po::value(&opt.pattern)->default_value(opt.pattern),
-        "file names of saved frames, numbered by frame (%05d: the frame number); the extension "
-        "picks the format: .png, .jpg, .tif, .exr")(
-        "no-window", po::bool_switch(&opt.no_window),
-        "do not open a window even where a display exists (save frames instead)");
+        "duration", po::value(&opt.duration_s), "stop after this many seconds");
+    add_frame_save_options(opts, opt.out_dir, opt.pattern, opt.no_window, "every frame");
     if (!watch) {
         opts.add_options()("request-floor", po::bool_switch(&opt.request_floor),
                            "ask for the floor; once it is granted the keys drive the shared "
@@ -320,57 +314,44 @@ int join_or_watch(int argc, char** argv, bool watch) {
             "bookmark", po::value(&opt.bookmark),
             "save a bookmark of the session's view under this name once joined")(
             "max-rate", po::value(&opt.max_rate)->default_value(opt.max_rate),
-            "at most this many updates a second")(
-            "orbit-step", po::value(&opt.steps.orbit_deg)->default_value(opt.steps.orbit_deg),
-            "degrees per orbit key")("pan-step",
-                                     po::value(&opt.steps.pan)->default_value(opt.steps.pan),
-                                     "fraction of the view per pan key")(
-            "zoom-step", po::value(&opt.steps.zoom)->default_value(opt.steps.zoom),
-            "zoom factor per key");
+            "at most this many updates a second");
+        add_step_options(opts, opt.steps);
     }
     add_connect_options(opts, conn);
     po::variables_map vm;
-    try {
-        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
-        if (vm.count("help")) {
-            std::cout << "Usage: tensorcast " << cmd << " --session ID [options]\n\n";
-            if (watch) {
-                std::cout
-                    << "Watches a review session: the presenter's frames (each acknowledged), in\n"
-                       "a window where a display exists, else saved, numbered, into --out. Reads\n"
-                       "no keys; Ctrl-C (or --frames, --duration) ends it.\n";
-            } else {
-                std::cout
-                    << "Joins a review session (any token may join) and follows the presenter's\n"
-                       "frames (each acknowledged), in a window where a display exists, else\n"
-                       "saved, numbered, into --out. With --request-floor, once the floor is\n"
-                       "granted, the keys drive the shared scene as in 'tensorcast drive'; with\n"
-                       "--detach, drive's camera keys move this participant's own view. q quits.\n"
-                       "Keys piped into standard input are used one at a time, each once the\n"
-                       "frame of the one before has come (with --request-floor, once the floor\n"
-                       "is granted); the end of the input does not end the session:\n"
-                       "  printf 'ddq' | tensorcast join --session ID --request-floor\n";
-            }
-            std::cout
-                << "When standard output is not a terminal, one line goes there per frame and\n"
-                   "per event: participants joining and leaving, floor changes, pointers and\n"
-                   "annotations (as text), bookmarks; on a terminal a status line tells frames,\n"
-                   "fps, level, tier, the floor and (for your own updates) the latency. The\n"
-                   "summary at the end counts frames by level and tier.\n\n";
-            if (!watch)
-                std::cout << key_help() << "\n";
-            std::cout << opts << "\n"
-                      << connect_help() << "\n"
-                      << exit_codes_help() << cmd
-                      << " exits 0 when told to quit, after --frames or --duration, or when the\n"
-                         "server shuts down; 1 when --duration ends before --frames frames came;\n"
-                         "4 for an unknown session id or a role that may not join.\n";
-            return kExitOk;
-        }
-        po::notify(vm);
-    } catch (const po::error& e) {
-        return usage_error(cmd, e.what());
+    CommandHelp help;
+    help.before = fmt::format("Usage: tensorcast {} --session ID [options]\n\n", cmd);
+    if (watch) {
+        help.before +=
+            "Watches a review session: the presenter's frames (each acknowledged), in\n"
+            "a window where a display exists, else saved, numbered, into --out. Reads\n"
+            "no keys; Ctrl-C (or --frames, --duration) ends it.\n";
+    } else {
+        help.before +=
+            "Joins a review session (any token may join) and follows the presenter's\n"
+            "frames (each acknowledged), in a window where a display exists, else\n"
+            "saved, numbered, into --out. With --request-floor, once the floor is\n"
+            "granted, the keys drive the shared scene as in 'tensorcast drive'; with\n"
+            "--detach, drive's camera keys move this participant's own view. q quits.\n"
+            "Keys piped into standard input are used one at a time, each once the\n"
+            "frame of the one before has come (with --request-floor, once the floor\n"
+            "is granted); the end of the input does not end the session:\n"
+            "  printf 'ddq' | tensorcast join --session ID --request-floor\n";
     }
+    help.before +=
+        "When standard output is not a terminal, one line goes there per frame and\n"
+        "per event: participants joining and leaving, floor changes, pointers and\n"
+        "annotations (as text), bookmarks; on a terminal a status line tells frames,\n"
+        "fps, level, tier, the floor and (for your own updates) the latency. The\n"
+        "summary at the end counts frames by level and tier.\n\n";
+    if (!watch)
+        help.before += key_help() + "\n";
+    help.after = std::string(cmd) +
+                 " exits 0 when told to quit, after --frames or --duration, or when the\n"
+                 "server shuts down; 1 when --duration ends before --frames frames came;\n"
+                 "4 for an unknown session id or a role that may not join.\n";
+    if (auto done = parse_command_line(cmd, argc, argv, opts, vm, help))
+        return *done;
     if (opt.session.empty())
         return usage_error(cmd, "give the session's id: --session ID (drive --share prints it)");
     if (opt.session.size() > 64)

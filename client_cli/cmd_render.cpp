@@ -36,26 +36,18 @@ int render_main(int argc, char** argv) {
     add_scene_options(opts, scene_flags);
     add_connect_options(opts, conn);
     po::variables_map vm;
-    try {
-        po::store(po::command_line_parser(argc, argv).options(opts).run(), vm);
-        if (vm.count("help")) {
-            std::cout
-                << "Usage: tensorcast render --out FILE [options]\n\n"
-                   "Connects to a tensorcast server, loads a dataset, renders one frame and\n"
-                   "saves it. Without --eye the server's default view frames the dataset.\n"
-                   "The options build a scene patch; --scene FILE is merged over it, so the\n"
-                   "file wins where both set a field.\n\n"
-                   "Example:\n"
-                   "  tensorcast render --server ws://127.0.0.1:8700 --size 512x512 --out a.png\n\n"
-                << opts << "\n"
-                << connect_help() << "\n"
-                << exit_codes_help();
-            return kExitOk;
-        }
-        po::notify(vm);
-    } catch (const po::error& e) {
-        return usage_error(kCmd, e.what());
-    }
+    if (auto done = parse_command_line(
+            kCmd, argc, argv, opts, vm,
+            {std::string(
+                 "Usage: tensorcast render --out FILE [options]\n\n"
+                 "Connects to a tensorcast server, loads a dataset, renders one frame and\n"
+                 "saves it. Without --eye the server's default view frames the dataset.\n"
+                 "The options build a scene patch; --scene FILE is merged over it, so the\n"
+                 "file wins where both set a field.\n\n"
+                 "Example:\n"
+                 "  tensorcast render --server ws://127.0.0.1:8700 --size 512x512 --out a.png\n\n"),
+             ""}))
+        return *done;
     auto format = format_for_path(out);
     if (!format)
         return usage_error(kCmd, "--out " + format.error());
@@ -79,13 +71,10 @@ int render_main(int argc, char** argv) {
     if (!scene)
         return usage_error(kCmd, scene.error());
 
-    auto c = Connection::open(conn, std::string(kCmd));
-    if (!c)
-        return report(kCmd, c.error());
-    Connection& cn = **c;
-    auto loaded = cn.load(scene_flags.dataset, 1);
+    auto loaded = connect_and_load(kCmd, conn, scene_flags.dataset);
     if (!loaded)
-        return report(kCmd, loaded.error());
+        return loaded.error();
+    Connection& cn = *loaded->connection;
     protocol::Render render;
     render.seq = 3;
     render.level = lvl;

@@ -535,27 +535,20 @@ int script_main(int argc, char** argv) {
     po::positional_options_description pos;
     pos.add("file", 1);
     po::variables_map vm;
-    try {
-        po::store(po::command_line_parser(argc, argv).options(opts).positional(pos).run(), vm);
-        if (vm.count("help")) {
-            std::cout
-                << "Usage: tensorcast script FILE [options]\n\n"
-                   "Runs a file of protocol steps against a server, reports each step as it\n"
-                   "runs and stops at the first failed expectation with what was expected and\n"
-                   "what came (exit 1). The connection says hello first; steps then load,\n"
-                   "update, render, stream, wait and expect. After each update and stream a\n"
-                   "second hello confirms that the server took it. A step that gets an error\n"
-                   "fails the run (exit 4) unless the next step expects that error.\n\n"
-                << script_format_help() << "\nExample: client_cli/examples/phantom.jsonl\n\n"
-                << opts << "\n"
-                << connect_help() << "\n"
-                << exit_codes_help();
-            return kExitOk;
-        }
-        po::notify(vm);
-    } catch (const po::error& e) {
-        return usage_error(kCmd, e.what());
-    }
+    if (auto done = parse_command_line(
+            kCmd, argc, argv, opts, vm,
+            {std::string(
+                 "Usage: tensorcast script FILE [options]\n\n"
+                 "Runs a file of protocol steps against a server, reports each step as it\n"
+                 "runs and stops at the first failed expectation with what was expected and\n"
+                 "what came (exit 1). The connection says hello first; steps then load,\n"
+                 "update, render, stream, wait and expect. After each update and stream a\n"
+                 "second hello confirms that the server took it. A step that gets an error\n"
+                 "fails the run (exit 4) unless the next step expects that error.\n\n") +
+                 script_format_help() + "\nExample: client_cli/examples/phantom.jsonl\n\n",
+             ""},
+            &pos))
+        return *done;
     if (file.empty())
         return usage_error(kCmd, "give the script file: tensorcast script FILE");
     std::ifstream in(file);
