@@ -70,6 +70,6 @@ if(NOT TENSORCAST_SANITIZE)
         gl/renderer.cpp)
     target_link_libraries(tensorcast_gl PUBLIC tensorcast_net OpenGL::OpenGL OpenGL::EGL)
 
-    add_executable(tensorcast-server main.cpp)
+    add_executable(tensorcast-server main.cpp serve.cpp)
     target_link_libraries(tensorcast-server PRIVATE tensorcast_gl Boost::program_options)
 endif()
