@@ -55,6 +55,7 @@ find_package(OpenSSL REQUIRED)
 find_package(SQLite3 REQUIRED)
 pkg_check_modules(TurboJPEG REQUIRED IMPORTED_TARGET libturbojpeg)
 pkg_check_modules(LibDeflate REQUIRED IMPORTED_TARGET libdeflate)
+find_package(PNG REQUIRED)
 set(net "${PROJECT_SOURCE_DIR}/server/net")
 add_library(tensorcast_fuzz_server STATIC
     ${core}/camera.cpp
@@ -81,8 +82,8 @@ target_include_directories(tensorcast_fuzz_server
 target_link_libraries(tensorcast_fuzz_server
     PUBLIC tensorcast_fuzz_core tensorcast_fuzz_protocol Boost::headers OpenSSL::SSL
            OpenSSL::Crypto SQLite::SQLite3
-    PRIVATE PkgConfig::OpenImageIO PkgConfig::TurboJPEG PkgConfig::LibDeflate ZLIB::ZLIB
-            tensorcast_nifti tensorcast_teem)
+    PRIVATE PkgConfig::TurboJPEG PkgConfig::LibDeflate PNG::PNG ZLIB::ZLIB tensorcast_nifti
+            tensorcast_teem)
 
 add_executable(fuzz_server_session fuzz_server_session.cpp)
 target_link_libraries(fuzz_server_session PRIVATE tensorcast_fuzz_server)

@@ -80,7 +80,11 @@ constexpr auto kConnectTimeout = 5s;
 constexpr auto kHelloTimeout = 10s;
 constexpr auto kSyncTimeout = 3s;
 constexpr auto kAdmitTimeout = 6s;  // > ServerConfig::hello_timeout below
-constexpr auto kDrainTimeout = 5s;  // a frame in flight may hold a session for a moment
+// A frame or load in flight may hold a session for a moment; on a machine whose other work
+// starves this process (a long run at nice 19 beside builds and benchmarks), for seconds: 5 s
+// was exceeded once that way (docs/fuzzing.md, finding 6). A session that leaks stays forever,
+// so a longer wait still catches it.
+constexpr auto kDrainTimeout = 30s;
 
 [[noreturn]] void broken(const char* what, const std::string& detail = {}) {
     std::fprintf(stderr, "fuzz_server_session: invariant broken: %s\n  %s\n", what, detail.c_str());
