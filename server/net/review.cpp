@@ -59,7 +59,7 @@ std::shared_ptr<Review> Review::create(Origin origin, ReviewSettings settings, D
     auto r = std::shared_ptr<Review>(
         new Review(std::move(origin), std::move(settings), std::move(deps)));
     std::lock_guard lock(r->mutex_);
-    r->version_ = 1;  // the first state, not yet shown
+    r->ladder_.changed(std::nullopt);  // the first state (version 1), not yet shown
     r->latest_->set(r->snapshot_locked(), std::nullopt);
     return r;
 }
@@ -376,7 +376,7 @@ bool Review::closed() const {
 // ---- the scene and the floor --------------------------------------------------------------
 
 RenderService::Snapshot Review::snapshot_locked() const {
-    return {dataset_, scene_, state_seq_, arrival_, version_};
+    return {dataset_, scene_, state_seq_, arrival_, ladder_.version()};
 }
 
 RenderService::Snapshot Review::snapshot() const {
@@ -775,9 +775,7 @@ std::expected<void, ProtocolError> Review::restore_bookmark(ParticipantId id,
 
 void Review::changed_locked(std::optional<Clock::time_point> motion) {
     arrival_ = Clock::now();
-    ++version_;
-    if (motion)
-        last_motion_ = *motion;
+    ladder_.changed(motion);
     latest_->set(snapshot_locked(), motion);
     scene_to_detached_locked();
     pump_locked();
@@ -801,41 +799,42 @@ void Review::pump_locked() {
         std::ranges::any_of(participants_, [](const auto& p) { return p.present && p.following; });
     if (!anyone)
         return;  // nobody watches the shared stream: render nothing
-    const auto now = Clock::now();
     const auto& levels = settings_.levels;
-    const bool settled = now - last_motion_ >= levels.settle;
-    if (shown_version_ != version_ || (shown_level_ == protocol::Level::interactive && settled)) {
-        start_render_locked();
-        return;
-    }
-    if (shown_level_ == protocol::Level::interactive) {
-        settle_timer_.expires_at(last_motion_ + levels.settle);
-        settle_timer_.async_wait([weak = weak_from_this()](boost::system::error_code ec) {
-            if (ec)
-                return;
-            if (auto self = weak.lock()) {
-                Lock lock(self->mutex_);
-                self->pump_locked();
-            }
-        });
-        return;
-    }
-    if (shown_level_ == protocol::Level::full && !lossless_sent_ && last_image_ &&
-        lossless_wanted_locked()) {
-        // The still scene's pixels again, lossless, for the followers that asked: an encode.
-        job_ = true;
-        lossless_sent_ = true;
-        RenderService::FrameSpec spec = levels.full;
-        spec.level = protocol::Level::lossless;
-        spec.preset.reset();
-        spec.encode.encoding = protocol::Encoding::png;
-        spec.streamed = spec.shared = true;
-        deps_.renderer->encode(last_image_, last_header_, spec, last_image_arrival_,
-                               last_image_version_, owner_token_,
-                               [weak = weak_from_this()](auto r) {
-                                   if (auto self = weak.lock())
-                                       self->on_frame(std::move(r));
-                               });
+    switch (ladder_.next(Clock::now(), last_image_ && lossless_wanted_locked())) {
+        case Ladder::Step::idle:
+            return;
+        case Ladder::Step::render:
+            start_render_locked();
+            return;
+        case Ladder::Step::wait:
+            settle_timer_.expires_at(ladder_.settle_deadline());
+            settle_timer_.async_wait([weak = weak_from_this()](boost::system::error_code ec) {
+                if (ec)
+                    return;
+                if (auto self = weak.lock()) {
+                    Lock lock(self->mutex_);
+                    self->pump_locked();
+                }
+            });
+            return;
+        case Ladder::Step::lossless: {
+            // The still scene's pixels again, lossless, for the followers that asked: an
+            // encode.
+            job_ = true;
+            ladder_.lossless_started();
+            RenderService::FrameSpec spec = levels.full;
+            spec.level = protocol::Level::lossless;
+            spec.preset.reset();
+            spec.encode.encoding = protocol::Encoding::png;
+            spec.streamed = spec.shared = true;
+            deps_.renderer->encode(last_image_, last_header_, spec, last_image_arrival_,
+                                   last_image_version_, owner_token_,
+                                   [weak = weak_from_this()](auto r) {
+                                       if (auto self = weak.lock())
+                                           self->on_frame(std::move(r));
+                                   });
+            return;
+        }
     }
 }
 
@@ -860,8 +859,7 @@ void Review::on_frame(std::expected<RenderService::FrameResult, ProtocolError> r
     if (!r) {
         // Do not retry the same state in a loop: the next change tries again.
         log_warn("session {}: a frame failed: {}", id_, r.error().message);
-        shown_version_ = version_;
-        shown_level_ = protocol::Level::lossless;
+        ladder_.failed();
         for (const auto& p : participants_) {
             if (floor_.holds(p.id))
                 send_to(p, text_of(protocol::to_json(r.error())));
@@ -869,12 +867,10 @@ void Review::on_frame(std::expected<RenderService::FrameResult, ProtocolError> r
         return;
     }
     const bool lossless_step = r->header.level == protocol::Level::lossless;
-    if (lossless_step && r->version != version_) {
+    if (!ladder_.arrived(r->version, r->header.level)) {
         pump_locked();  // stale: the scene changed while it was encoded
         return;
     }
-    shown_version_ = r->version;
-    shown_level_ = r->header.level;
     if (!lossless_step)
         ++last_image_serial_;
     SharedFrame f{std::make_shared<const std::vector<std::uint8_t>>(std::move(r->message)),
@@ -882,7 +878,6 @@ void Review::on_frame(std::expected<RenderService::FrameResult, ProtocolError> r
     if (lossless_step) {
         newest_lossless_ = f;
     } else {
-        lossless_sent_ = false;
         newest_lossless_.reset();
         newest_[tier_index(Tier::full)] = f;
         last_image_ = std::move(r->image);

@@ -30,6 +30,7 @@
 
 #include "net/auth.hpp"
 #include "net/floor.hpp"
+#include "net/ladder.hpp"
 #include "net/render_service.hpp"
 #include "tensorcast/protocol/messages.hpp"
 
@@ -231,9 +232,7 @@ class Review : public std::enable_shared_from_this<Review> {
     nlohmann::json doc_;
     protocol::Scene scene_;
     std::uint64_t state_seq_ = 0;
-    std::uint64_t version_ = 0;
     std::chrono::steady_clock::time_point arrival_ = std::chrono::steady_clock::now();
-    std::chrono::steady_clock::time_point last_motion_{};
 
     std::vector<Participant> participants_;  // in joining order
     ParticipantId next_id_ = 1;
@@ -248,9 +247,7 @@ class Review : public std::enable_shared_from_this<Review> {
     /// Jobs of this review are skipped once it has gone or closed (RenderService owner).
     std::shared_ptr<const int> owner_token_ = std::make_shared<const int>(0);
     bool job_ = false;  // a frame is being rendered or encoded (the full tier)
-    std::uint64_t shown_version_ = 0;
-    protocol::Level shown_level_ = protocol::Level::lossless;
-    bool lossless_sent_ = false;
+    Ladder ladder_{settings_.levels.settle};   // versions, levels, settling (net/ladder.hpp)
     std::shared_ptr<const Image> last_image_;  // the pixels of the newest frame
     protocol::FrameHeader last_header_;
     std::uint64_t last_image_version_ = 0;

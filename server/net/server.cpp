@@ -24,6 +24,7 @@
 #include "core/log.hpp"
 #include "net/auth.hpp"
 #include "net/bookmarks.hpp"
+#include "net/ladder.hpp"
 #include "net/metrics.hpp"
 #include "net/rate_limit.hpp"
 #include "net/render_service.hpp"
@@ -872,16 +873,14 @@ class Session : public Connection,
     void changed(std::optional<Clock::time_point> motion) {
         const auto now = Clock::now();
         arrival_ = now;
-        ++version_;
-        if (motion)
-            last_motion_ = *motion;
+        ladder_.changed(motion);
         if (dataset_)
             latest_->set(snapshot(), motion);
         pump();
     }
 
     RenderService::Snapshot snapshot() const {
-        return {dataset_, scene_, state_seq_, arrival_, version_};
+        return {dataset_, scene_, state_seq_, arrival_, ladder_.version()};
     }
 
     // ---- render on demand ----------------------------------------------------------------------
@@ -1049,37 +1048,41 @@ class Session : public Connection,
             return;
         if (stream_in_flight() >= config_.max_frames_in_flight)
             return;  // an ack will call again
-        const auto now = Clock::now();
-        const bool settled = now - last_motion_ >= config_.settle;
-        if (version_ != shown_version_ ||
-            (shown_level_ == protocol::Level::interactive && settled)) {
-            // The view may have become too costly without an update (a larger dataset loaded).
-            if (auto e = cost_error(*dataset_, scene_, std::nullopt, std::nullopt, "this view")) {
-                shown_version_ = version_;
-                shown_level_ = protocol::Level::lossless;
-                send_error(*e);
+        const bool lossless_wanted =
+            lossless_ && shown_image_ && shown_header_.encoding != protocol::Encoding::png;
+        switch (ladder_.next(Clock::now(), lossless_wanted)) {
+            case Ladder::Step::idle:
+                return;
+            case Ladder::Step::render:
+                // The view may have become too costly without an update (a larger dataset
+                // loaded).
+                if (auto e =
+                        cost_error(*dataset_, scene_, std::nullopt, std::nullopt, "this view")) {
+                    ladder_.failed();
+                    send_error(*e);
+                    return;
+                }
+                start_stream_frame();
+                return;
+            case Ladder::Step::wait:
+                settle_timer_.expires_at(ladder_.settle_deadline());
+                settle_timer_.async_wait([self = this->shared_from_this()](beast::error_code ec) {
+                    if (!ec)
+                        self->pump();
+                });
+                return;
+            case Ladder::Step::lossless: {
+                // The still scene's pixels again, lossless: an encode, no render.
+                stream_job_ = true;
+                ladder_.lossless_started();
+                auto spec = level_spec(protocol::Level::lossless);
+                spec.streamed = true;
+                renderer_.encode(shown_image_, shown_header_, spec, arrival_,
+                                 ladder_.shown_version(), this->weak_from_this(),
+                                 stream_done_callback());
+                shown_image_.reset();
                 return;
             }
-            start_stream_frame();
-            return;
-        }
-        if (shown_level_ == protocol::Level::interactive) {
-            settle_timer_.expires_at(last_motion_ + config_.settle);
-            settle_timer_.async_wait([self = this->shared_from_this()](beast::error_code ec) {
-                if (!ec)
-                    self->pump();
-            });
-            return;
-        }
-        if (shown_level_ == protocol::Level::full && lossless_ && shown_image_ &&
-            shown_header_.encoding != protocol::Encoding::png) {
-            // The still scene's pixels again, lossless: an encode, no render.
-            stream_job_ = true;
-            auto spec = level_spec(protocol::Level::lossless);
-            spec.streamed = true;
-            renderer_.encode(shown_image_, shown_header_, spec, arrival_, shown_version_,
-                             this->weak_from_this(), stream_done_callback());
-            shown_image_.reset();
         }
     }
 
@@ -1109,20 +1112,16 @@ class Session : public Connection,
         stream_job_ = false;
         if (!r) {
             // Do not retry the same state in a loop: the next change tries again.
-            shown_version_ = version_;
-            shown_level_ = protocol::Level::lossless;
+            ladder_.failed();
             send_error(r.error());
             maybe_finish_shutdown();
             return;
         }
-        const bool lossless_step = r->header.level == protocol::Level::lossless;
-        if (lossless_step && r->version != version_) {
+        if (!ladder_.arrived(r->version, r->header.level)) {
             pump();  // stale: the scene changed while it was encoded
             maybe_finish_shutdown();
             return;
         }
-        shown_version_ = r->version;
-        shown_level_ = r->header.level;
         if (r->header.level == protocol::Level::full) {
             shown_image_ = std::move(r->image);
             shown_header_ = r->header;
@@ -1920,9 +1919,7 @@ class Session : public Connection,
     json doc_;
     protocol::Scene scene_;
     std::uint64_t state_seq_ = 0;
-    std::uint64_t version_ = 0;
     Clock::time_point arrival_ = Clock::now();
-    Clock::time_point last_motion_{};
     std::size_t renders_in_flight_ = 0;
     std::uint64_t frames_sent_ = 0;
 
@@ -1932,8 +1929,7 @@ class Session : public Connection,
     bool lossless_ = false;
     bool stream_job_ = false;  // a stream frame is being rendered or encoded
     std::deque<std::uint64_t> unacked_;
-    std::uint64_t shown_version_ = 0;
-    protocol::Level shown_level_ = protocol::Level::lossless;
+    Ladder ladder_{config_.settle};             // versions, levels, settling (net/ladder.hpp)
     std::shared_ptr<const Image> shown_image_;  // the last full frame's pixels
     protocol::FrameHeader shown_header_;
 
