@@ -18,6 +18,7 @@
 //   LENS, LENS_MODEL       the magic lens; model 0 weights, 1 contour
 //   JITTER                 per-pixel lattice offset
 //   ESS                    empty-space skipping over the occupancy grids
+//   MRI_GRADIENTS          the MRI's gradients are read (protocol::scene_needs)
 
 #include "camera.glsl"
 #include "tensor.glsl"
@@ -25,7 +26,8 @@
 
 #define COMPOSITE_DTI (LAYER_DTI && PASS != 2)
 #define COMPOSITE_MRI (LAYER_MRI && PASS != 1)
-#define NEED_GRADIENT (COMPOSITE_MRI && (SHADING || MRI_KIND == 2 || (LENS && LENS_MODEL == 1)))
+// MRI_GRADIENTS: protocol::scene_needs (shading, the value-gradient transfer, the contour lens).
+#define NEED_GRADIENT (COMPOSITE_MRI && MRI_GRADIENTS)
 #define NEED_TENSOR (COMPOSITE_DTI || (COMPOSITE_MRI && MRI_KIND == 1))
 // Empty-space skipping over the occupancy grids of the layers this pass composites: 1 the
 // tensor grid, 2 the MRI grid, 3 both (the union of their occupied ranges).

@@ -814,6 +814,16 @@ json camera_to_json(const Camera& c) {
                 {"fov_deg", c.fov_deg}};
 }
 
+SceneNeeds scene_needs(const Scene& s, bool has_mri) {
+    SceneNeeds n;
+    n.mri = s.mri.enabled && has_mri;
+    n.tensors = s.dti.enabled || (n.mri && s.mri.kind == MriTransferKind::value_fa);
+    n.gradients =
+        n.mri && (s.mri.shading.enabled || s.mri.kind == MriTransferKind::value_gradient ||
+                  (s.lens.enabled && s.lens.model == LensModel::contour));
+    return n;
+}
+
 json scene_to_json(const Scene& s) {
     json background = json::array();
     for (float c : s.background)

@@ -271,8 +271,7 @@ class ReferenceRenderer {
         bg_ = glm::dvec4(bg[0], bg[1], bg[2], bg[3]);
 
         contour_ = scene.lens.enabled && scene.lens.model == protocol::LensModel::contour;
-        if (tensor_valid_ &&
-            (dti_active_ || (mri_active_ && scene.mri.kind == protocol::MriTransferKind::value_fa)))
+        if (tensor_valid_ && protocol::scene_needs(scene, mri_active_).tensors)
             prepare_zero_mask();
         if (mri_active_)
             prepare_mri();
@@ -342,9 +341,7 @@ class ReferenceRenderer {
         mri_lo_ = lo;
         mri_inv_range_ = hi > lo ? 1.0 / (hi - lo) : 1.0;
 
-        const protocol::MriLayer& m = s_.mri;
-        need_gradient_ =
-            m.shading.enabled || m.kind == protocol::MriTransferKind::value_gradient || contour_;
+        need_gradient_ = protocol::scene_needs(s_, true).gradients;
         if (!need_gradient_)
             return;
         // Central differences of the normalised intensity along i, j, k (one-sided at the

@@ -140,17 +140,12 @@ class GlBackend final : public RenderBackend {
     static std::uint64_t lazy_bytes(const GpuDataset& g, const Dataset& d,
                                     const protocol::Scene& s) {
         std::uint64_t extra = 0;
-        const bool mri = s.mri.enabled && d.mri;
-        const bool tensor =
-            s.dti.enabled || (mri && s.mri.kind == protocol::MriTransferKind::value_fa);
+        const protocol::SceneNeeds needs = protocol::scene_needs(s, d.mri != nullptr);
         const std::size_t pi = s.quality.precision == TensorPrecision::fp32 ? 0 : 1;
         const auto& slot = s.quality.solver == protocol::Solver::fast ? g.eigen[pi] : g.tensors[pi];
-        if (tensor && !slot)
+        if (needs.tensors && !slot)
             extra += d.dti->grid.voxel_count() * tensor_bytes_per_voxel(s.quality.precision);
-        const bool gradient = s.mri.shading.enabled ||
-                              s.mri.kind == protocol::MriTransferKind::value_gradient ||
-                              (s.lens.enabled && s.lens.model == protocol::LensModel::contour);
-        if (mri && gradient && !(g.mri && g.mri->gradient))
+        if (needs.gradients && !(g.mri && g.mri->gradient))
             extra += d.mri->grid.voxel_count() * 8;
         return extra;
     }

@@ -55,9 +55,9 @@ std::uint64_t GpuDataset::bytes() const {
 }
 
 std::string Variant::key() const {
-    return fmt::format("d{}m{}p{}M{}s{}b{}f{}c{}F{}k{}S{}l{}L{}j{}e{}", layer_dti, layer_mri, pass,
-                       measure, solver, brightness, filters, clip_planes, fa_clip, mri_kind,
-                       shading, lens, lens_model, jitter, ess);
+    return fmt::format("d{}m{}p{}M{}s{}b{}f{}c{}F{}k{}S{}l{}L{}j{}e{}g{}", layer_dti, layer_mri,
+                       pass, measure, solver, brightness, filters, clip_planes, fa_clip, mri_kind,
+                       shading, lens, lens_model, jitter, ess, gradients);
 }
 
 namespace {
@@ -79,7 +79,8 @@ std::vector<ShaderDefine> defines_of(const Variant& v) {
             {"LENS", b(v.lens)},
             {"LENS_MODEL", i(v.lens_model)},
             {"JITTER", b(v.jitter)},
-            {"ESS", b(v.ess)}};
+            {"ESS", b(v.ess)},
+            {"MRI_GRADIENTS", b(v.gradients)}};
 }
 
 }  // namespace
@@ -117,9 +118,10 @@ Variant Renderer::variant_for(const Scene& s, bool has_mri, int pass) {
         v.lens_model = 0;
     if (!v.layer_dti && !v.layer_mri)
         v.ess = false;
-    const bool needs_tensor = v.layer_dti || (v.layer_mri && v.mri_kind == 1);
-    if (!needs_tensor)
+    const protocol::SceneNeeds needs = protocol::scene_needs(s, has_mri);
+    if (!needs.tensors)
         v.solver = 0;
+    v.gradients = needs.gradients;
     return v;
 }
 
@@ -907,14 +909,12 @@ std::expected<Image, std::string> Renderer::render(
     const Variant base = variant_for(s, has_mri);
     const bool importance =
         s.compositing == protocol::Compositing::importance && base.layer_dti && base.layer_mri;
-    const bool needs_tensor = base.layer_dti || (base.layer_mri && base.mri_kind == 1);
-    const bool needs_gradient =
-        base.layer_mri && (base.shading || base.mri_kind == 2 || base.lens_model == 1);
+    const protocol::SceneNeeds needs = protocol::scene_needs(s, has_mri);
     const std::size_t pi = precision_index(s.quality.precision);
 
     // Resources this scene needs that are not resident yet.
     const GpuTensorVolume* tensors = nullptr;
-    if (needs_tensor || base.layer_dti) {
+    if (needs.tensors) {
         auto& slot = base.solver == 2 ? d.eigen[pi] : d.tensors[pi];
         if (!slot) {
             auto t = base.solver == 2 ? upload_eigensystems(*d.dti_source, s.quality.precision)
@@ -932,7 +932,7 @@ std::expected<Image, std::string> Renderer::render(
                 return std::unexpected(m.error());
             d.mri = std::move(*m);
         }
-        if (needs_gradient) {
+        if (needs.gradients) {
             if (auto e = ensure_gradients(*d.mri, *d.mri_source); !e)
                 return std::unexpected(e.error());
         }

@@ -170,6 +170,9 @@ struct Variant {
     bool lens = false;
     int lens_model = 0;
     bool jitter = false, ess = false;
+    /// The MRI's gradients are read (protocol::scene_needs; a function of the fields above, so
+    /// no variant of its own).
+    bool gradients = false;
     std::string key() const;
 };
 

@@ -875,3 +875,41 @@ TEST(Scene, RejectedPatchLeavesTheDocumentUnchanged) {
 
 }  // namespace
 }  // namespace tc::protocol
+
+namespace tc::protocol {
+namespace {
+
+TEST(SceneNeeds, WhatAFrameReadsIsDecidedOnce) {
+    Scene s;  // the default: the DTI layer only
+    SceneNeeds n = scene_needs(s, true);
+    EXPECT_TRUE(n.tensors);
+    EXPECT_FALSE(n.mri);
+    EXPECT_FALSE(n.gradients);
+    s.dti.enabled = false;
+    s.mri.enabled = true;
+    n = scene_needs(s, true);
+    EXPECT_TRUE(n.mri);
+    EXPECT_FALSE(n.tensors) << "the MRI by value alone";
+    EXPECT_FALSE(n.gradients);
+    EXPECT_FALSE(scene_needs(s, false).mri) << "no MRI in the dataset";
+    s.mri.kind = MriTransferKind::value_fa;
+    EXPECT_TRUE(scene_needs(s, true).tensors) << "coloured by FA";
+    EXPECT_FALSE(scene_needs(s, false).tensors) << "not drawn without an MRI";
+    s.mri.kind = MriTransferKind::value_gradient;
+    EXPECT_TRUE(scene_needs(s, true).gradients);
+    s.mri.kind = MriTransferKind::value;
+    s.mri.shading.enabled = true;
+    EXPECT_TRUE(scene_needs(s, true).gradients);
+    EXPECT_FALSE(scene_needs(s, false).gradients);
+    s.mri.shading.enabled = false;
+    s.lens.enabled = true;
+    s.lens.model = LensModel::weights;
+    EXPECT_FALSE(scene_needs(s, true).gradients);
+    s.lens.model = LensModel::contour;
+    EXPECT_TRUE(scene_needs(s, true).gradients);
+    s.lens.enabled = false;
+    EXPECT_FALSE(scene_needs(s, true).gradients) << "a contour model without the lens";
+}
+
+}  // namespace
+}  // namespace tc::protocol

@@ -235,6 +235,17 @@ nlohmann::json default_scene_json();
 /// Validates a complete scene document. Unknown fields are errors (they are usually typos).
 std::expected<Scene, FieldError> scene_from_json(const nlohmann::json& doc);
 
+/// The volumes a scene's frame reads, decided here once for the GPU and CPU renderers, the
+/// shader variant and the texture budget: the MRI layer (enabled, and the dataset has an MRI),
+/// the tensor field (the DTI layer, or the MRI layer coloured by FA) and the MRI's gradients
+/// (its shading, the value-gradient transfer function, the contour lens).
+struct SceneNeeds {
+    bool mri = false;
+    bool tensors = false;
+    bool gradients = false;
+};
+SceneNeeds scene_needs(const Scene& scene, bool has_mri);
+
 nlohmann::json scene_to_json(const Scene& scene);
 nlohmann::json camera_to_json(const Camera& camera);
 
