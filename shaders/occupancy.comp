@@ -14,8 +14,8 @@ layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
 
 #include "transfer.glsl"
 
-layout(binding = 0) uniform sampler3D u_bounds;
-layout(r8ui, binding = 0) writeonly uniform uimage3D u_occupancy;
+layout(binding = OCC_UNIT_BOUNDS) uniform sampler3D u_bounds;
+layout(r8ui, binding = OCC_IMAGE_GRID) writeonly uniform uimage3D u_occupancy;
 uniform ivec2 u_rows;    // the 1-D rows to consult (the same row twice when there is one)
 uniform int u_layers;    // 2-D layers to consult (1 or 2)
 uniform float u_weight;  // the largest layer weight the scene can apply
@@ -38,7 +38,7 @@ float max_1d(int row, float lo, float hi) {
 // The 2-D table is consulted through its block maxima (TF2D_MAX_CELL^2 texels per cell), so
 // a block's cost does not grow with the intensity range it spans.
 #define TF2D_MAX_CELL 8
-layout(binding = 1) uniform sampler2DArray u_tf2d_max;
+layout(binding = OCC_UNIT_TF2D_MAX) uniform sampler2DArray u_tf2d_max;
 
 float max_2d(int layer, vec2 x, vec2 y) {
     vec4 d = u_tf2d_domain[layer];

@@ -28,7 +28,7 @@
 #define COMPOSITE_MRI (LAYER_MRI && PASS != 1)
 // MRI_GRADIENTS: protocol::scene_needs (shading, the value-gradient transfer, the contour lens).
 #define NEED_GRADIENT (COMPOSITE_MRI && MRI_GRADIENTS)
-#define NEED_TENSOR (COMPOSITE_DTI || (COMPOSITE_MRI && MRI_KIND == 1))
+#define NEED_TENSOR (COMPOSITE_DTI || (COMPOSITE_MRI && MRI_KIND == MRI_VALUE_FA))
 // Empty-space skipping over the occupancy grids of the layers this pass composites: 1 the
 // tensor grid, 2 the MRI grid, 3 both (the union of their occupied ranges).
 #if ESS && COMPOSITE_DTI && COMPOSITE_MRI
@@ -41,13 +41,13 @@
 #define ESS_GRID 0
 #endif
 
-layout(binding = 0) uniform sampler3D u_tensor_a;  // xx xy xz yy   (fast: e1.xyz, l1)
-layout(binding = 1) uniform sampler3D u_tensor_b;  // yz zz         (fast: l2, l3)
-layout(binding = 2) uniform sampler3D u_mri;
-layout(binding = 3) uniform sampler3D u_mri_gradient;  // g.xyz, |g| (normalised per mm)
-layout(binding = 6) uniform usampler3D u_dti_occupancy;
-layout(binding = 7) uniform usampler3D u_mri_occupancy;
-layout(binding = 8) uniform sampler2D u_first_pass;  // PASS 2: premultiplied DTI (C_d, A_d)
+layout(binding = UNIT_TENSOR_A) uniform sampler3D u_tensor_a;  // xx xy xz yy   (fast: e1.xyz, l1)
+layout(binding = UNIT_TENSOR_B) uniform sampler3D u_tensor_b;  // yz zz         (fast: l2, l3)
+layout(binding = UNIT_MRI) uniform sampler3D u_mri;
+layout(binding = UNIT_MRI_GRADIENT) uniform sampler3D u_mri_gradient;  // g.xyz, |g| (normalised per mm)
+layout(binding = UNIT_DTI_OCCUPANCY) uniform usampler3D u_dti_occupancy;
+layout(binding = UNIT_MRI_OCCUPANCY) uniform usampler3D u_mri_occupancy;
+layout(binding = UNIT_FIRST_PASS) uniform sampler2D u_first_pass;  // PASS 2: premultiplied DTI (C_d, A_d)
 
 uniform mat4 u_inv_view_proj;
 uniform vec3 u_eye;
@@ -241,7 +241,7 @@ struct Eigen {
 };
 
 #if NEED_TENSOR
-#if SOLVER == 2
+#if SOLVER == SOLVER_FAST
 Eigen fast_eigen(vec3 tex) {
     vec4 a = texture(u_tensor_a, tex);
     vec2 b = texture(u_tensor_b, tex).xy;
@@ -255,7 +255,7 @@ Eigen fast_eigen(vec3 tex) {
 Eigen full_eigen(Tensor d) {
     Eigen e;
     bool valid;
-#if SOLVER == 1
+#if SOLVER == SOLVER_HASAN
     e.values = tensor_eigen_hasan(d, e.e1, valid);
 #else
     e.values = tensor_eigen_robust(d, e.e1, valid);
@@ -373,18 +373,18 @@ void main() {
 #if NEED_TENSOR
             float fa = 0.0;
             Tensor d;
-#if SOLVER == 2
+#if SOLVER == SOLVER_FAST
             Eigen eig;
             Anisotropy an = Anisotropy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
 #endif
             if (in_dti) {
-#if SOLVER == 2
+#if SOLVER == SOLVER_FAST
                 eig = fast_eigen(dti_tex);
                 an = tensor_anisotropy(eig.values);
                 fa = an.fa;
 #else
                 d = sample_tensor(dti_tex);
-#if (MEASURE == 0 && SOLVER == 0) || FA_CLIP || (COMPOSITE_MRI && MRI_KIND == 1)
+#if (MEASURE == MEASURE_FA && SOLVER == SOLVER_ROBUST) || FA_CLIP || (COMPOSITE_MRI && MRI_KIND == MRI_VALUE_FA)
                 fa = tensor_fa(d);
 #endif
 #endif
@@ -394,24 +394,24 @@ void main() {
             if (in_dti) {
                 // The measure; eigenvalues only where it needs them (and the solver gives them).
                 float m;
-#if SOLVER == 0 && MEASURE == 0
+#if SOLVER == SOLVER_ROBUST && MEASURE == MEASURE_FA
                 m = fa;
-#elif SOLVER == 0 && MEASURE == 5
+#elif SOLVER == SOLVER_ROBUST && MEASURE == MEASURE_MD
                 m = tensor_trace(d) / 3.0 * u_tensor_scale;
 #else
 #if SOLVER != 2
                 Eigen eig = full_eigen(d);
                 Anisotropy an = tensor_anisotropy(eig.values);
 #endif
-#if MEASURE == 0
+#if MEASURE == MEASURE_FA
                 m = an.fa;
-#elif MEASURE == 1
+#elif MEASURE == MEASURE_RA
                 m = an.ra;
-#elif MEASURE == 2
+#elif MEASURE == MEASURE_CL
                 m = an.cl;
-#elif MEASURE == 3
+#elif MEASURE == MEASURE_CP
                 m = an.cp;
-#elif MEASURE == 4
+#elif MEASURE == MEASURE_CS
                 m = an.cs;
 #else
                 m = an.md * u_tensor_scale;
@@ -429,7 +429,7 @@ void main() {
                 }
 #endif
                 if (a_d > 0.0) {
-#if SOLVER == 0 && (MEASURE == 0 || MEASURE == 5)
+#if SOLVER == SOLVER_ROBUST && (MEASURE == MEASURE_FA || MEASURE == MEASURE_MD)
                     vec3 e1 = tensor_major_vector(d);
 #else
                     vec3 e1 = eig.e1;
@@ -450,14 +450,14 @@ void main() {
                 float glen = length(g.xyz);
                 vec3 normal = glen > 1e-5 ? g.xyz / glen : vec3(0.0);
 #endif
-#if MRI_KIND == 0
+#if MRI_KIND == MRI_VALUE
 #if LENS
                 float tf = mix(tf1d(TF_ROW_MRI_OUT, v), tf1d(TF_ROW_MRI_IN, v), lens);
 #else
                 float tf = tf1d(TF_ROW_MRI_OUT, v);
 #endif
 #else
-#if MRI_KIND == 1
+#if MRI_KIND == MRI_VALUE_FA
                 float y = fa;
 #else
                 float y = g.w;
@@ -469,7 +469,7 @@ void main() {
 #endif
 #endif
                 a_m = clamp(weights.y * tf, 0.0, 1.0);
-#if LENS && LENS_MODEL == 1
+#if LENS && LENS_MODEL == LENS_CONTOUR
                 if (glen > 1e-5) {
                     float facing = abs(dot(normal, ray.direction));
                     a_m *= mix(1.0, pow(max(1.0 - facing, 0.0), u_contour_exponent), lens);
@@ -512,10 +512,10 @@ void main() {
 #endif
         }
     }
-#if PASS == 1
+#if PASS == PASS_DTI
     o_colour = vec4(acc, alpha);  // premultiplied, no background: read by pass 2
 #else
-#if PASS == 2
+#if PASS == PASS_MRI
     vec4 first = texelFetch(u_first_pass, ivec2(pixel_index), 0);
     float k = 1.0 - u_importance_strength * first.a;
     vec3 m_c = k * acc;

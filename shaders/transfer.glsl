@@ -1,18 +1,15 @@
 // Transfer-function tables, the jitter hash and the lens weight; mirrors core/cpu_raycast.cpp
 // (see protocol/RENDERING.md).
 
-// Rows of the 1-D table (TF1D_SIZE texels each, one row per function).
-#define TF_ROW_DTI_OUT 0
-#define TF_ROW_DTI_IN 1
-#define TF_ROW_DTI_BRIGHTNESS 2
-#define TF_ROW_MRI_OUT 3
-#define TF_ROW_MRI_IN 4
-#define TF_ROWS 5
-#define TF1D_SIZE 1024
-#define TF2D_SIZE 256
+// The rows of the 1-D table (TF_ROW_DTI_OUT, _DTI_IN, _DTI_BRIGHTNESS, _MRI_OUT, _MRI_IN; TF_ROWS
+// of them, TF1D_SIZE texels each), the 2-D tables' TF2D_SIZE and the texture units come as
+// defines from server/gl/renderer.cpp (interface_defines), where the tables are baked.
+#if !defined(TF_ROWS) || !defined(TF1D_SIZE) || !defined(TF2D_SIZE) || !defined(UNIT_TF1D)
+#error "transfer.glsl needs the renderer's interface defines"
+#endif
 
-layout(binding = 4) uniform sampler2D u_tf1d;       // R32F, TF1D_SIZE x TF_ROWS
-layout(binding = 5) uniform sampler2DArray u_tf2d;  // R32F, TF2D_SIZE^2, layer 0 out, 1 in
+layout(binding = UNIT_TF1D) uniform sampler2D u_tf1d;       // R32F, TF1D_SIZE x TF_ROWS
+layout(binding = UNIT_TF2D) uniform sampler2DArray u_tf2d;  // R32F, TF2D_SIZE^2, layer 0 out, 1 in
 uniform vec2 u_tf_domain[TF_ROWS];                   // (x of the first point, 1 / x range)
 uniform vec4 u_tf2d_domain[2];                       // (x0, 1 / x range, y0, 1 / y range)
 

@@ -31,9 +31,68 @@ double ms_since(std::chrono::steady_clock::time_point t0) {
     return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
 
-constexpr int kTf1dSize = 1024;  // TF1D_SIZE in shaders/transfer.glsl
-constexpr int kTf2dSize = 256;   // TF2D_SIZE
-constexpr int kTfRows = 5;       // TF_ROWS
+// The interface between this file and the shaders, named once here: the shaders get each name
+// as a #define (interface_defines), so no number is mirrored by hand.
+namespace unit {  // the ray caster's texture units (UNIT_*)
+constexpr GLuint tensor_a = 0, tensor_b = 1, mri = 2, mri_gradient = 3, tf1d = 4, tf2d = 5,
+                 dti_occupancy = 6, mri_occupancy = 7, first_pass = 8;
+constexpr GLuint count = 9;  // the units a draw state is captured from (ProgramWarmer)
+}  // namespace unit
+namespace occ_unit {  // the occupancy kernel's own (OCC_UNIT_*), beside unit::tf1d and tf2d
+constexpr GLuint bounds = 0, tf2d_max = 1;
+constexpr GLuint grid_image = 0;  // image unit
+}  // namespace occ_unit
+/// Rows of the 1-D transfer-function table (TF_ROW_*), TF_ROWS of them.
+enum TfRow : int { kRowDtiOut, kRowDtiIn, kRowDtiBrightness, kRowMriOut, kRowMriIn, kTfRows };
+constexpr int kTf1dSize = 1024;  // TF1D_SIZE: texels per row
+constexpr int kTf2dSize = 256;   // TF2D_SIZE: texels per side of the 2-D tables
+
+/// The names above, and the protocol's enums as the variant's defines carry them (MEASURE,
+/// SOLVER, MRI_KIND, LENS_MODEL, PASS), for every program (Renderer::shader_interface).
+std::vector<ShaderDefine> interface_defines() {
+    auto i = [](auto x) { return std::to_string(static_cast<int>(x)); };
+    using protocol::LensModel;
+    using protocol::Measure;
+    using protocol::MriTransferKind;
+    using protocol::Solver;
+    return {{"UNIT_TENSOR_A", i(unit::tensor_a)},
+            {"UNIT_TENSOR_B", i(unit::tensor_b)},
+            {"UNIT_MRI", i(unit::mri)},
+            {"UNIT_MRI_GRADIENT", i(unit::mri_gradient)},
+            {"UNIT_TF1D", i(unit::tf1d)},
+            {"UNIT_TF2D", i(unit::tf2d)},
+            {"UNIT_DTI_OCCUPANCY", i(unit::dti_occupancy)},
+            {"UNIT_MRI_OCCUPANCY", i(unit::mri_occupancy)},
+            {"UNIT_FIRST_PASS", i(unit::first_pass)},
+            {"OCC_UNIT_BOUNDS", i(occ_unit::bounds)},
+            {"OCC_UNIT_TF2D_MAX", i(occ_unit::tf2d_max)},
+            {"OCC_IMAGE_GRID", i(occ_unit::grid_image)},
+            {"TF_ROW_DTI_OUT", i(kRowDtiOut)},
+            {"TF_ROW_DTI_IN", i(kRowDtiIn)},
+            {"TF_ROW_DTI_BRIGHTNESS", i(kRowDtiBrightness)},
+            {"TF_ROW_MRI_OUT", i(kRowMriOut)},
+            {"TF_ROW_MRI_IN", i(kRowMriIn)},
+            {"TF_ROWS", i(kTfRows)},
+            {"TF1D_SIZE", i(kTf1dSize)},
+            {"TF2D_SIZE", i(kTf2dSize)},
+            {"MEASURE_FA", i(Measure::fa)},
+            {"MEASURE_RA", i(Measure::ra)},
+            {"MEASURE_CL", i(Measure::cl)},
+            {"MEASURE_CP", i(Measure::cp)},
+            {"MEASURE_CS", i(Measure::cs)},
+            {"MEASURE_MD", i(Measure::md)},
+            {"SOLVER_ROBUST", i(Solver::robust)},
+            {"SOLVER_HASAN", i(Solver::hasan)},
+            {"SOLVER_FAST", i(Solver::fast)},
+            {"MRI_VALUE", i(MriTransferKind::value)},
+            {"MRI_VALUE_FA", i(MriTransferKind::value_fa)},
+            {"MRI_VALUE_GRADIENT", i(MriTransferKind::value_gradient)},
+            {"LENS_WEIGHTS", i(LensModel::weights)},
+            {"LENS_CONTOUR", i(LensModel::contour)},
+            {"PASS_SINGLE", "0"},
+            {"PASS_DTI", "1"},
+            {"PASS_MRI", "2"}};
+}
 
 std::size_t precision_index(TensorPrecision p) {
     return p == TensorPrecision::fp32 ? 0 : 1;
@@ -65,25 +124,31 @@ namespace {
 std::vector<ShaderDefine> defines_of(const Variant& v) {
     auto b = [](bool x) { return std::string(x ? "1" : "0"); };
     auto i = [](int x) { return std::to_string(x); };
-    return {{"LAYER_DTI", b(v.layer_dti)},
-            {"LAYER_MRI", b(v.layer_mri)},
-            {"PASS", i(v.pass)},
-            {"MEASURE", i(v.measure)},
-            {"SOLVER", i(v.solver)},
-            {"BRIGHTNESS", b(v.brightness)},
-            {"NUM_FILTERS", i(v.filters)},
-            {"NUM_CLIP", i(v.clip_planes)},
-            {"FA_CLIP", b(v.fa_clip)},
-            {"MRI_KIND", i(v.mri_kind)},
-            {"SHADING", b(v.shading)},
-            {"LENS", b(v.lens)},
-            {"LENS_MODEL", i(v.lens_model)},
-            {"JITTER", b(v.jitter)},
-            {"ESS", b(v.ess)},
-            {"MRI_GRADIENTS", b(v.gradients)}};
+    std::vector<ShaderDefine> d = interface_defines();
+    d.insert(d.end(), {{"LAYER_DTI", b(v.layer_dti)},
+                       {"LAYER_MRI", b(v.layer_mri)},
+                       {"PASS", i(v.pass)},
+                       {"MEASURE", i(v.measure)},
+                       {"SOLVER", i(v.solver)},
+                       {"BRIGHTNESS", b(v.brightness)},
+                       {"NUM_FILTERS", i(v.filters)},
+                       {"NUM_CLIP", i(v.clip_planes)},
+                       {"FA_CLIP", b(v.fa_clip)},
+                       {"MRI_KIND", i(v.mri_kind)},
+                       {"SHADING", b(v.shading)},
+                       {"LENS", b(v.lens)},
+                       {"LENS_MODEL", i(v.lens_model)},
+                       {"JITTER", b(v.jitter)},
+                       {"ESS", b(v.ess)},
+                       {"MRI_GRADIENTS", b(v.gradients)}});
+    return d;
 }
 
 }  // namespace
+
+std::vector<ShaderDefine> Renderer::shader_interface() {
+    return interface_defines();
+}
 
 Variant Renderer::variant_for(const Scene& s, bool has_mri, int pass) {
     Variant v;
@@ -633,8 +698,12 @@ std::expected<void, std::string> Renderer::bake_tables(const Scene& s) {
     const protocol::Curve& bright = s.dti.transfer.brightness ? *s.dti.transfer.brightness : kOne;
     const protocol::Curve& mri_out = s.mri.transfer.opacity;
     const protocol::Curve& mri_in = s.lens.mri_transfer ? s.lens.mri_transfer->opacity : mri_out;
-    const std::array<const protocol::Curve*, kTfRows> rows{&dti_out, &dti_in, &bright, &mri_out,
-                                                           &mri_in};
+    std::array<const protocol::Curve*, kTfRows> rows{};
+    rows[kRowDtiOut] = &dti_out;
+    rows[kRowDtiIn] = &dti_in;
+    rows[kRowDtiBrightness] = &bright;
+    rows[kRowMriOut] = &mri_out;
+    rows[kRowMriIn] = &mri_in;
     bool same = tf1d_bakes_ > 0;
     for (int r = 0; r < kTfRows; ++r)
         same = same && *rows[r] == baked_rows_[r];
@@ -732,7 +801,8 @@ std::expected<GLuint, std::string> Renderer::occupancy_program(int kind) {
     // One per KIND (0..3): bounded by construction, so outside the variant cache's bounds.
     if (auto it = occupancy_programs_.find(kind); it != occupancy_programs_.end())
         return it->second.name();
-    const std::vector<ShaderDefine> defs{{"KIND", std::to_string(kind)}};
+    std::vector<ShaderDefine> defs = interface_defines();
+    defs.push_back({"KIND", std::to_string(kind)});
     auto src = assemble_shader(*library_, "occupancy.comp", defs);
     if (!src)
         return std::unexpected(src.error());
@@ -759,13 +829,14 @@ std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const
         if (!p)
             return std::unexpected(p.error());
         glUseProgram(*p);
-        glBindTextureUnit(0, o.bounds.name());
-        glBindTextureUnit(4, tf1d_.name());
+        glBindTextureUnit(occ_unit::bounds, o.bounds.name());
+        glBindTextureUnit(unit::tf1d, tf1d_.name());
         if (tf2d_) {
-            glBindTextureUnit(5, tf2d_.name());
-            glBindTextureUnit(1, tf2d_max_.name());
+            glBindTextureUnit(unit::tf2d, tf2d_.name());
+            glBindTextureUnit(occ_unit::tf2d_max, tf2d_max_.name());
         }
-        glBindImageTexture(0, o.grid.name(), 0, GL_TRUE, 0, GL_WRITE_ONLY, GL_R8UI);
+        glBindImageTexture(occ_unit::grid_image, o.grid.name(), 0, GL_TRUE, 0, GL_WRITE_ONLY,
+                           GL_R8UI);
         const GLint dom = glGetUniformLocation(*p, "u_tf_domain");
         if (dom >= 0)
             glProgramUniform2fv(*p, dom, kTfRows, glm::value_ptr(tf_domain_[0]));
@@ -990,14 +1061,14 @@ std::expected<Image, std::string> Renderer::render(
     const auto bind_pass = [&](std::size_t k, GLuint p) {
         auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
         if (tensors) {
-            glBindTextureUnit(0, tensors->a.name());
-            glBindTextureUnit(1, tensors->b.name());
+            glBindTextureUnit(unit::tensor_a, tensors->a.name());
+            glBindTextureUnit(unit::tensor_b, tensors->b.name());
         }
         if (base.layer_mri && d.mri) {
             const GpuScalarVolume& m = *d.mri;
-            glBindTextureUnit(2, m.values.name());
+            glBindTextureUnit(unit::mri, m.values.name());
             if (m.gradient)
-                glBindTextureUnit(3, m.gradient.name());
+                glBindTextureUnit(unit::mri_gradient, m.gradient.name());
             if (p) {
                 const glm::mat4 mw2t(m.grid.world_to_texture());
                 glProgramUniformMatrix4fv(p, loc("u_mri_world_to_tex"), 1, GL_FALSE,
@@ -1006,18 +1077,18 @@ std::expected<Image, std::string> Renderer::render(
                                    m.scale / m.range);
             }
             if (d.mri_occupancy) {
-                glBindTextureUnit(7, d.mri_occupancy->grid.name());
+                glBindTextureUnit(unit::mri_occupancy, d.mri_occupancy->grid.name());
                 const glm::vec3 bpt = glm::vec3(m.grid.dims) / static_cast<float>(kOccupancyBlock);
                 if (p)
                     glProgramUniform3f(p, loc("u_mri_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
             }
         }
-        glBindTextureUnit(4, tf1d_.name());
+        glBindTextureUnit(unit::tf1d, tf1d_.name());
         if (tf2d_)
-            glBindTextureUnit(5, tf2d_.name());
+            glBindTextureUnit(unit::tf2d, tf2d_.name());
         if (base.ess && d.dti_occupancy.count(s.dti.measure)) {
             const GpuOccupancy& o = d.dti_occupancy.at(s.dti.measure);
-            glBindTextureUnit(6, o.grid.name());
+            glBindTextureUnit(unit::dti_occupancy, o.grid.name());
             const glm::vec3 bpt = glm::vec3(dti_grid.dims) / static_cast<float>(kOccupancyBlock);
             if (p)
                 glProgramUniform3f(p, loc("u_dti_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
@@ -1027,7 +1098,7 @@ std::expected<Image, std::string> Renderer::render(
         } else {
             glBindFramebuffer(GL_FRAMEBUFFER, fbo_.name());
             if (passes[k].pass == 2)
-                glBindTextureUnit(8, first_colour_.name());
+                glBindTextureUnit(unit::first_pass, first_colour_.name());
         }
         glViewport(0, 0, w, h);
     };
@@ -1042,7 +1113,7 @@ std::expected<Image, std::string> Renderer::render(
                 continue;
             bind_pass(k, 0);
             const DrawState state =
-                capture_draw_state(9, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
+                capture_draw_state(unit::count, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
             const std::string key = passes[k].key();
             bool queued = false;
             for (const WarmRequest& request : to_warm[k]) {
@@ -1137,7 +1208,7 @@ std::expected<Image, std::string> Renderer::render(
         bind_pass(k, p);
         if (!to_warm[k].empty()) {
             const DrawState state =
-                capture_draw_state(9, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
+                capture_draw_state(unit::count, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
             for (const WarmRequest& request : to_warm[k])
                 submit_warm(request, state);
         }

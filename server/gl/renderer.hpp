@@ -278,6 +278,10 @@ class Renderer {
                                                                      int repetitions = 9,
                                                                      int warmup = 2);
 
+    /// The names the shaders share with the renderer (texture units, table sizes and rows, the
+    /// protocol's enum values as MEASURE_FA ..., SOLVER_FAST, MRI_VALUE_FA, LENS_CONTOUR,
+    /// PASS_DTI ...), as defines: every program gets them.
+    static std::vector<ShaderDefine> shader_interface();
     /// The variant `scene` needs for `dataset` (exposed for tests and the benchmark).
     static Variant variant_for(const protocol::Scene& scene, bool has_mri, int pass = 0);
     /// Ray-casting variants in the cache.

@@ -101,8 +101,11 @@ TEST(GlShaders, DriverErrorsPointAtTheOriginalFileAndLine) {
     auto p = build_program(lib, "fullscreen.vert", "top.frag");
     ASSERT_FALSE(p);
     EXPECT_NE(p.error().find("lib.glsl:3"), std::string::npos) << p.error();
-    auto good = build_program(ShaderLibrary::embedded(), "fullscreen.vert", "raycast.frag",
-                              std::vector<ShaderDefine>{{"TC_VARIANT_TEST", "1"}});
+    // The shader's own defaults for the variant's features; the renderer's interface names.
+    std::vector<ShaderDefine> defines = Renderer::shader_interface();
+    defines.push_back({"TC_VARIANT_TEST", "1"});
+    auto good =
+        build_program(ShaderLibrary::embedded(), "fullscreen.vert", "raycast.frag", defines);
     EXPECT_TRUE(good) << (good ? "" : good.error());
 }
 
