@@ -594,15 +594,7 @@ int drive_main(int argc, char** argv) {
         for (auto* d : devices)
             d->poll(driver);
         if (window) {
-            WindowEvents ev = window->poll();
-            for (Action a : ev.actions)
-                driver.apply(a);
-            if (ev.orbit_dx != 0.0 || ev.orbit_dy != 0.0)
-                driver.apply_camera(orbit(driver.camera(), ev.orbit_dx, ev.orbit_dy));
-            if (ev.pan_dx != 0.0 || ev.pan_dy != 0.0)
-                driver.apply_camera(pan(driver.camera(), ev.pan_dx, ev.pan_dy));
-            if (ev.wheel != 0)
-                driver.apply_camera(zoom(driver.camera(), std::pow(opt.steps.zoom, ev.wheel)));
+            const WindowEvents ev = apply_window_events(*window, driver, opt.steps.zoom, false);
             if (ev.resized)
                 driver.set_viewport(ev.resized->first, ev.resized->second);
             if (ev.closed)
@@ -628,45 +620,27 @@ int drive_main(int argc, char** argv) {
             rc = report(kCmd, ok.error());
             break;
         }
-        auto m = cn.ws().poll(std::chrono::milliseconds(5));
-        if (!m) {
-            rc = report(kCmd, {kExitProtocol, "the connection was lost: " + m.error()});
-            break;
-        }
-        bool failed = false;
-        while (*m) {
-            if ((*m)->binary) {
-                if (auto ok = driver.frame(**m, window.get()); !ok) {
-                    rc = report(kCmd, ok.error());
-                    failed = true;
-                    break;
-                }
-            } else {
-                auto j = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
-                const std::string type = j.is_object() ? j.value("type", "") : "";
-                if (type == "error") {
-                    if (j.value("fatal", false)) {
-                        rc = report(kCmd, server_failure(j));
-                        failed = true;
-                        break;
-                    }
+        auto drained = drain_messages(
+            cn.ws(), std::chrono::milliseconds(5),
+            [&](const client::Message& m) -> std::expected<Next, Failure> {
+                if (auto ok = driver.frame(m, window.get()); !ok)
+                    return std::unexpected(ok.error());
+                return Next::go_on;
+            },
+            [&](const json& j, const std::string& type) {
+                if (type == "error")
                     std::cerr << "\ntensorcast drive: the server answered: " << describe_error(j)
                               << "\n";
-                } else if (type == "shutdown") {
+                else if (type == "shutdown")
                     std::cerr << "\ntensorcast drive: the server is shutting down\n";
-                } else {
+                else
                     driver.session_message(j);
-                }
-            }
-            m = cn.ws().poll(std::chrono::milliseconds(0));
-            if (!m) {
-                rc = report(kCmd, {kExitProtocol, "the connection was lost: " + m.error()});
-                failed = true;
-                break;
-            }
-        }
-        if (failed)
+                return Next::go_on;
+            });
+        if (!drained) {
+            rc = report(kCmd, drained.error().failure);
             break;
+        }
         if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
             last_status = now;
             std::cout << "\r\x1b[K" << driver.status(now) << std::flush;

@@ -462,17 +462,7 @@ int join_or_watch(int argc, char** argv, bool watch) {
         if (!watch)
             keyboard.poll(joiner);
         if (window) {
-            WindowEvents ev = window->poll();
-            for (Action a : ev.actions) {
-                if (!watch || a == Action::quit)
-                    joiner.apply(a);
-            }
-            if (!watch && (ev.orbit_dx != 0.0 || ev.orbit_dy != 0.0))
-                joiner.apply_camera(orbit(joiner.camera(), ev.orbit_dx, ev.orbit_dy));
-            if (!watch && (ev.pan_dx != 0.0 || ev.pan_dy != 0.0))
-                joiner.apply_camera(pan(joiner.camera(), ev.pan_dx, ev.pan_dy));
-            if (!watch && ev.wheel != 0)
-                joiner.apply_camera(zoom(joiner.camera(), std::pow(opt.steps.zoom, ev.wheel)));
+            const WindowEvents ev = apply_window_events(*window, joiner, opt.steps.zoom, watch);
             if (ev.closed)
                 break;
         }
@@ -493,47 +483,33 @@ int join_or_watch(int argc, char** argv, bool watch) {
             rc = report(cmd, ok.error());
             break;
         }
-        auto m = cn.ws().poll(std::chrono::milliseconds(5));
-        bool done = false;
-        while (m && *m) {
-            if ((*m)->binary) {
-                if (auto ok = joiner.frame(**m, window.get()); !ok) {
-                    rc = report(cmd, ok.error());
-                    done = true;
-                    break;
-                }
-                if (opt.frames > 0 && joiner.frames() >= opt.frames)
-                    break;
-            } else {
-                auto js = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
-                const std::string type = js.is_object() ? js.value("type", "") : "";
+        auto drained = drain_messages(
+            cn.ws(), std::chrono::milliseconds(5),
+            [&](const client::Message& m) -> std::expected<Next, Failure> {
+                if (auto ok = joiner.frame(m, window.get()); !ok)
+                    return std::unexpected(ok.error());
+                return opt.frames > 0 && joiner.frames() >= opt.frames ? Next::pause : Next::go_on;
+            },
+            [&](const json& js, const std::string& type) {
                 if (type == "error") {
-                    if (js.value("fatal", false)) {
-                        rc = report(cmd, server_failure(js));
-                        done = true;
-                        break;
-                    }
                     joiner.log("the server answered: " + describe_error(js), true);
                 } else if (type == "shutdown") {
                     joiner.log("the server is shutting down", true);
                     shutting_down = true;
                 } else {
                     joiner.session_message(js);
-                    if (joiner.session().left) {
-                        done = true;
-                        break;
-                    }
+                    if (joiner.session().left)
+                        return Next::end;
                 }
-            }
-            m = cn.ws().poll(std::chrono::milliseconds(0));
-        }
-        if (done)
-            break;
-        if (!m) {
-            if (!shutting_down)
-                rc = report(cmd, {kExitProtocol, "the connection was lost: " + m.error()});
+                return Next::go_on;
+            });
+        if (!drained) {
+            if (!drained.error().connection_lost || !shutting_down)
+                rc = report(cmd, drained.error().failure);
             break;
         }
+        if (*drained == Next::end)
+            break;
         if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
             last_status = now;
             std::cout << "\r\x1b[K" << joiner.status(now) << std::flush;

@@ -2,9 +2,11 @@
 
 #include <fmt/format.h>
 
+#include <cmath>
 #include <iostream>
 
 #include "core/encoder.hpp"
+#include "drive_control.hpp"
 #include "frame_window.hpp"
 
 namespace tc::cli {
@@ -67,6 +69,54 @@ std::expected<StreamView::Shown, Failure> StreamView::frame(const protocol::Deco
         shown.saved = ", saved " + *path;
     }
     return shown;
+}
+
+WindowEvents apply_window_events(FrameWindow& window, DriveControl& control, double zoom_step,
+                                 bool view_only) {
+    WindowEvents ev = window.poll();
+    for (Action a : ev.actions) {
+        if (!view_only || a == Action::quit)
+            control.apply(a);
+    }
+    if (view_only)
+        return ev;
+    if (ev.orbit_dx != 0.0 || ev.orbit_dy != 0.0)
+        control.apply_camera(orbit(control.camera(), ev.orbit_dx, ev.orbit_dy));
+    if (ev.pan_dx != 0.0 || ev.pan_dy != 0.0)
+        control.apply_camera(pan(control.camera(), ev.pan_dx, ev.pan_dy));
+    if (ev.wheel != 0)
+        control.apply_camera(zoom(control.camera(), std::pow(zoom_step, ev.wheel)));
+    return ev;
+}
+
+std::expected<Next, DrainFailure> drain_messages(
+    client::WsClient& ws, std::chrono::milliseconds wait,
+    const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
+    const std::function<Next(const json&, const std::string& type)>& on_message) {
+    for (;;) {
+        auto m = ws.poll(wait);
+        wait = std::chrono::milliseconds(0);
+        if (!m)
+            return std::unexpected(
+                DrainFailure{{kExitProtocol, "the connection was lost: " + m.error()}, true});
+        if (!*m)
+            return Next::go_on;
+        Next next = Next::go_on;
+        if ((*m)->binary) {
+            auto r = on_frame(**m);
+            if (!r)
+                return std::unexpected(DrainFailure{r.error(), false});
+            next = *r;
+        } else {
+            auto j = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
+            const std::string type = j.is_object() ? j.value("type", "") : "";
+            if (type == "error" && j.value("fatal", false))
+                return std::unexpected(DrainFailure{server_failure(j), false});
+            next = on_message(j, type);
+        }
+        if (next != Next::go_on)
+            return next;
+    }
 }
 
 void StreamView::log(const std::string& line, bool always) const {

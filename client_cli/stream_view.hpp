@@ -9,6 +9,7 @@
 #include <chrono>
 #include <cstdint>
 #include <expected>
+#include <functional>
 #include <optional>
 #include <string>
 #include <vector>
@@ -22,6 +23,33 @@
 namespace tc::cli {
 
 class FrameWindow;
+struct WindowEvents;
+class DriveControl;
+
+/// The window's events since the last call, applied to `control`: its key actions (only quit
+/// when `view_only`), and, unless `view_only`, its orbit, pan and zoom drags (the wheel by
+/// `zoom_step` a notch). The caller handles resizing and closing from what is returned.
+WindowEvents apply_window_events(FrameWindow& window, DriveControl& control, double zoom_step,
+                                 bool view_only);
+
+/// What a handler of drain_messages wants next.
+enum class Next {
+    go_on,  // the next message
+    pause,  // stop draining for now (the caller's loop goes on)
+    end,    // the caller's loop ends
+};
+struct DrainFailure {
+    Failure failure;
+    bool connection_lost = false;  // else a fatal error reply
+};
+/// The messages that have arrived on `ws`: the first poll waits up to `wait`, the rest take only
+/// what is there. Frames go to `on_frame`; JSON messages to `on_message` with their type
+/// (non-fatal errors and shutdown included); a fatal error reply or a lost connection is the
+/// failure. Returns go_on once nothing is left, or what a handler returned.
+std::expected<Next, DrainFailure> drain_messages(
+    client::WsClient& ws, std::chrono::milliseconds wait,
+    const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
+    const std::function<Next(const nlohmann::json&, const std::string& type)>& on_message);
 
 class StreamView {
   public:
