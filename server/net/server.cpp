@@ -1415,11 +1415,23 @@ class Session : public Connection,
         send_json(j);
     }
 
-    void on_message(protocol::FloorRequest& m) {
+    /// A message that only the review session handles: in one, it goes there, and its refusal
+    /// comes back as the error reply.
+    template <auto Handler, class M>
+    void forward_to_review(const M& m) {
         if (!in_review(m.seq))
             return;
-        if (auto r = review_->floor(member_id_, m); !r)
+        if (auto r = (review_.get()->*Handler)(member_id_, m); !r)
             send_error(r.error());
+    }
+    void on_message(protocol::FloorRequest& m) { forward_to_review<&Review::floor>(m); }
+    void on_message(protocol::Annotate& m) { forward_to_review<&Review::annotate>(m); }
+    void on_message(protocol::AnnotationRemove& m) {
+        forward_to_review<&Review::remove_annotation>(m);
+    }
+    void on_message(protocol::BookmarkSave& m) { forward_to_review<&Review::save_bookmark>(m); }
+    void on_message(protocol::BookmarkRestore& m) {
+        forward_to_review<&Review::restore_bookmark>(m);
     }
 
     void on_message(protocol::View& m) {
@@ -1451,34 +1463,6 @@ class Session : public Connection,
     void on_message(protocol::Pointer& m) {
         if (in_review(std::nullopt))
             review_->pointer(member_id_, m);
-    }
-
-    void on_message(protocol::Annotate& m) {
-        if (!in_review(m.seq))
-            return;
-        if (auto r = review_->annotate(member_id_, m); !r)
-            send_error(r.error());
-    }
-
-    void on_message(protocol::AnnotationRemove& m) {
-        if (!in_review(m.seq))
-            return;
-        if (auto r = review_->remove_annotation(member_id_, m); !r)
-            send_error(r.error());
-    }
-
-    void on_message(protocol::BookmarkSave& m) {
-        if (!in_review(m.seq))
-            return;
-        if (auto r = review_->save_bookmark(member_id_, m); !r)
-            send_error(r.error());
-    }
-
-    void on_message(protocol::BookmarkRestore& m) {
-        if (!in_review(m.seq))
-            return;
-        if (auto r = review_->restore_bookmark(member_id_, m); !r)
-            send_error(r.error());
     }
 
     void on_message(protocol::BookmarkList& m) {
