@@ -473,8 +473,10 @@ TEST_F(Fairness, AFrameWhoseShaderIsBeingPreparedWaitsAsideWhileOthersAreServed)
     RenderService::Snapshot newer = first;
     newer.scene.viewport = {502, 10};
     latest->set(newer, std::nullopt);
-    std::this_thread::sleep_for(60ms);  // every parked frame is tried again (deferred) meanwhile
-    EXPECT_GE((*svc)->deferred_frames(), 6u) << "each parked frame tried more than once";
+    // Each parked frame is tried again (and deferred again) every 20 ms meanwhile.
+    for (int i = 0; i < 5000 && (*svc)->deferred_frames() < 6; ++i)
+        std::this_thread::sleep_for(1ms);
+    EXPECT_GE((*svc)->deferred_frames(), 6u) << "the parked frames were not tried again";
     log->ready = true;
     for (int i = 0; i < 5000; ++i) {
         std::this_thread::sleep_for(1ms);
