@@ -8,16 +8,11 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
-#include <future>
 #include <iostream>
 #include <sstream>
 #include <string>
-#include <thread>
 #include <vector>
 
-#include <boost/asio/io_context.hpp>
-#include <boost/asio/signal_set.hpp>
-#include <boost/asio/ssl/context.hpp>
 #include <boost/program_options.hpp>
 #include <nlohmann/json.hpp>
 
@@ -30,10 +25,6 @@
 #include "core/volume_loader.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/auth.hpp"
-#include "net/bookmarks.hpp"
-#include "net/metrics.hpp"
-#include "net/render_service.hpp"
-#include "net/server.hpp"
 #include "serve.hpp"
 
 namespace po = boost::program_options;
