@@ -119,11 +119,29 @@ struct OiioModule {
     tc_oiio_free_fn free = nullptr;
 };
 
+}  // namespace
+}  // namespace tc::cli
+
+// The module's entry points when its code is linked into this program (the unit tests do that);
+// null in the client binary, which loads the module instead.
+extern "C" {
+int tc_oiio_write(const unsigned char*, int, int, int, int, const char*, char*, std::size_t)
+    __attribute__((weak));
+int tc_oiio_read(const char*, unsigned char**, int*, int*, char*, std::size_t)
+    __attribute__((weak));
+void tc_oiio_free(unsigned char*) __attribute__((weak));
+}
+
+namespace tc::cli {
+namespace {
+
 /// libtensorcast_oiio.so, loaded on first use: from $TENSORCAST_OIIO_MODULE, else beside the
-/// executable, else where the build put it.
+/// executable, else where the build put it (or its code, where it is linked in).
 std::expected<const OiioModule*, std::string> oiio_module() {
     static const std::expected<OiioModule, std::string> loaded =
         []() -> std::expected<OiioModule, std::string> {
+        if (tc_oiio_write && tc_oiio_read && tc_oiio_free)
+            return OiioModule{tc_oiio_write, tc_oiio_read, tc_oiio_free};
         std::vector<std::string> candidates;
         if (const char* env = std::getenv("TENSORCAST_OIIO_MODULE"); env && *env)
             candidates.emplace_back(env);

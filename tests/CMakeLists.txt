@@ -85,7 +85,11 @@ if(TENSORCAST_GL_FREE_TESTS)
             unit/client_script_test.cpp
             unit/client_session_test.cpp
             unit/client_stats_test.cpp
-        LIBS tensorcast_cli_core)
+            # The OpenImageIO module's code linked in (frame_output.cpp then uses it without
+            # dlopen): LeakSanitizer's exit check crashes ("Tracer caught signal 11") in a process
+            # that dlopened OpenImageIO. The client binary's dlopen path is tested end to end.
+            "${PROJECT_SOURCE_DIR}/client_cli/oiio_module.cpp"
+        LIBS tensorcast_cli_core PkgConfig::OpenImageIO)
 
     # deploy/make-dev-cert.sh: writes a development certificate into a temporary folder and checks
     # it with openssl.
