@@ -178,11 +178,6 @@ std::expected<const OiioModule*, std::string> oiio_module() {
     return &*loaded;
 }
 
-bool is_png_or_jpeg(std::span<const std::uint8_t> b) {
-    return (b.size() >= 8 && b[0] == 0x89 && b[1] == 'P' && b[2] == 'N' && b[3] == 'G') ||
-           (b.size() >= 3 && b[0] == 0xFF && b[1] == 0xD8 && b[2] == 0xFF);
-}
-
 std::expected<void, std::string> write_bytes(std::span<const std::uint8_t> bytes,
                                              const std::string& path) {
     std::ofstream f(path, std::ios::binary);
@@ -264,7 +259,7 @@ std::expected<Image, std::string> read_image(const std::string& path) {
     std::vector<std::uint8_t> head(8);
     f.read(reinterpret_cast<char*>(head.data()), static_cast<std::streamsize>(head.size()));
     head.resize(static_cast<std::size_t>(f.gcount()));
-    if (is_png_or_jpeg(head)) {
+    if (sniff_image(head) != ImageFormat::other) {
         std::vector<std::uint8_t> bytes = head;
         bytes.insert(bytes.end(), std::istreambuf_iterator<char>(f), {});
         auto img = decode_image(bytes);

@@ -60,8 +60,17 @@ std::expected<std::vector<std::uint8_t>, std::string> encode_image(const Image& 
     return png::encode(image, png_params(options));
 }
 
+ImageFormat sniff_image(std::span<const std::uint8_t> bytes) {
+    if (bytes.size() >= 8 && png_sig_cmp(bytes.data(), 0, 8) == 0)
+        return ImageFormat::png;
+    if (bytes.size() >= 3 && bytes[0] == 0xFF && bytes[1] == 0xD8 && bytes[2] == 0xFF)
+        return ImageFormat::jpeg;
+    return ImageFormat::other;
+}
+
 std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes) {
-    if (bytes.size() >= 8 && png_sig_cmp(bytes.data(), 0, 8) == 0) {
+    const ImageFormat format = sniff_image(bytes);
+    if (format == ImageFormat::png) {
         png_image png{};
         png.version = PNG_IMAGE_VERSION;
         if (!png_image_begin_read_from_memory(&png, bytes.data(), bytes.size()))
@@ -84,7 +93,7 @@ std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> byt
         }
         return img;
     }
-    if (bytes.size() < 3 || bytes[0] != 0xFF || bytes[1] != 0xD8 || bytes[2] != 0xFF)
+    if (format != ImageFormat::jpeg)
         return std::unexpected("decode: neither PNG nor JPEG");
     const std::unique_ptr<void, int (*)(tjhandle)> tj(tjInitDecompress(), tjDestroy);
     if (!tj)

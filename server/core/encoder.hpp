@@ -56,6 +56,10 @@ std::expected<void, std::string> check_encode(const Image& image, const EncodeOp
 /// The PNG writer's parameters that encode_image uses for `options` (fast backend).
 png::Params png_params(const EncodeOptions& options);
 
+/// What the first bytes of an encoded image say it is (the PNG signature, JPEG's SOI marker).
+enum class ImageFormat { png, jpeg, other };
+ImageFormat sniff_image(std::span<const std::uint8_t> bytes);
+
 /// Decodes PNG (libpng) or JPEG (TurboJPEG) bytes into RGBA with straight alpha (255 when the
 /// file has none).
 std::expected<Image, std::string> decode_image(std::span<const std::uint8_t> bytes);

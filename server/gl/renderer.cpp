@@ -1102,6 +1102,20 @@ std::expected<Image, std::string> Renderer::render(
         }
         glViewport(0, 0, w, h);
     };
+    // Hands the compile thread pass k's variants with the draw state bound now; whether the
+    // pass's own variant is with the thread.
+    const auto submit_pass_warms = [&](std::size_t k) {
+        const DrawState state =
+            capture_draw_state(unit::count, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
+        const std::string key = passes[k].key();
+        bool queued = false;
+        for (const WarmRequest& request : to_warm[k]) {
+            if (submit_warm(request, state) && request.variant.key() == key)
+                queued = true;
+        }
+        to_warm[k].clear();
+        return queued;
+    };
     if (std::find(programs.begin(), programs.end(), 0u) != programs.end()) {
         // Deferred (RendererConfig::defer_new_variants): a pass whose variant nothing cached
         // can draw goes to the compile thread with this frame's draw state, and the frame is
@@ -1112,17 +1126,8 @@ std::expected<Image, std::string> Renderer::render(
             if (programs[k] != 0)
                 continue;
             bind_pass(k, 0);
-            const DrawState state =
-                capture_draw_state(unit::count, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
-            const std::string key = passes[k].key();
-            bool queued = false;
-            for (const WarmRequest& request : to_warm[k]) {
-                const bool has = submit_warm(request, state);
-                if (request.variant.key() == key)
-                    queued = has;
-            }
-            to_warm[k].clear();
-            const auto since = deferred_since_.try_emplace(key, now).first->second;
+            const bool queued = submit_pass_warms(k);
+            const auto since = deferred_since_.try_emplace(passes[k].key(), now).first->second;
             if (queued && now - since < kMaxDeferral) {
                 waiting = true;
                 continue;
@@ -1206,12 +1211,8 @@ std::expected<Image, std::string> Renderer::render(
         glProgramUniform1i(p, loc("u_headlight"), sh.headlight ? 1 : 0);
         glProgramUniform1f(p, loc("u_importance_strength"), s.importance_strength);
         bind_pass(k, p);
-        if (!to_warm[k].empty()) {
-            const DrawState state =
-                capture_draw_state(unit::count, passes[k].pass == 1 ? GL_RGBA32F : GL_RGBA8);
-            for (const WarmRequest& request : to_warm[k])
-                submit_warm(request, state);
-        }
+        if (!to_warm[k].empty())
+            submit_pass_warms(k);
         draw_pass(drawn[k]);
         if (passes[k].pass == 1)
             glMemoryBarrier(GL_TEXTURE_FETCH_BARRIER_BIT);
