@@ -20,6 +20,7 @@
 // machine is shared and busy, so ratios measured in one run are what counts.
 //
 // Usage: fairness_bench [--smoke] [--out DIR] [--frames N] [--tile-msamples M]
+//                       [--loads heavy,whole,crowd,lockout]   (which loads; default all)
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -29,6 +30,7 @@
 #include <memory>
 #include <optional>
 #include <string>
+#include <string_view>
 #include <thread>
 #include <vector>
 
@@ -66,6 +68,10 @@ struct Options {
     std::optional<fs::path> out;
     int frames = 20;
     double tile_msamples = 32;
+    std::string loads = "heavy,whole,crowd,lockout";  // which loads to run
+    bool runs(std::string_view load) const {
+        return ("," + loads + ",").find("," + std::string(load) + ",") != std::string::npos;
+    }
 };
 
 json view(int w, int h, const char* preset) {
@@ -131,12 +137,15 @@ struct Row {
     ServerSide alone, loaded;  // the probe's frame headers
 };
 
-/// "server 41/80 ms, render 30/33, encode 5/6": the probe's medians alone/loaded.
+/// "server 41/80 (p95 95), render 30/33, encode 5/6": the probe's medians alone/loaded.
 std::string server_side(const Row& r) {
-    return fmt::format("; probe's server_ms {}/{}, render {}/{}, encode {}/{} (alone/loaded)",
-                       fmt_num(median(r.alone.server_ms)), fmt_num(median(r.loaded.server_ms)),
-                       fmt_num(median(r.alone.render_ms)), fmt_num(median(r.loaded.render_ms)),
-                       fmt_num(median(r.alone.encode_ms)), fmt_num(median(r.loaded.encode_ms)));
+    return fmt::format(
+        "; probe's server_ms {}/{} (loaded p95 {}), render {}/{}, encode {}/{} "
+        "(alone/loaded)",
+        fmt_num(median(r.alone.server_ms)), fmt_num(median(r.loaded.server_ms)),
+        fmt_num(quantile(r.loaded.server_ms, 0.95)), fmt_num(median(r.alone.render_ms)),
+        fmt_num(median(r.loaded.render_ms)), fmt_num(median(r.alone.encode_ms)),
+        fmt_num(median(r.loaded.encode_ms)));
 }
 
 std::string table(const std::vector<Row>& rows) {
@@ -167,10 +176,12 @@ int main(int argc, char** argv) {
             o.frames = std::max(2, std::atoi(argv[++i]));
         } else if (a == "--tile-msamples" && i + 1 < argc) {
             o.tile_msamples = std::atof(argv[++i]);
+        } else if (a == "--loads" && i + 1 < argc) {
+            o.loads = argv[++i];
         } else {
             std::fprintf(stderr,
                          "usage: fairness_bench [--smoke] [--out DIR] [--frames N] "
-                         "[--tile-msamples M]\n");
+                         "[--tile-msamples M] [--loads heavy,whole,crowd,lockout]\n");
             return a == "--help" || a == "-h" ? 0 : 2;
         }
     }
@@ -225,6 +236,8 @@ int main(int argc, char** argv) {
 
     // ---- heavy: one costly frame in flight, tiled and whole ----
     for (const double tile : {o.tile_msamples * 1e6, 0.0}) {
+        if (!o.runs(tile > 0 ? "heavy" : "whole"))
+            continue;
         (*service)->set_tile_samples(tile);
         Row r;
         r.load =
@@ -259,7 +272,7 @@ int main(int argc, char** argv) {
     (*service)->set_tile_samples(cfg.tile_samples);
 
     // ---- crowd: 8 connections with 4 renders each in flight ----
-    {
+    if (o.runs("crowd")) {
         Row r;
         r.load = "crowd 8 x 4 renders in flight";
         r.unloaded_ms = unloaded(&r.alone);
@@ -285,7 +298,9 @@ int main(int argc, char** argv) {
             });
         }
         std::this_thread::sleep_for(1500ms);
-        for (int i = 0; i < o.frames; ++i) {
+        // As many probe frames as under the heavy frame (200), so that the p95 is not one
+        // outlier of 20.
+        for (int i = 0; i < (o.smoke ? o.frames : 200); ++i) {
             if (auto ms = render_once(*probe, &r.loaded))
                 r.loaded_ms.push_back(*ms);
             else
@@ -299,7 +314,7 @@ int main(int argc, char** argv) {
     }
 
     // ---- lockout: 255 connections that never authenticate ----
-    {
+    if (o.runs("lockout")) {
         Row r;
         r.load = "lockout 255 unauthenticated";
         auto fresh = [&]() -> std::optional<double> {
