@@ -40,8 +40,14 @@ target_link_libraries(tensorcast_core
     PUBLIC tensorcast_codecs tensorcast_protocol tensorcast_shaders glm::glm Threads::Threads
     PRIVATE PkgConfig::OpenImageIO ZLIB::ZLIB tensorcast_nifti tensorcast_teem)
 
-# tensorcast_net: the WebSocket server and the render thread (backend-agnostic, no GL), with
-# tokens and roles (auth), Prometheus metrics and rate limits.
+# tensorcast_render: the render thread and the encoder pool (render/render_service.hpp), the
+# backend interface they drive (render/backend.hpp) and the CPU reference backend. No GL and no
+# networking: gl/ implements a backend on top of it, net/ queues frames into it.
+add_library(tensorcast_render STATIC render/cpu_backend.cpp render/render_service.cpp)
+target_link_libraries(tensorcast_render PUBLIC tensorcast_core)
+
+# tensorcast_net: the WebSocket server over a render service and a dataset store, with tokens
+# and roles (auth), Prometheus metrics and rate limits.
 # OpenSSL: SHA-256, CRYPTO_memcmp and RAND_bytes for the tokens (Crypto); TLS for the front (SSL).
 find_package(OpenSSL REQUIRED)
 # SQLite (C API): the review sessions' bookmark store. PUBLIC: its tests use the C API directly.
@@ -52,11 +58,10 @@ add_library(tensorcast_net STATIC
     net/floor.cpp
     net/metrics.cpp
     net/rate_limit.cpp
-    net/render_service.cpp
     net/review.cpp
     net/server.cpp)
 target_link_libraries(tensorcast_net
-    PUBLIC tensorcast_core tensorcast_transport Boost::headers OpenSSL::SSL OpenSSL::Crypto
+    PUBLIC tensorcast_render tensorcast_transport Boost::headers OpenSSL::SSL OpenSSL::Crypto
            SQLite::SQLite3)
 
 if(NOT TENSORCAST_SANITIZE)
@@ -68,8 +73,8 @@ if(NOT TENSORCAST_SANITIZE)
         gl/probe.cpp
         gl/program.cpp
         gl/renderer.cpp)
-    target_link_libraries(tensorcast_gl PUBLIC tensorcast_net OpenGL::OpenGL OpenGL::EGL)
+    target_link_libraries(tensorcast_gl PUBLIC tensorcast_render OpenGL::OpenGL OpenGL::EGL)
 
     add_executable(tensorcast-server main.cpp serve.cpp)
-    target_link_libraries(tensorcast-server PRIVATE tensorcast_gl Boost::program_options)
+    target_link_libraries(tensorcast-server PRIVATE tensorcast_gl tensorcast_net Boost::program_options)
 endif()

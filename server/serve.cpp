@@ -17,7 +17,7 @@
 #include "net/auth.hpp"
 #include "net/bookmarks.hpp"
 #include "net/metrics.hpp"
-#include "net/render_service.hpp"
+#include "render/render_service.hpp"
 
 namespace tc::serve {
 
@@ -498,7 +498,7 @@ int run_server(ServeConfig c) {
         std::cerr << "tensorcast-server: " << phantom.error().message << "\n";
         return kExitData;
     }
-    server.start(**renderer);
+    server.start(**renderer, store);
     tc::log_info(
         "{}; {} encoder thread(s); stream ladder: {} + JPEG q{} {} while moving, full "
         "quality + JPEG q{} 4:4:4 after {} ms",

@@ -221,7 +221,7 @@ if(NOT TENSORCAST_SANITIZE)
         # an asynchronous client (tests/bench/results/latency.txt). The smoke run (~3 s) checks
         # only that it works and frames arrive.
         add_executable(latency_bench bench/latency_bench.cpp)
-        target_link_libraries(latency_bench PRIVATE tensorcast_gl PkgConfig::TurboJPEG)
+        target_link_libraries(latency_bench PRIVATE tensorcast_gl tensorcast_net PkgConfig::TurboJPEG)
         target_compile_definitions(latency_bench PRIVATE
             TENSORCAST_SHARED_DATA_DIR="${PROJECT_SOURCE_DIR}/../shared/data")
         add_test(NAME latency_bench_smoke COMMAND latency_bench --smoke)
@@ -231,7 +231,7 @@ if(NOT TENSORCAST_SANITIZE)
         # stalled follower (tests/bench/results/session.txt). The smoke run (N 1 and 5, ~15 s)
         # checks that frames arrive, without errors, and that the stalled one is closed.
         add_executable(session_bench bench/session_bench.cpp)
-        target_link_libraries(session_bench PRIVATE tensorcast_gl)
+        target_link_libraries(session_bench PRIVATE tensorcast_gl tensorcast_net)
         add_test(NAME session_bench_smoke COMMAND session_bench --smoke)
         set_tests_properties(session_bench_smoke PROPERTIES LABELS bench TIMEOUT 120)
 
@@ -239,7 +239,7 @@ if(NOT TENSORCAST_SANITIZE)
         # under a heavy tiled (and untiled) frame, a crowd of renders, and 255 unauthenticated
         # connections (tests/bench/results/fairness.txt). The smoke run checks that it works.
         add_executable(fairness_bench bench/fairness_bench.cpp)
-        target_link_libraries(fairness_bench PRIVATE tensorcast_gl tensorcast_client)
+        target_link_libraries(fairness_bench PRIVATE tensorcast_gl tensorcast_net tensorcast_client)
         add_test(NAME fairness_bench_smoke COMMAND fairness_bench --smoke)
         set_tests_properties(fairness_bench_smoke PROPERTIES LABELS bench TIMEOUT 300)
 

@@ -11,7 +11,7 @@
 
 #include "gl/egl_platform.hpp"
 #include "gl/renderer.hpp"
-#include "net/render_service.hpp"
+#include "render/backend.hpp"
 
 namespace tc::gl {
 

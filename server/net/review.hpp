@@ -31,7 +31,7 @@
 #include "net/auth.hpp"
 #include "net/floor.hpp"
 #include "net/ladder.hpp"
-#include "net/render_service.hpp"
+#include "render/render_service.hpp"
 #include "tensorcast/protocol/messages.hpp"
 
 namespace tc {

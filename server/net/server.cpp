@@ -27,8 +27,8 @@
 #include "net/ladder.hpp"
 #include "net/metrics.hpp"
 #include "net/rate_limit.hpp"
-#include "net/render_service.hpp"
 #include "net/review.hpp"
+#include "render/render_service.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 #include "tensorcast/protocol/scene.hpp"
@@ -153,6 +153,7 @@ double ms_between(Clock::time_point a, Clock::time_point b) {
 struct ServerShared {
     ServerConfig config;
     RenderService* renderer = nullptr;
+    DatasetStore* store = nullptr;
     asio::io_context* io = nullptr;
     ReviewRegistry reviews;
     std::shared_ptr<DetachedBudget> detached = std::make_shared<DetachedBudget>();
@@ -199,7 +200,7 @@ void refresh_gauges(ServerShared& shared) {
     m->connections.set(static_cast<double>(shared.connections.load()));
     m->sessions.set(static_cast<double>(shared.sessions.load()));
     m->gpu_bytes.set(static_cast<double>(shared.renderer->gpu_bytes()));
-    const auto usage = shared.renderer->store().usage();
+    const auto usage = shared.store->usage();
     m->cpu_bytes.set(static_cast<double>(usage.cpu_bytes));
     m->datasets_resident.set(static_cast<double>(usage.resident));
     m->render_queue.set(static_cast<double>(shared.renderer->queued_renders()));
@@ -215,6 +216,7 @@ class Session : public Connection,
         : shared_(std::move(shared)),
           config_(shared_->config),
           renderer_(*shared_->renderer),
+          store_(*shared_->store),
           ws_(tls ? transport::AnyStream::tls(std::move(socket), *tls)
                   : transport::AnyStream::plain(std::move(socket))),
           deadline_(ws_.get_executor()),
@@ -674,7 +676,7 @@ class Session : public Connection,
         w.server = config_.server_name;
         w.renderer = renderer_.info().renderer;
         w.gl_version = renderer_.info().gl_version;
-        w.datasets = renderer_.store().list();
+        w.datasets = store_.list();
         w.user = user_;
         w.role = std::string(to_string(role_));
         auto& c = w.capabilities;
@@ -764,7 +766,7 @@ class Session : public Connection,
                 {protocol::ErrorCode::shutting_down, "the server is shutting down", l.seq, {}});
             return;
         }
-        if (!renderer_.store().contains(l.dataset)) {
+        if (!store_.contains(l.dataset)) {
             send_error({protocol::ErrorCode::unknown_dataset,
                         fmt::format("no dataset \"{}\"", l.dataset), l.seq, "dataset"});
             return;
@@ -1256,7 +1258,7 @@ class Session : public Connection,
             });
             return;
         }
-        if (!renderer_.store().contains(m.dataset)) {
+        if (!store_.contains(m.dataset)) {
             send_error({protocol::ErrorCode::unknown_dataset,
                         fmt::format("no dataset \"{}\"", m.dataset), m.seq, "dataset"});
             return;
@@ -1859,6 +1861,7 @@ class Session : public Connection,
     std::shared_ptr<ServerShared> shared_;
     const ServerConfig& config_;
     RenderService& renderer_;
+    DatasetStore& store_;
     websocket::stream<transport::AnyStream> ws_;
     beast::flat_buffer buffer_;
     std::optional<http::request_parser<http::string_body>> parser_;
@@ -2054,8 +2057,9 @@ std::expected<std::uint16_t, std::string> WsServer::listen(const std::string& ho
     return a.local_endpoint().port();
 }
 
-void WsServer::start(RenderService& renderer) {
+void WsServer::start(RenderService& renderer, DatasetStore& store) {
     impl_->shared->renderer = &renderer;
+    impl_->shared->store = &store;
     renderer.set_tile_samples(impl_->shared->config.tile_samples);
     impl_->shared->io = &impl_->io;
     impl_->shared->detached->limit = impl_->shared->config.max_detached;

@@ -24,6 +24,7 @@ class context;
 namespace tc {
 
 class BookmarkStore;
+class DatasetStore;
 class RenderService;
 class TokenStore;
 struct ServerMetrics;
@@ -102,8 +103,10 @@ class WsServer {
 
     /// Binds and listens; returns the bound port (useful with port 0).
     std::expected<std::uint16_t, std::string> listen(const std::string& host, std::uint16_t port);
-    /// Starts accepting connections (call after listen); `renderer` must outlive the server.
-    void start(RenderService& renderer);
+    /// Starts accepting connections (call after listen). Clients render through `renderer` and
+    /// load from `store` (the one `renderer` makes datasets resident from); both must outlive
+    /// the server.
+    void start(RenderService& renderer, DatasetStore& store);
     /// Stops accepting; existing connections end when the io_context stops.
     void stop();
     /// Graceful shutdown: stops accepting, sends every client `shutdown`, lets the frames in

@@ -59,7 +59,7 @@
 #include "core/datasets.hpp"
 #include "core/encoder.hpp"
 #include "gl/gl_backend.hpp"
-#include "net/render_service.hpp"
+#include "render/render_service.hpp"
 #include "net/server.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
@@ -693,7 +693,7 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "latency_bench: %s\n", port.error().c_str());
         return 4;
     }
-    server->start(**service);
+    server->start(**service, store);
     std::vector<std::thread> io_threads;
     for (int i = 0; i < 2; ++i)
         io_threads.emplace_back([&server_io] { server_io.run(); });

@@ -49,14 +49,15 @@ endforeach()
 # fuzz_server_session: the WebSocket server (tensorcast_net), the render service with the CPU
 # reference backend, the rest of tensorcast_core it needs (no GL, no shaders), the transport and
 # the client's WebSocket client, all instrumented. The same sources and libraries as
-# server/CMakeLists.txt's tensorcast_core and tensorcast_net, built here because a fuzz build
-# configures only this folder.
+# server/CMakeLists.txt's tensorcast_core, tensorcast_render and tensorcast_net, built here
+# because a fuzz build configures only this folder.
 find_package(OpenSSL REQUIRED)
 find_package(SQLite3 REQUIRED)
 pkg_check_modules(TurboJPEG REQUIRED IMPORTED_TARGET libturbojpeg)
 pkg_check_modules(LibDeflate REQUIRED IMPORTED_TARGET libdeflate)
 find_package(PNG REQUIRED)
 set(net "${PROJECT_SOURCE_DIR}/server/net")
+set(render "${PROJECT_SOURCE_DIR}/server/render")
 add_library(tensorcast_fuzz_server STATIC
     ${core}/camera.cpp
     ${core}/cpu_raycast.cpp
@@ -71,9 +72,10 @@ add_library(tensorcast_fuzz_server STATIC
     ${net}/floor.cpp
     ${net}/metrics.cpp
     ${net}/rate_limit.cpp
-    ${net}/render_service.cpp
     ${net}/review.cpp
     ${net}/server.cpp
+    ${render}/cpu_backend.cpp
+    ${render}/render_service.cpp
     ${proto}/src/any_stream.cpp
     "${PROJECT_SOURCE_DIR}/client_cli/ws_client.cpp")
 target_include_directories(tensorcast_fuzz_server

@@ -60,7 +60,7 @@
 #include "net/auth.hpp"
 #include "net/bookmarks.hpp"
 #include "net/metrics.hpp"
-#include "net/render_service.hpp"
+#include "render/render_service.hpp"
 #include "net/server.hpp"
 #include "small_phantom.hpp"
 #include "tensorcast/protocol/messages.hpp"
@@ -189,7 +189,7 @@ World& world() {
     if (!port)
         broken("listen failed", port.error());
     w->port = *port;
-    w->server->start(*w->service);
+    w->server->start(*w->service, *w->store);
     for (int i = 0; i < 2; ++i)
         w->threads.emplace_back([io = w->io] { io->run(); });
     std::atexit(stop_world);

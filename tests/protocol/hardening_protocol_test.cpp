@@ -357,7 +357,7 @@ TEST_F(Hardening, AFailingBackendFailsOnlyThatFrameWithAnErrorToItsRequester) {
         *store_, 1);
     ASSERT_TRUE(svc) << svc.error();
     {
-        TestServer s(*io_, **svc, base_config());
+        TestServer s(*io_, **svc, *store_, base_config());
         auto& c = connect(s);
         start(c);
         send(c, {{"type", "render"}, {"seq", 2}});

@@ -16,8 +16,8 @@
 #include <boost/beast/http.hpp>
 
 #include "net/metrics.hpp"
-#include "net/render_service.hpp"
 #include "net/server.hpp"
+#include "render/render_service.hpp"
 #include "small_phantom.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "ws_client.hpp"
@@ -34,12 +34,13 @@ inline constexpr const char* kAdminToken = "admin-token-0123456789ab";
 /// (The io_context outlives the render service's threads: a frame callback may still hold a
 /// connection when a test ends.)
 struct TestServer {
-    TestServer(boost::asio::io_context& io, RenderService& service, ServerConfig config)
+    TestServer(boost::asio::io_context& io, RenderService& service, DatasetStore& store,
+               ServerConfig config)
         : server(io, std::move(config)) {
         auto p = server.listen("127.0.0.1", 0);
         EXPECT_TRUE(p) << p.error();
         port = p ? *p : 0;
-        server.start(service);
+        server.start(service, store);
     }
     ~TestServer() { server.stop(); }
     WsServer server;
@@ -85,7 +86,8 @@ class LoopbackProtocol : public ::testing::Test {
         return c;
     }
     TestServer& server(ServerConfig config = base_config()) {
-        servers_.push_back(std::make_unique<TestServer>(*io_, *service_, std::move(config)));
+        servers_.push_back(
+            std::make_unique<TestServer>(*io_, *service_, *store_, std::move(config)));
         return *servers_.back();
     }
     client::WsClient& connect(TestServer& s) {

@@ -18,7 +18,7 @@
 
 #include "core/cpu_raycast.hpp"
 #include "core/encoder.hpp"
-#include "net/render_service.hpp"
+#include "render/render_service.hpp"
 #include "net/server.hpp"
 #include "small_phantom.hpp"
 #include "tensorcast/protocol/frame.hpp"
@@ -57,7 +57,7 @@ class ServerProtocol : public ::testing::Test {
         auto port = server_->listen("127.0.0.1", 0);
         ASSERT_TRUE(port) << port.error();
         port_ = *port;
-        server_->start(*service_);
+        server_->start(*service_, *store_);
         for (int i = 0; i < 2; ++i)
             threads_.emplace_back([] { io_->run(); });
     }
@@ -247,7 +247,7 @@ TEST_F(ServerProtocol, ConnectionLimitRefusesTheExtraOnesOnly) {
     WsServer limited(*io_, config);
     auto port = limited.listen("127.0.0.1", 0);
     ASSERT_TRUE(port) << port.error();
-    limited.start(*service_);
+    limited.start(*service_, *store_);
     const client::Url url{"127.0.0.1", std::to_string(*port), "/v1"};
     {
         client::WsClient first;

@@ -21,7 +21,7 @@
 #include "core/encoder.hpp"
 #include "net/auth.hpp"
 #include "net/metrics.hpp"
-#include "net/render_service.hpp"
+#include "render/render_service.hpp"
 #include "net/server.hpp"
 #include "protocol_fixture.hpp"
 #include "small_phantom.hpp"
