@@ -66,6 +66,7 @@ if(TENSORCAST_GL_FREE_TESTS)
             net/floor_test.cpp
             net/ladder_test.cpp
             net/metrics_test.cpp
+            net/outbox_test.cpp
             net/rate_limit_test.cpp
         LIBS tensorcast_net)
 

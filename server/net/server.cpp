@@ -26,6 +26,7 @@
 #include "net/bookmarks.hpp"
 #include "net/ladder.hpp"
 #include "net/metrics.hpp"
+#include "net/outbox.hpp"
 #include "net/rate_limit.hpp"
 #include "net/review.hpp"
 #include "render/render_service.hpp"
@@ -282,20 +283,7 @@ class Session : public Connection,
     }
 
   private:
-    enum class Kind { control, reply_frame, stream_frame };
-    struct Outgoing {
-        Kind kind;
-        /// A frame's header is copied here and numbered when its write starts; its payload is
-        /// sent from `bytes` as it is (shared by every follower of a review session).
-        std::shared_ptr<const std::vector<std::uint8_t>> bytes;
-        std::array<std::uint8_t, protocol::kFrameHeaderSize> head{};
-        Clock::time_point queued_at{};
-        std::uint64_t replaces = 0;  // nonzero: a newer message of this kind replaces it
-    };
-    /// A reader slower than the replies: more than max_queued_messages control messages for
-    /// this long, or this many bytes of them, and the client counts as not reading.
-    static constexpr auto kBacklogTime = std::chrono::seconds(1);
-    static constexpr std::size_t kBacklogBytes = 1 << 20;
+    using Kind = Outbox::Kind;
 
     void init_peer() {
         beast::error_code ec;
@@ -1033,10 +1021,7 @@ class Session : public Connection,
 
     std::size_t stream_in_flight() const {
         // The frame being written is already in unacked_ (it was numbered when its write began).
-        std::size_t queued = 0;
-        for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i)
-            queued += queue_[i].kind == Kind::stream_frame ? 1 : 0;
-        return (stream_job_ ? 1 : 0) + queued + unacked_.size();
+        return (stream_job_ ? 1 : 0) + outbox_.unsent_stream_frames() + unacked_.size();
     }
 
     /// Starts the next stream frame when one is due and the flow control allows it.
@@ -1659,65 +1644,47 @@ class Session : public Connection,
     }
 
     void send_frame(std::shared_ptr<const std::vector<std::uint8_t>> bytes, Kind kind) {
-        if (kind == Kind::stream_frame) {
-            // Newest wins: a stream frame still waiting in the queue is replaced, in place.
-            for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i) {
-                if (queue_[i].kind == Kind::stream_frame) {
-                    queue_[i].bytes = std::move(bytes);
-                    if (config_.metrics)
-                        config_.metrics->frames_replaced_total.inc();
-                    return;
-                }
-            }
+        if (kind != Kind::stream_frame) {
+            send(kind, std::move(bytes));
+            return;
         }
-        send(kind, std::move(bytes));
+        // Newest wins: a stream frame still waiting in the queue is replaced, in place.
+        if (closing_ || closing_after_flush_)
+            return;
+        if (outbox_.push_stream_frame(std::move(bytes), Clock::now()) == Outbox::Pushed::replaced) {
+            if (config_.metrics)
+                config_.metrics->frames_replaced_total.inc();
+            return;
+        }
+        if (!outbox_.writing())
+            do_write();
     }
 
     void send(Kind kind, std::shared_ptr<const std::vector<std::uint8_t>> bytes,
               std::uint64_t replaces = 0) {
         if (closing_ || closing_after_flush_)
             return;
-        const auto now = Clock::now();
-        if (replaces != 0) {
-            // The newest of its kind wins (a participant's pointer): replaced in place.
-            for (std::size_t i = writing_ ? 1 : 0; i < queue_.size(); ++i) {
-                if (queue_[i].replaces == replaces) {
-                    control_bytes_ += bytes->size();
-                    control_bytes_ -= queue_[i].bytes->size();
-                    queue_[i].bytes = std::move(bytes);
-                    return;
-                }
-            }
-        }
-        if (kind == Kind::control) {
-            // Frames are bounded on their own (renders in flight, newest stream frame wins);
-            // replies and events are what piles up when a client does not read. A reader
-            // that only lags (a burst of events to a review session) catches up within the
-            // backlog time; one that does not read is cut: a close frame would wait behind
-            // the queue too.
-            const std::size_t first = writing_ ? 1 : 0;
-            const bool backlog = control_count_ >= config_.max_queued_messages &&
-                                 queue_.size() > first &&
-                                 now - queue_[first].queued_at >= kBacklogTime;
-            if (backlog || control_bytes_ + bytes->size() > kBacklogBytes) {
+        const std::size_t size = bytes->size();
+        switch (outbox_.push(kind, std::move(bytes), Clock::now(), replaces)) {
+            case Outbox::Pushed::not_reading:
+                // A close frame would wait behind the queue too: the connection is cut.
                 log_warn("{}: client is not reading ({} messages, {} KiB queued); closing", peer_,
-                         queue_.size(), (control_bytes_ + bytes->size()) / 1024);
+                         outbox_.size(), (outbox_.control_bytes() + size) / 1024);
                 if (config_.metrics)
                     config_.metrics->errors_total.with("not_reading").inc();
                 hard_close();
                 return;
-            }
-            ++control_count_;
-            control_bytes_ += bytes->size();
+            case Outbox::Pushed::replaced:
+                return;
+            case Outbox::Pushed::queued:
+                if (!outbox_.writing())
+                    do_write();
+                return;
         }
-        queue_.push_back({kind, std::move(bytes), {}, now, replaces});
-        if (!writing_)
-            do_write();
     }
 
     void do_write() {
-        Outgoing& o = queue_.front();
-        writing_ = true;
+        Outbox::Message& o = outbox_.begin_write();
         ws_.text(o.kind == Kind::control);
         if (o.kind == Kind::control || o.bytes->size() < protocol::kFrameHeaderSize) {
             ws_.async_write(
@@ -1764,14 +1731,14 @@ class Session : public Connection,
 
     void on_write(beast::error_code ec, std::size_t bytes) {
         // The write that just completed used the queue's front: only now may it go.
-        writing_ = false;
+        const Kind kind = outbox_.end_write();
         if (ec || closing_) {
             // Failed, or the connection was closed (hard_close, a read error) while the write
             // was in flight: nothing more is written, and what is queued is released.
             if (ec)
                 log_debug("{}: write: {}", peer_, ec.message());
             closing_ = true;
-            queue_.clear();
+            outbox_.drop_unsent();
             deadline_.cancel();
             settle_timer_.cancel();
             stall_timer_.cancel();
@@ -1780,14 +1747,9 @@ class Session : public Connection,
         }
         if (config_.metrics)
             config_.metrics->bytes_out_total.inc(bytes);
-        if (queue_.front().kind == Kind::reply_frame)
+        if (kind == Kind::reply_frame)
             --renders_in_flight_;
-        if (queue_.front().kind == Kind::control) {
-            --control_count_;
-            control_bytes_ -= queue_.front().bytes->size();
-        }
-        queue_.pop_front();
-        if (!queue_.empty()) {
+        if (!outbox_.empty()) {
             do_write();
             return;
         }
@@ -1811,7 +1773,7 @@ class Session : public Connection,
             if (!ec)
                 self->hard_close();
         });
-        if (!writing_)
+        if (!outbox_.writing())
             do_close();
     }
 
@@ -1828,10 +1790,7 @@ class Session : public Connection,
         closing_ = true;
         // The message being written stays in the queue until its write completes (on_write
         // releases it): its buffers are in use by the stream until then.
-        if (writing_)
-            queue_.erase(std::next(queue_.begin()), queue_.end());
-        else
-            queue_.clear();
+        outbox_.drop_unsent();
         deadline_.cancel();
         settle_timer_.cancel();
         stall_timer_.cancel();
@@ -1881,10 +1840,7 @@ class Session : public Connection,
     std::uint64_t pending_id_ = 0;
     bool upgraded_ = false;
 
-    std::deque<Outgoing> queue_;
-    std::size_t control_count_ = 0;  // control messages in queue_, and their bytes
-    std::size_t control_bytes_ = 0;
-    bool writing_ = false;
+    Outbox outbox_{{.max_control_messages = config_.max_queued_messages}};  // net/outbox.hpp
     bool closing_ = false;  // closed or closing: nothing more is sent
     bool closing_after_flush_ = false;
     std::uint16_t close_code_ = protocol::close_code::normal;
