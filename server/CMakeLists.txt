@@ -56,6 +56,7 @@ add_library(tensorcast_net STATIC
     net/auth.cpp
     net/bookmarks.cpp
     net/floor.cpp
+    net/http_front.cpp
     net/metrics.cpp
     net/outbox.cpp
     net/rate_limit.cpp

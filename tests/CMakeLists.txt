@@ -64,6 +64,7 @@ if(TENSORCAST_GL_FREE_TESTS)
             net/auth_test.cpp
             net/bookmarks_test.cpp
             net/floor_test.cpp
+            net/http_front_test.cpp
             net/ladder_test.cpp
             net/metrics_test.cpp
             net/outbox_test.cpp

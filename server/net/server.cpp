@@ -24,6 +24,7 @@
 #include "core/log.hpp"
 #include "net/auth.hpp"
 #include "net/bookmarks.hpp"
+#include "net/http_front.hpp"
 #include "net/ladder.hpp"
 #include "net/metrics.hpp"
 #include "net/outbox.hpp"
@@ -164,6 +165,7 @@ struct ServerShared {
     std::atomic<std::size_t> sessions{0};     // connections that said hello
     PendingGate pending;
     Clock::time_point started = Clock::now();
+    HttpFront http;  // the answers to plain HTTP requests (set up by WsServer::start)
 
     std::mutex registry_mutex;
     std::vector<std::weak_ptr<Connection>> registry;
@@ -185,7 +187,7 @@ struct ServerShared {
 
 namespace {
 
-/// The HTTP side of a connection, before (or instead of) the WebSocket: /healthz, /metrics.
+/// The body of GET /healthz.
 std::string health_json(ServerShared& shared) {
     json j{{"status", "ok"},
            {"uptime_s", ms_between(shared.started, Clock::now()) / 1000.0},
@@ -329,37 +331,18 @@ class Session : public Connection,
             return;
         }
         const auto& req = parser_->get();
-        std::string_view target(req.target().data(), req.target().size());
-        if (auto q = target.find('?'); q != std::string_view::npos)
-            target = target.substr(0, q);
-        if (target == "/healthz" && !websocket::is_upgrade(req)) {
-            respond(http::status::ok, "application/json", health_json(*shared_));
-            return;
-        }
-        if (target == "/metrics" && !websocket::is_upgrade(req)) {
-            serve_metrics(req);
-            return;
-        }
-        if (target != protocol::kWebSocketPath) {
-            respond(http::status::not_found, "text/plain",
-                    fmt::format("tensorcast speaks WebSocket at {}, and serves /healthz and "
-                                "/metrics\n",
-                                protocol::kWebSocketPath));
-            return;
-        }
-        if (!websocket::is_upgrade(req)) {
-            respond(http::status::upgrade_required, "text/plain",
-                    fmt::format("tensorcast speaks WebSocket at {}\n", protocol::kWebSocketPath));
+        if (auto answer = answer_plain(shared_->http, req)) {
+            respond(std::move(*answer));
             return;
         }
         if (shared_->upgraded.fetch_add(1) >= config_.max_connections) {
             --shared_->upgraded;
             log_warn("{}: refusing a WebSocket upgrade: {} connections open (the limit)", peer_,
                      config_.max_connections);
-            respond(http::status::service_unavailable, "text/plain",
-                    fmt::format("tensorcast: {} connections are open (the server's limit); try "
-                                "again later\n",
-                                config_.max_connections));
+            respond({http::status::service_unavailable, "text/plain",
+                     fmt::format("tensorcast: {} connections are open (the server's limit); "
+                                 "try again later\n",
+                                 config_.max_connections)});
             return;
         }
         upgraded_ = true;
@@ -381,47 +364,9 @@ class Session : public Connection,
                          beast::bind_front_handler(&Session::on_accept, this->shared_from_this()));
     }
 
-    void serve_metrics(const http::request<http::string_body>& req) {
-        if (!config_.metrics) {
-            respond(http::status::not_found, "text/plain", "metrics are off\n");
-            return;
-        }
-        if (config_.tokens) {
-            // Scrapers send "Authorization: Bearer <token>"; only an admin token may read.
-            const auto field = req[http::field::authorization];
-            const std::string_view auth(field.data(), field.size());
-            constexpr std::string_view bearer = "Bearer ";
-            std::optional<Identity> who;
-            if (auth.size() > bearer.size() && auth.substr(0, bearer.size()) == bearer) {
-                who = config_.tokens->authenticate(
-                    std::string_view(auth.data() + bearer.size(), auth.size() - bearer.size()));
-            }
-            if (!who) {
-                respond(http::status::unauthorized, "text/plain",
-                        "GET /metrics needs \"Authorization: Bearer <admin token>\"\n");
-                return;
-            }
-            if (!role_allows(who->role, Role::admin)) {
-                respond(http::status::forbidden, "text/plain",
-                        fmt::format("{} is a {}; GET /metrics needs an admin token\n", who->name,
-                                    to_string(who->role)));
-                return;
-            }
-        }
-        refresh_gauges(*shared_);
-        respond(http::status::ok, "text/plain; version=0.0.4; charset=utf-8",
-                config_.metrics->render());
-    }
-
-    void respond(http::status status, std::string_view type, std::string body) {
-        auto res = std::make_shared<http::response<http::string_body>>(status, 11);
-        res->set(http::field::server, config_.server_name);
-        res->set(http::field::content_type, std::string(type));
-        if (status == http::status::unauthorized)
-            res->set(http::field::www_authenticate, "Bearer");
-        res->body() = std::move(body);
-        res->prepare_payload();
-        res->keep_alive(false);
+    void respond(HttpAnswer answer) {
+        auto res = std::make_shared<http::response<http::string_body>>(
+            make_response(shared_->http, std::move(answer)));
         http::async_write(ws_.next_layer(), *res,
                           [self = this->shared_from_this(), res](beast::error_code, std::size_t) {
                               beast::error_code ignored;
@@ -2014,8 +1959,14 @@ std::expected<std::uint16_t, std::string> WsServer::listen(const std::string& ho
 }
 
 void WsServer::start(RenderService& renderer, DatasetStore& store) {
-    impl_->shared->renderer = &renderer;
-    impl_->shared->store = &store;
+    ServerShared& shared = *impl_->shared;
+    shared.renderer = &renderer;
+    shared.store = &store;
+    shared.http.server_name = shared.config.server_name;
+    shared.http.tokens = shared.config.tokens;
+    shared.http.metrics = shared.config.metrics;
+    shared.http.health = [&shared] { return health_json(shared); };
+    shared.http.refresh_gauges = [&shared] { refresh_gauges(shared); };
     renderer.set_tile_samples(impl_->shared->config.tile_samples);
     impl_->shared->io = &impl_->io;
     impl_->shared->detached->limit = impl_->shared->config.max_detached;

@@ -70,6 +70,7 @@ add_library(tensorcast_fuzz_server STATIC
     ${net}/auth.cpp
     ${net}/bookmarks.cpp
     ${net}/floor.cpp
+    ${net}/http_front.cpp
     ${net}/metrics.cpp
     ${net}/outbox.cpp
     ${net}/rate_limit.cpp
