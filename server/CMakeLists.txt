@@ -57,6 +57,7 @@ add_library(tensorcast_net STATIC
     net/bookmarks.cpp
     net/floor.cpp
     net/http_front.cpp
+    net/http_session.cpp
     net/metrics.cpp
     net/outbox.cpp
     net/rate_limit.cpp

@@ -24,6 +24,7 @@
 #include "core/log.hpp"
 #include "net/auth.hpp"
 #include "net/bookmarks.hpp"
+#include "net/connection.hpp"
 #include "net/http_front.hpp"
 #include "net/ladder.hpp"
 #include "net/metrics.hpp"
@@ -48,81 +49,6 @@ using nlohmann::json;
 using Clock = std::chrono::steady_clock;
 
 namespace {
-
-/// What the server's registry of live connections needs from one.
-class Connection {
-  public:
-    virtual ~Connection() = default;
-    /// Posted to the connection's strand.
-    virtual void begin_shutdown(std::chrono::milliseconds grace) = 0;
-    /// Closes a connection that has not authenticated, to make room for a new one (posted).
-    virtual void evict() = 0;
-};
-
-/// The connections that have not yet authenticated (accepted, not yet a valid hello), oldest
-/// first, and how many of them each address has. Admission runs on the acceptor's strand only;
-/// removals come from any connection's strand.
-class PendingGate {
-  public:
-    struct Admission {
-        bool admitted = false;
-        std::shared_ptr<Connection> evicted;  // the oldest pending one, to close
-    };
-    /// Whether a new connection from `address` may come in, and which pending one goes for it.
-    Admission admit(const std::string& address, std::size_t max_total, std::size_t max_per) {
-        std::lock_guard lock(mutex_);
-        Admission a;
-        if (auto it = per_address_.find(address); it != per_address_.end() && it->second >= max_per)
-            return a;
-        a.admitted = true;
-        while (order_.size() >= max_total && !order_.empty()) {
-            Entry oldest = std::move(order_.front());
-            order_.pop_front();
-            forget_address_locked(oldest.address);
-            if (auto c = oldest.connection.lock()) {
-                a.evicted = std::move(c);
-                break;
-            }
-        }
-        return a;
-    }
-    std::uint64_t add(const std::string& address, std::weak_ptr<Connection> c) {
-        std::lock_guard lock(mutex_);
-        const std::uint64_t id = next_id_++;
-        order_.push_back({id, address, std::move(c)});
-        ++per_address_[address];
-        return id;
-    }
-    /// The connection authenticated or went: it no longer counts.
-    void remove(std::uint64_t id) {
-        std::lock_guard lock(mutex_);
-        auto it = std::ranges::find(order_, id, &Entry::id);
-        if (it == order_.end())
-            return;
-        forget_address_locked(it->address);
-        order_.erase(it);
-    }
-    std::size_t size() const {
-        std::lock_guard lock(mutex_);
-        return order_.size();
-    }
-
-  private:
-    struct Entry {
-        std::uint64_t id;
-        std::string address;
-        std::weak_ptr<Connection> connection;
-    };
-    void forget_address_locked(const std::string& address) {
-        auto it = per_address_.find(address);
-        if (it != per_address_.end() && --it->second == 0)
-            per_address_.erase(it);
-    }
-    mutable std::mutex mutex_;
-    std::deque<Entry> order_;
-    std::unordered_map<std::string, std::size_t> per_address_;
-    std::uint64_t next_id_ = 1;
-};
 
 /// The seq a client message carries, if any (for the errors that answer it).
 std::optional<std::uint64_t> seq_of(const protocol::ClientMessage& m) {
@@ -150,40 +76,6 @@ double ms_between(Clock::time_point a, Clock::time_point b) {
 }
 
 }  // namespace
-
-/// Shared by the acceptor and every connection.
-struct ServerShared {
-    ServerConfig config;
-    RenderService* renderer = nullptr;
-    DatasetStore* store = nullptr;
-    asio::io_context* io = nullptr;
-    ReviewRegistry reviews;
-    std::shared_ptr<DetachedBudget> detached = std::make_shared<DetachedBudget>();
-    std::atomic<std::size_t> connections{0};  // counted until closed (the limits, /metrics)
-    std::atomic<std::size_t> alive{0};        // connection objects that exist (connections())
-    std::atomic<std::size_t> upgraded{0};     // WebSocket connections (the max_connections limit)
-    std::atomic<std::size_t> sessions{0};     // connections that said hello
-    PendingGate pending;
-    Clock::time_point started = Clock::now();
-    HttpFront http;  // the answers to plain HTTP requests (set up by WsServer::start)
-
-    std::mutex registry_mutex;
-    std::vector<std::weak_ptr<Connection>> registry;
-    void add(std::weak_ptr<Connection> c) {
-        std::lock_guard lock(registry_mutex);
-        std::erase_if(registry, [](const auto& w) { return w.expired(); });
-        registry.push_back(std::move(c));
-    }
-    std::vector<std::shared_ptr<Connection>> live() {
-        std::lock_guard lock(registry_mutex);
-        std::vector<std::shared_ptr<Connection>> out;
-        for (auto& w : registry) {
-            if (auto s = w.lock())
-                out.push_back(std::move(s));
-        }
-        return out;
-    }
-};
 
 namespace {
 
@@ -215,35 +107,42 @@ class Session : public Connection,
                 public ReviewMember,
                 public std::enable_shared_from_this<Session> {
   public:
-    Session(tcp::socket&& socket, std::shared_ptr<ServerShared> shared, ssl::context* tls)
+    Session(transport::AnyStream&& stream, std::shared_ptr<ServerShared> shared, std::string peer,
+            Slots slots)
         : shared_(std::move(shared)),
           config_(shared_->config),
           renderer_(*shared_->renderer),
           store_(*shared_->store),
-          ws_(tls ? transport::AnyStream::tls(std::move(socket), *tls)
-                  : transport::AnyStream::plain(std::move(socket))),
+          ws_(std::move(stream)),
+          peer_(std::move(peer)),
+          slots_(std::move(slots)),
           deadline_(ws_.get_executor()),
           settle_timer_(ws_.get_executor()),
           stall_timer_(ws_.get_executor()),
           bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
-          doc_(protocol::default_scene_json()) {
-        init_peer();
-        ++shared_->alive;
-    }
+          doc_(protocol::default_scene_json()) {}
     ~Session() override {
         if (review_)
             review_->leave(member_id_, /*vanished=*/true);
-        release_slots();
-        --shared_->alive;
     }
 
-    /// Counted among the connections not yet authenticated (by the acceptor, before run()).
-    void set_pending_id(std::uint64_t id) { pending_id_ = id; }
-
-    void run() {
-        ++shared_->connections;
-        asio::dispatch(ws_.get_executor(),
-                       beast::bind_front_handler(&Session::start, this->shared_from_this()));
+    /// Answers the upgrade request (on the connection's strand), then reads messages.
+    void accept(const http::request<http::string_body>& req) {
+        // Beast's server defaults, but with pings: a peer that vanished without a close (a
+        // review participant that only watches sends nothing for minutes) is found by its
+        // missing pong, so its place is kept and the floor released.
+        auto timeouts = websocket::stream_base::timeout::suggested(beast::role_type::server);
+        timeouts.keep_alive_pings = true;
+        ws_.set_option(timeouts);
+        ws_.set_option(websocket::stream_base::decorator(
+            [name = config_.server_name](websocket::response_type& res) {
+                res.set(http::field::server, name);
+            }));
+        ws_.read_message_max(protocol::kMaxMessageBytes);
+        // One WebSocket frame per message: no 4 KiB fragments, fewer writes.
+        ws_.auto_fragment(false);
+        ws_.async_accept(req,
+                         beast::bind_front_handler(&Session::on_accept, this->shared_from_this()));
     }
 
     void begin_shutdown(std::chrono::milliseconds grace) override {
@@ -287,102 +186,12 @@ class Session : public Connection,
   private:
     using Kind = Outbox::Kind;
 
-    void init_peer() {
-        beast::error_code ec;
-        // Frames are latency-bound: no Nagle (a frame's last segment would wait for the peer's
-        // delayed ACK, ~40 ms on Linux).
-        ws_.next_layer().tcp().socket().set_option(tcp::no_delay(true), ec);
-        auto ep = ws_.next_layer().tcp().socket().remote_endpoint(ec);
-        peer_ = ec ? std::string("?") : fmt::format("{}:{}", ep.address().to_string(), ep.port());
-    }
-
-    // ---- HTTP and the upgrade ------------------------------------------------------------
-
-    void start() {
-        ws_.next_layer().tcp().expires_after(config_.http_timeout);
-        if (ws_.next_layer().is_tls()) {
-            ws_.next_layer().async_handshake(
-                ssl::stream_base::server,
-                beast::bind_front_handler(&Session::on_tls, this->shared_from_this()));
-        } else {
-            read_http();
-        }
-    }
-
-    void on_tls(beast::error_code ec) {
-        if (ec) {
-            log_debug("{}: TLS handshake: {}", peer_, ec.message());
-            return;
-        }
-        read_http();
-    }
-
-    void read_http() {
-        parser_.emplace();
-        parser_->body_limit(8 * 1024);
-        parser_->header_limit(16 * 1024);
-        http::async_read(ws_.next_layer(), buffer_, *parser_,
-                         beast::bind_front_handler(&Session::on_http, this->shared_from_this()));
-    }
-
-    void on_http(beast::error_code ec, std::size_t) {
-        if (ec) {
-            log_debug("{}: HTTP read: {}", peer_, ec.message());
-            return;
-        }
-        const auto& req = parser_->get();
-        if (auto answer = answer_plain(shared_->http, req)) {
-            respond(std::move(*answer));
-            return;
-        }
-        if (shared_->upgraded.fetch_add(1) >= config_.max_connections) {
-            --shared_->upgraded;
-            log_warn("{}: refusing a WebSocket upgrade: {} connections open (the limit)", peer_,
-                     config_.max_connections);
-            respond({http::status::service_unavailable, "text/plain",
-                     fmt::format("tensorcast: {} connections are open (the server's limit); "
-                                 "try again later\n",
-                                 config_.max_connections)});
-            return;
-        }
-        upgraded_ = true;
-        ws_.next_layer().tcp().expires_never();
-        // Beast's server defaults, but with pings: a peer that vanished without a close (a
-        // review participant that only watches sends nothing for minutes) is found by its
-        // missing pong, so its place is kept and the floor released.
-        auto timeouts = websocket::stream_base::timeout::suggested(beast::role_type::server);
-        timeouts.keep_alive_pings = true;
-        ws_.set_option(timeouts);
-        ws_.set_option(websocket::stream_base::decorator(
-            [name = config_.server_name](websocket::response_type& res) {
-                res.set(http::field::server, name);
-            }));
-        ws_.read_message_max(protocol::kMaxMessageBytes);
-        // One WebSocket frame per message: no 4 KiB fragments, fewer writes.
-        ws_.auto_fragment(false);
-        ws_.async_accept(req,
-                         beast::bind_front_handler(&Session::on_accept, this->shared_from_this()));
-    }
-
-    void respond(HttpAnswer answer) {
-        auto res = std::make_shared<http::response<http::string_body>>(
-            make_response(shared_->http, std::move(answer)));
-        http::async_write(ws_.next_layer(), *res,
-                          [self = this->shared_from_this(), res](beast::error_code, std::size_t) {
-                              beast::error_code ignored;
-                              self->ws_.next_layer().tcp().socket().shutdown(
-                                  tcp::socket::shutdown_send, ignored);
-                          });
-    }
-
     void on_accept(beast::error_code ec) {
         if (ec) {
             log_debug("{}: WebSocket handshake: {}", peer_, ec.message());
             return;
         }
         log_info("{}: connected{}", peer_, ws_.next_layer().is_tls() ? " (TLS)" : "");
-        buffer_.consume(buffer_.size());
-        parser_.reset();
         last_rx_ = Clock::now();
         arm_deadline(config_.hello_timeout);
         do_read();
@@ -596,8 +405,7 @@ class Session : public Connection,
             }
             client_ = h.client;
             hello_ = true;
-            shared_->pending.remove(pending_id_);
-            ++shared_->sessions;
+            slots_.authenticated();
             arm_deadline(config_.idle_timeout);
         }
         if (h.accept) {
@@ -1746,20 +1554,7 @@ class Session : public Connection,
         // A Beast operation suspended on another (see on_read) is not resumed by the closed
         // socket, and its handler keeps this session alive. Whatever still holds it, the
         // connection no longer counts against the limits, so it cannot lock its address out.
-        release_slots();
-    }
-
-    /// Gives back the connection's places in the server's counts (once: here or at the end).
-    void release_slots() {
-        if (released_)
-            return;
-        released_ = true;
-        shared_->pending.remove(pending_id_);
-        --shared_->connections;
-        if (upgraded_)
-            --shared_->upgraded;
-        if (hello_)
-            --shared_->sessions;
+        slots_.release();
     }
 
     std::shared_ptr<ServerShared> shared_;
@@ -1768,9 +1563,8 @@ class Session : public Connection,
     DatasetStore& store_;
     websocket::stream<transport::AnyStream> ws_;
     beast::flat_buffer buffer_;
-    std::optional<http::request_parser<http::string_body>> parser_;
     std::string peer_;
-    bool released_ = false;            // release_slots() has run
+    Slots slots_;                      // its places in the server's counts
     asio::steady_timer deadline_;      // hello and idle timeouts, the close's last resort
     asio::steady_timer settle_timer_;  // the ladder's step to full quality
     asio::steady_timer stall_timer_;   // stream frames unacknowledged too long
@@ -1781,9 +1575,6 @@ class Session : public Connection,
     std::optional<Clock::time_point> over_since_;
     Clock::time_point last_drop_{};
     Clock::time_point last_rate_error_{};
-
-    std::uint64_t pending_id_ = 0;
-    bool upgraded_ = false;
 
     Outbox outbox_{{.max_control_messages = config_.max_queued_messages}};  // net/outbox.hpp
     bool closing_ = false;  // closed or closing: nothing more is sent
@@ -1836,6 +1627,19 @@ class Session : public Connection,
 };
 
 }  // namespace
+
+std::shared_ptr<Connection> start_websocket_session(transport::AnyStream&& stream,
+                                                    std::shared_ptr<ServerShared> shared,
+                                                    std::string peer, Slots slots,
+                                                    const http::request<http::string_body>& req) {
+    const std::uint64_t pending_id = slots.pending_id();
+    auto session =
+        std::make_shared<Session>(std::move(stream), shared, std::move(peer), std::move(slots));
+    shared->add(session);
+    shared->pending.rebind(pending_id, session);
+    session->accept(req);
+    return session;
+}
 
 struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
     Impl(asio::io_context& io_, ServerConfig c)
@@ -1892,10 +1696,7 @@ struct WsServer::Impl : std::enable_shared_from_this<WsServer::Impl> {
         }
         if (admission.evicted)
             admission.evicted->evict();
-        auto c = std::make_shared<Session>(std::move(s), shared, config.tls.get());
-        c->set_pending_id(shared->pending.add(address, c));
-        shared->add(c);
-        c->run();
+        start_http_session(std::move(s), shared, address);
     }
 
     /// A warning at most once a second (a flood of refusals must not flood the log).

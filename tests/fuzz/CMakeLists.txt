@@ -71,6 +71,7 @@ add_library(tensorcast_fuzz_server STATIC
     ${net}/bookmarks.cpp
     ${net}/floor.cpp
     ${net}/http_front.cpp
+    ${net}/http_session.cpp
     ${net}/metrics.cpp
     ${net}/outbox.cpp
     ${net}/rate_limit.cpp
