@@ -27,7 +27,8 @@ add_library(tensorcast_core STATIC
     core/shader_source.cpp
     core/volume.cpp
     core/volume_file.cpp
-    core/volume_loader.cpp)
+    core/volume_loader.cpp
+    core/work_queue.cpp)
 if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
     # GCC 12's -O2 vectorises only loops that need no runtime checks or epilogue; the PNG row
     # filters and the opacity scan need its cost model (measured on a 1024x768 frame: the

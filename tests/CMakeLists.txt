@@ -55,6 +55,7 @@ if(TENSORCAST_GL_FREE_TESTS)
             unit/shader_source_test.cpp
             unit/tensor_math_test.cpp
             unit/volume_loader_test.cpp
+            unit/work_queue_test.cpp
         LIBS tensorcast_core OpenGL::OpenGL)
 
     # Unit tests of the server's network-side modules (tokens and roles, metrics, rate limits, floor

@@ -511,8 +511,7 @@ struct DatasetStore::Core : std::enable_shared_from_this<DatasetStore::Core> {
     StoreOptions options;
     std::vector<std::unique_ptr<Slot>> slots;  // fixed after construction
     mutable std::mutex mutex;
-    std::condition_variable cv;
-    std::deque<Slot*> queue;
+    std::deque<Slot*> queue;  // loads waiting for the loader, in order
     bool stopping = false;
     std::vector<std::function<void(const std::string&)>> release_callbacks;
 
@@ -775,31 +774,16 @@ DatasetStore::DatasetStore(std::vector<DatasetEntry> extra, StoreOptions options
     add(builtin_phantom_entry());
     for (auto& e : extra)
         add(std::move(e));
-    loader_ = std::thread([core = core_] {
-        for (;;) {
-            Core::Slot* slot = nullptr;
-            {
-                std::unique_lock lock(core->mutex);
-                core->cv.wait_for(lock, std::chrono::seconds(1),
-                                  [&] { return core->stopping || !core->queue.empty(); });
-                if (core->stopping)
-                    break;
-                if (!core->queue.empty()) {
-                    slot = core->queue.front();
-                    core->queue.pop_front();
-                }
-            }
-            try {
-                if (slot) {
-                    core->run_load(*slot);
-                } else if (core->options.keep_unused_s > 0.0) {
-                    core->collect();
-                }
-            } catch (...) {
-                log_error("dataset loader: an unexpected error (the loader carries on)");
-            }
-        }
-    });
+    // The loader: one load at a time, in order; with nothing to load for a second it releases
+    // the kept datasets whose time has passed.
+    WorkQueue::Options o;
+    o.name = "dataset loader";
+    o.idle_period = std::chrono::seconds(1);
+    o.on_idle = [core = core_] {
+        if (core->options.keep_unused_s > 0.0)
+            core->collect();
+    };
+    loader_ = std::make_unique<WorkQueue>(std::move(o));
 }
 
 DatasetStore::~DatasetStore() {
@@ -821,9 +805,7 @@ void DatasetStore::stop() {
         }
         core_->queue.clear();
     }
-    core_->cv.notify_all();
-    if (loader_.joinable() && loader_.get_id() != std::this_thread::get_id())
-        loader_.join();
+    loader_->stop();  // from one of its own callbacks too: that loader thread ends on its own
     for (auto& w : failed) {
         w.done(std::unexpected(protocol::ProtocolError{
             protocol::ErrorCode::load_failed, "the server is stopping", {}, "dataset"}));
@@ -851,6 +833,7 @@ void DatasetStore::acquire(std::string id, Progress progress, Done done) {
         return;
     }
     DatasetLease ready;
+    bool queued = false;
     {
         std::lock_guard lock(core_->mutex);
         if (core_->stopping) {
@@ -859,13 +842,27 @@ void DatasetStore::acquire(std::string id, Progress progress, Done done) {
             ready = core_->lease(*slot);
         } else {
             slot->waiters.push_back({std::move(progress), std::move(done)});
-            if (!slot->loading) {
-                slot->loading = true;
-                core_->queue.push_back(slot);
-                core_->cv.notify_all();
-            }
-            return;
+            if (slot->loading)
+                return;
+            slot->loading = true;
+            core_->queue.push_back(slot);
+            queued = true;
         }
+    }
+    if (queued) {
+        // Queued: the loader takes the next slot (stop() may have taken it back meanwhile).
+        loader_->post([core = core_] {
+            Core::Slot* next = nullptr;
+            {
+                std::lock_guard lock(core->mutex);
+                if (core->stopping || core->queue.empty())
+                    return;
+                next = core->queue.front();
+                core->queue.pop_front();
+            }
+            core->run_load(*next);
+        });
+        return;
     }
     if (!ready) {
         done(std::unexpected(protocol::ProtocolError{

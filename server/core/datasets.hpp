@@ -24,6 +24,7 @@
 
 #include "core/phantom.hpp"
 #include "core/volume_loader.hpp"
+#include "core/work_queue.hpp"
 #include "tensorcast/protocol/messages.hpp"
 
 namespace tc {
@@ -140,7 +141,7 @@ class DatasetStore {
   private:
     struct Core;
     std::shared_ptr<Core> core_;  // shared with leases, which may outlive the store
-    std::thread loader_;
+    std::unique_ptr<WorkQueue> loader_;
 };
 
 }  // namespace tc

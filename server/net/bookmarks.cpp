@@ -21,6 +21,7 @@
 #include <utility>
 
 #include "core/log.hpp"
+#include "core/work_queue.hpp"
 #include "net/rate_limit.hpp"
 
 namespace tc {
@@ -160,15 +161,13 @@ struct BookmarkStore::Impl {
     bool file_gone = false;
     std::string gone_message;
 
-    mutable std::mutex mutex;
-    std::condition_variable wake;
-    std::deque<std::function<void()>> jobs;
-    bool stopping = false;
-    std::thread worker;
+    /// The store's thread: every save, list and get, in order; at stop the queued jobs run
+    /// first.
+    std::unique_ptr<WorkQueue> queue;
     /// The store was destroyed from one of its own callbacks: the worker frees this at its end.
     bool delete_on_exit = false;
 
-    bool on_store_thread() const { return std::this_thread::get_id() == worker.get_id(); }
+    bool on_store_thread() const { return queue->on_worker_thread(); }
 
     int last_error = SQLITE_OK;  // the extended result code fail() last reported
 
@@ -602,63 +601,41 @@ struct BookmarkStore::Impl {
         }
     }
 
-    void run() {
-        for (;;) {
-            std::function<void()> job;
-            {
-                std::unique_lock lock(mutex);
-                wake.wait(lock, [&] { return stopping || !jobs.empty(); });
-                if (jobs.empty()) {
-                    // Stopping, and everything queued has run. A file removed since the last
-                    // job is noticed (and its contents rescued) before the connection closes.
-                    lock.unlock();
-                    try {
-                        check_file();
-                    } catch (...) {
-                        log_error("bookmark store {}: checking the file at close threw", path);
-                    }
-                    return;
-                }
-                job = std::move(jobs.front());
-                jobs.pop_front();
-            }
-            try {
-                job();
-            } catch (...) {
-                // Jobs catch their own exceptions and their callbacks'; nothing may end the
-                // thread.
-                log_error("bookmark store {}: a job threw", path);
-            }
+    /// The worker's last step, after every queued job: a file removed since the last job is
+    /// noticed (and its contents rescued) before the connection closes.
+    void at_exit() {
+        try {
+            check_file();
+        } catch (...) {
+            log_error("bookmark store {}: checking the file at close threw", path);
         }
     }
 };
 
 BookmarkStore::BookmarkStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {
     Impl* p = impl_.get();
-    impl_->worker = std::thread([p] {
-        p->run();
+    WorkQueue::Options o;
+    o.name = "bookmark store";
+    o.drain_on_stop = true;
+    o.on_exit = [p] {
+        p->at_exit();
         if (p->delete_on_exit)
-            delete p;
-    });
+            delete p;  // and with it the queue, whose state lives until this thread ends
+    };
+    impl_->queue = std::make_unique<WorkQueue>(std::move(o));
 }
 
 BookmarkStore::~BookmarkStore() {
-    {
-        std::lock_guard lock(impl_->mutex);
-        impl_->stopping = true;
-    }
-    impl_->wake.notify_all();
     if (impl_->on_store_thread()) {
         // The last owner let go in a callback on the store's own thread (a connection whose
         // last reference a bookmark reply held): the thread cannot join itself. It runs what is
-        // queued, closes the database and frees the store when run() returns.
+        // queued, closes the database and frees the store when its last job has run.
         impl_->delete_on_exit = true;
-        impl_->worker.detach();
+        impl_->queue->stop();
         (void)impl_.release();
         return;
     }
-    if (impl_->worker.joinable())
-        impl_->worker.join();
+    impl_->queue->stop();
 }
 
 std::expected<std::unique_ptr<BookmarkStore>, std::string> BookmarkStore::open(
@@ -737,16 +714,14 @@ std::optional<BookmarkError> BookmarkStore::take_rate(const std::string& user) {
 }
 
 std::size_t BookmarkStore::queued() const {
-    std::lock_guard lock(impl_->mutex);
-    return impl_->jobs.size();
+    return impl_->queue->queued();
 }
 
 void BookmarkStore::post(std::function<void()> job) {
-    {
-        std::lock_guard lock(impl_->mutex);
-        impl_->jobs.push_back(std::move(job));
-    }
-    impl_->wake.notify_one();
+    // Refused only once the store is being destroyed (a callback that asks again while the
+    // queue drains): that request is not answered.
+    if (!impl_->queue->post(std::move(job)))
+        log_warn("bookmark store {}: a request after the store closed was dropped", impl_->path);
 }
 
 void BookmarkStore::save(Bookmark b, SaveDone done) {

@@ -31,8 +31,10 @@ std::expected<std::unique_ptr<RenderService>, std::string> RenderService::start(
         const unsigned cores = std::max(1u, std::thread::hardware_concurrency());
         encoder_threads = std::max(1u, cores - 1);
     }
-    for (unsigned i = 0; i < encoder_threads; ++i)
-        svc->encoders_.emplace_back([self = svc.get()] { self->encode_loop(); });
+    WorkQueue::Options encoders;
+    encoders.name = "encoder";
+    encoders.threads = encoder_threads;
+    svc->encoders_ = std::make_unique<WorkQueue>(std::move(encoders));
     std::promise<std::string> ready;
     auto started = ready.get_future();
     RenderService* self = svc.get();
@@ -365,34 +367,7 @@ void RenderService::load(std::string dataset_id, LoadProgress progress, LoadDone
 }
 
 void RenderService::post_encode(std::function<void()> job) {
-    {
-        std::lock_guard lock(encode_mutex_);
-        if (encode_stopping_)
-            return;
-        encode_jobs_.push_back(std::move(job));
-    }
-    encode_cv_.notify_one();
-}
-
-void RenderService::encode_loop() {
-    for (;;) {
-        std::function<void()> job;
-        {
-            std::unique_lock lock(encode_mutex_);
-            encode_cv_.wait(lock, [&] { return encode_stopping_ || !encode_jobs_.empty(); });
-            if (encode_stopping_)
-                return;
-            job = std::move(encode_jobs_.front());
-            encode_jobs_.pop_front();
-        }
-        try {
-            job();
-        } catch (const std::exception& e) {
-            log_error("encoder thread: a job failed: {}", e.what());
-        } catch (...) {
-            log_error("encoder thread: a job failed with an unknown exception");
-        }
-    }
+    (void)encoders_->post(std::move(job));  // refused once stopping: the frame is dropped
 }
 
 std::size_t RenderService::queued_renders() const {
@@ -401,8 +376,7 @@ std::size_t RenderService::queued_renders() const {
 }
 
 std::size_t RenderService::queued_encodes() const {
-    std::lock_guard lock(encode_mutex_);
-    return encode_jobs_.size();
+    return encoders_->queued();
 }
 
 namespace {
@@ -753,17 +727,8 @@ void RenderService::stop() {
     if (thread_.joinable() && thread_.get_id() != std::this_thread::get_id()) {
         thread_.join();
     }
-    std::deque<std::function<void()>> dropped_encodes;
-    {
-        std::lock_guard lock(encode_mutex_);
-        encode_stopping_ = true;
-        dropped_encodes.swap(encode_jobs_);
-    }
-    encode_cv_.notify_all();
-    for (auto& t : encoders_) {
-        if (t.joinable() && t.get_id() != std::this_thread::get_id())
-            t.join();
-    }
+    if (encoders_)
+        encoders_->stop();  // the queued encodes are dropped
 }
 
 RenderService::~RenderService() {

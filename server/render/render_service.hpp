@@ -24,6 +24,7 @@
 #include "core/datasets.hpp"
 #include "core/encoder.hpp"
 #include "core/image.hpp"
+#include "core/work_queue.hpp"
 #include "render/backend.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
@@ -228,7 +229,6 @@ class RenderService {
                       const FrameSpec& spec, bool keep_image, double queue_ms,
                       std::weak_ptr<const void> owner, FrameDone done);
     void post_encode(std::function<void()> job);
-    void encode_loop();
     /// On the render thread: renders (or starts the frame's bands), then queues the encoding.
     /// False when the backend deferred the frame: `owner` and `done` are left as they were, for
     /// the caller to park its job.
@@ -300,11 +300,7 @@ class RenderService {
     std::thread thread_;
     std::atomic<std::uint64_t> gpu_bytes_{0};
 
-    mutable std::mutex encode_mutex_;
-    std::condition_variable encode_cv_;
-    std::deque<std::function<void()>> encode_jobs_;
-    bool encode_stopping_ = false;
-    std::vector<std::thread> encoders_;
+    std::unique_ptr<WorkQueue> encoders_;  // the encoder pool
 };
 
 }  // namespace tc

@@ -62,6 +62,7 @@ add_library(tensorcast_fuzz_server STATIC
     ${core}/camera.cpp
     ${core}/cpu_raycast.cpp
     ${core}/datasets.cpp
+    ${core}/work_queue.cpp
     ${core}/encoder.cpp
     ${core}/jpeg_turbo.cpp
     ${core}/occupancy.cpp
