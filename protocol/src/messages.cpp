@@ -1,16 +1,23 @@
 #include "tensorcast/protocol/messages.hpp"
 
 #include <algorithm>
+#include <cfloat>
 #include <cmath>
+#include <limits>
+#include <stdexcept>
+#include <utility>
 
 #include <fmt/format.h>
-#include <cfloat>
-#include <limits>
 
 namespace tc::protocol {
 namespace {
 
 using nlohmann::json;
+
+/// A decoder's field that is there but not what it must be (guarded() makes it the error).
+struct DecodeError : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
 
 /// Runs a decoder of a server reply; a field of the wrong type (a json exception) becomes an
 /// error instead of taking the client down.
@@ -20,6 +27,8 @@ std::expected<T, std::string> guarded(std::expected<T, std::string> (*decode)(co
     try {
         return decode(j);
     } catch (const json::exception& e) {
+        return std::unexpected(std::string("malformed reply: ") + e.what());
+    } catch (const DecodeError& e) {
         return std::unexpected(std::string("malformed reply: ") + e.what());
     }
 }
@@ -534,28 +543,50 @@ std::expected<glm::vec3, std::string> vec_from(const json& j, const char* name) 
     return v;
 }
 
-/// An int from a JSON number that holds an integer in int range (a float or a huge number has
-/// no int value: get<int>() would be undefined behaviour); nothing otherwise.
-std::optional<int> int_from(const json& v) {
+/// A T from a JSON number that holds an integer in T's range (a float, a negative number for
+/// an unsigned T or a huge number has no T value: get<T>() would be undefined behaviour);
+/// nothing otherwise.
+template <class T>
+std::optional<T> integer_from(const json& v) {
     if (v.is_number_unsigned()) {
         const auto u = v.get<std::uint64_t>();
-        if (u <= static_cast<std::uint64_t>(std::numeric_limits<int>::max()))
-            return static_cast<int>(u);
+        if (std::in_range<T>(u))
+            return static_cast<T>(u);
         return std::nullopt;
     }
     if (v.is_number_integer()) {
         const auto i = v.get<std::int64_t>();
-        if (i >= std::numeric_limits<int>::min() && i <= std::numeric_limits<int>::max())
-            return static_cast<int>(i);
+        if (std::in_range<T>(i))
+            return static_cast<T>(i);
         return std::nullopt;
     }
     if (v.is_number_float()) {
+        // [min, 2^digits): both bounds are exact doubles, and every integral double in them
+        // converts exactly.
         const double d = v.get<double>();
-        if (std::isfinite(d) && d == std::floor(d) && d >= std::numeric_limits<int>::min() &&
-            d <= std::numeric_limits<int>::max())
-            return static_cast<int>(d);
+        const double lo = static_cast<double>(std::numeric_limits<T>::min());
+        const double hi = std::ldexp(1.0, std::numeric_limits<T>::digits);
+        if (std::isfinite(d) && d == std::floor(d) && d >= lo && d < hi)
+            return static_cast<T>(d);
     }
     return std::nullopt;
+}
+
+std::optional<int> int_from(const json& v) {
+    return integer_from<int>(v);
+}
+
+/// The integer at `key` of the object `o`: `fallback` when absent; an integer in T's range
+/// otherwise, or a DecodeError naming `where`.`key`.
+template <class T>
+T integer_or(const json& o, const char* key, T fallback, std::string_view where) {
+    const auto it = o.find(key);
+    if (it == o.end())
+        return fallback;
+    if (auto v = integer_from<T>(*it))
+        return *v;
+    throw DecodeError(fmt::format("{}.{} must be an integer from {} to {}", where, key,
+                                  std::numeric_limits<T>::min(), std::numeric_limits<T>::max()));
 }
 
 json session_message_json(const SessionCreate& m) {
@@ -952,7 +983,7 @@ std::expected<Welcome, std::string> welcome_from_json_unchecked(const json& j) {
         return std::unexpected("not a welcome message");
     }
     Welcome w;
-    w.protocol = j.value("protocol", 0);
+    w.protocol = integer_or(j, "protocol", 0, "welcome");
     w.server = j.value("server", "");
     w.renderer = j.value("renderer", "");
     w.gl_version = j.value("gl_version", "");
@@ -977,21 +1008,26 @@ std::expected<Welcome, std::string> welcome_from_json_unchecked(const json& j) {
         if (auto f = c->find("features"); f != c->end() && f->is_array())
             caps.features = f->get<std::vector<std::string>>();
         if (auto l = c->find("limits"); l != c->end() && l->is_object()) {
-            caps.max_message_bytes = l->value("max_message_bytes", caps.max_message_bytes);
-            caps.max_frames_in_flight = l->value("max_frames_in_flight", caps.max_frames_in_flight);
+            constexpr std::string_view where = "welcome.capabilities.limits";
+            caps.max_message_bytes =
+                integer_or(*l, "max_message_bytes", caps.max_message_bytes, where);
+            caps.max_frames_in_flight =
+                integer_or(*l, "max_frames_in_flight", caps.max_frames_in_flight, where);
             caps.max_renders_in_flight =
-                l->value("max_renders_in_flight", caps.max_renders_in_flight);
+                integer_or(*l, "max_renders_in_flight", caps.max_renders_in_flight, where);
             caps.rate_per_s = l->value("rate_per_s", caps.rate_per_s);
             caps.rate_burst = l->value("rate_burst", caps.rate_burst);
             caps.idle_timeout_s = l->value("idle_timeout_s", caps.idle_timeout_s);
         }
         if (auto l = c->find("ladder"); l != c->end() && l->is_object()) {
-            caps.settle_ms = l->value("settle_ms", caps.settle_ms);
+            constexpr std::string_view where = "welcome.capabilities.ladder";
+            caps.settle_ms = integer_or(*l, "settle_ms", caps.settle_ms, where);
             caps.interactive_preset = l->value("interactive_preset", caps.interactive_preset);
             caps.interactive_jpeg_quality =
-                l->value("interactive_jpeg_quality", caps.interactive_jpeg_quality);
+                integer_or(*l, "interactive_jpeg_quality", caps.interactive_jpeg_quality, where);
             caps.interactive_subsampled = l->value("interactive_subsampling", "") == "4:2:0";
-            caps.full_jpeg_quality = l->value("full_jpeg_quality", caps.full_jpeg_quality);
+            caps.full_jpeg_quality =
+                integer_or(*l, "full_jpeg_quality", caps.full_jpeg_quality, where);
         }
     }
     if (auto d = j.find("datasets"); d != j.end() && d->is_array()) {
@@ -1049,11 +1085,11 @@ std::expected<Loaded, std::string> loaded_from_json_unchecked(const json& j) {
                 l.warnings.push_back(x.get<std::string>());
         }
     }
-    l.non_finite_voxels = j.value("non_finite_voxels", std::uint64_t{0});
+    l.non_finite_voxels = integer_or(j, "non_finite_voxels", std::uint64_t{0}, "loaded");
     l.midsagittal_x_mm = j.value("midsagittal_x_mm", 0.0);
     if (auto m = j.find("memory"); m != j.end() && m->is_object()) {
-        l.cpu_bytes = m->value("cpu_bytes", std::uint64_t{0});
-        l.gpu_bytes = m->value("gpu_bytes", std::uint64_t{0});
+        l.cpu_bytes = integer_or(*m, "cpu_bytes", std::uint64_t{0}, "loaded.memory");
+        l.gpu_bytes = integer_or(*m, "gpu_bytes", std::uint64_t{0}, "loaded.memory");
     }
     if (auto m = j.find("mri"); m != j.end() && m->is_object()) {
         if (auto d = m->find("dims"); d != m->end() && d->is_array() && d->size() == 3) {

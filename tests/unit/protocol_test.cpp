@@ -242,6 +242,67 @@ TEST(Messages, ClientDecodersRefuseNumbersOutsideTheirTypes) {
     EXPECT_FALSE(welcome_from_json(wj));
 }
 
+TEST(Messages, EveryIntegerFieldOfTheClientDecodersIsCheckedForItsRange) {
+    // Found by fuzz_messages' third long run (finding 7): the other integer fields used
+    // json::value<T>, whose get<T>() of 6.6e48 (max_message_bytes, a size_t) is undefined
+    // behaviour too. Each is now an integer in its type's range or a decoding error.
+    const nlohmann::json welcome = to_json(Welcome{});
+    ASSERT_TRUE(welcome_from_json(welcome));
+    const std::pair<const char*, const char*> welcome_fields[] = {
+        {"limits", "max_message_bytes"},        {"limits", "max_frames_in_flight"},
+        {"limits", "max_renders_in_flight"},    {"ladder", "settle_ms"},
+        {"ladder", "interactive_jpeg_quality"}, {"ladder", "full_jpeg_quality"},
+    };
+    for (const nlohmann::json& bad :
+         {nlohmann::json(6.6e48), nlohmann::json(-1), nlohmann::json(2.5), nlohmann::json(1e300),
+          nlohmann::json("7")}) {
+        for (const auto& [group, field] : welcome_fields) {
+            if (bad == -1 && std::string_view(field) != "max_message_bytes")
+                continue;  // negative is in int's range: a value for the caller to judge
+            nlohmann::json j = welcome;
+            j["capabilities"][group][field] = bad;
+            auto w = welcome_from_json(j);
+            ASSERT_FALSE(w) << group << "." << field << " = " << bad.dump();
+            if (!bad.is_string()) {
+                EXPECT_NE(w.error().find(field), std::string::npos) << w.error();
+            }
+        }
+        nlohmann::json j = welcome;
+        j["protocol"] = bad;
+        if (bad != -1) {
+            EXPECT_FALSE(welcome_from_json(j)) << "protocol = " << bad.dump();
+        }
+    }
+    // In range, written as a float with an integral value: accepted.
+    nlohmann::json j = welcome;
+    j["capabilities"]["limits"]["max_message_bytes"] = 65536.0;
+    auto w = welcome_from_json(j);
+    ASSERT_TRUE(w) << w.error();
+    EXPECT_EQ(w->capabilities.max_message_bytes, 65536u);
+
+    Loaded l;
+    l.id = "x";
+    l.bounds_max = {1, 1, 1};
+    const nlohmann::json loaded = to_json(l);
+    ASSERT_TRUE(loaded_from_json(loaded));
+    for (const nlohmann::json& bad :
+         {nlohmann::json(6.6e48), nlohmann::json(-1), nlohmann::json(0.5)}) {
+        nlohmann::json lj = loaded;
+        lj["non_finite_voxels"] = bad;
+        EXPECT_FALSE(loaded_from_json(lj)) << "non_finite_voxels = " << bad.dump();
+        lj = loaded;
+        lj["memory"]["gpu_bytes"] = bad;
+        EXPECT_FALSE(loaded_from_json(lj)) << "memory.gpu_bytes = " << bad.dump();
+    }
+    nlohmann::json lj = loaded;
+    lj["memory"]["cpu_bytes"] = 18446744073709551615u;  // the largest uint64: in range
+    auto ok = loaded_from_json(lj);
+    ASSERT_TRUE(ok) << ok.error();
+    EXPECT_EQ(ok->cpu_bytes, 18446744073709551615u);
+    lj["memory"]["cpu_bytes"] = 18446744073709551616.0;  // 2^64: one past
+    EXPECT_FALSE(loaded_from_json(lj));
+}
+
 TEST(Scene, AValueThatRoundsToZeroIsOutsideAnOpenRange) {
     // Found by fuzz_scene_patch: 1e-50 passed the (0, 1] check as a double, was kept as the float
     // 0, and the canonical document of the scene was then refused.
