@@ -44,8 +44,8 @@
 
 #include "core/datasets.hpp"
 #include "gl/gl_backend.hpp"
-#include "render/render_service.hpp"
 #include "net/server.hpp"
+#include "render/render_service.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "ws_client.hpp"
 

@@ -59,8 +59,8 @@
 #include "core/datasets.hpp"
 #include "core/encoder.hpp"
 #include "gl/gl_backend.hpp"
-#include "render/render_service.hpp"
 #include "net/server.hpp"
+#include "render/render_service.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 

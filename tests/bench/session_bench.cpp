@@ -68,8 +68,8 @@
 #include "core/datasets.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/metrics.hpp"
-#include "render/render_service.hpp"
 #include "net/server.hpp"
+#include "render/render_service.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
 

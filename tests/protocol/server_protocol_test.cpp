@@ -18,8 +18,8 @@
 
 #include "core/cpu_raycast.hpp"
 #include "core/encoder.hpp"
-#include "render/render_service.hpp"
 #include "net/server.hpp"
+#include "render/render_service.hpp"
 #include "small_phantom.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "ws_client.hpp"
