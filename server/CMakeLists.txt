@@ -63,7 +63,11 @@ add_library(tensorcast_net STATIC
     net/outbox.cpp
     net/rate_limit.cpp
     net/review.cpp
-    net/server.cpp)
+    net/review_binding.cpp
+    net/server.cpp
+    net/session.cpp
+    net/stream_controller.cpp
+    net/ws_transport.cpp)
 target_link_libraries(tensorcast_net
     PUBLIC tensorcast_render tensorcast_transport Boost::headers OpenSSL::SSL OpenSSL::Crypto
            SQLite::SQLite3)

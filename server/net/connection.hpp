@@ -1,6 +1,6 @@
 #pragma once
-// What the acceptor and every connection share (server.cpp, http_session.cpp): the server's
-// counts and limits, the registry of live connections, the connections that have not
+// What the acceptor and every connection share (server.cpp, http_session.cpp, session.cpp): the
+// server's counts and limits, the registry of live connections, the connections that have not
 // authenticated yet, and a connection's places in those counts (Slots), which move with it
 // from its HTTP session to its WebSocket session. Internal to tensorcast_net.
 
@@ -214,7 +214,7 @@ class Slots {
     bool released_ = false;
 };
 
-/// The WebSocket session of an upgraded connection (server.cpp): takes the stream, its
+/// The WebSocket session of an upgraded connection (session.cpp): takes the stream, its
 /// places and the upgrade request, answers the handshake and runs the protocol; it replaces
 /// the HTTP session in the registry and the pending gate. Called on the connection's strand;
 /// `slots` already holds a WebSocket place.

@@ -1,8 +1,8 @@
 #pragma once
 // A connection's queue of outgoing WebSocket messages, with one write in flight: what may be
 // replaced, what counts as a client that does not read, and which buffers a write in flight
-// still uses. No I/O: the connection (server.cpp) starts each write and reports its end, so
-// these rules are tested on their own (tests/net/outbox_test.cpp).
+// still uses. No I/O: the connection's transport (ws_transport.cpp) starts each write and reports
+// its end, so these rules are tested on their own (tests/net/outbox_test.cpp).
 //
 // The rule that the hardening issue's crash broke: the message being written stays at the
 // front, untouched, until end_write(); nothing (a replacement, a close, a clear) releases or
