@@ -877,49 +877,57 @@ std::expected<void, std::string> Renderer::ensure_occupancy(GpuDataset& d, const
     return {};
 }
 
+bool Renderer::Targets::use(int w, int h) {
+    if (now.fbo && now.w == w && now.h == h)
+        return true;
+    std::swap(now, spare);
+    if (now.fbo && now.w == w && now.h == h)
+        return true;
+    now = Target{};  // the size before stays as the spare
+    return false;
+}
+
 std::expected<void, std::string> Renderer::ensure_targets(int w, int h, int fw, int fh,
                                                           bool first_pass) {
-    auto make = [](Framebuffer& fbo, Renderbuffer& rb, int width,
-                   int height) -> std::expected<void, std::string> {
-        fbo = make_framebuffer();
-        rb = make_renderbuffer();
-        glNamedRenderbufferStorage(rb.name(), GL_RGBA8, width, height);
-        glNamedFramebufferRenderbuffer(fbo.name(), GL_COLOR_ATTACHMENT0, GL_RENDERBUFFER,
-                                       rb.name());
-        const GLenum status = glCheckNamedFramebufferStatus(fbo.name(), GL_FRAMEBUFFER);
+    auto make = [](Target& t, int width, int height) -> std::expected<void, std::string> {
+        t.fbo = make_framebuffer();
+        t.colour = make_renderbuffer();
+        glNamedRenderbufferStorage(t.colour.name(), GL_RGBA8, width, height);
+        glNamedFramebufferRenderbuffer(t.fbo.name(), GL_COLOR_ATTACHMENT0, GL_RENDERBUFFER,
+                                       t.colour.name());
+        const GLenum status = glCheckNamedFramebufferStatus(t.fbo.name(), GL_FRAMEBUFFER);
         if (status != GL_FRAMEBUFFER_COMPLETE) {
-            fbo.reset();
+            t = Target{};
             return std::unexpected(
                 fmt::format("framebuffer {}x{} incomplete: 0x{:04x}", width, height, status));
         }
+        t.w = width;
+        t.h = height;
         return {};
     };
-    if (!fbo_ || w != target_w_ || h != target_h_) {
-        if (auto e = make(fbo_, colour_, w, h); !e)
+    if (!image_.use(w, h)) {
+        if (auto e = make(image_.now, w, h); !e)
             return e;
-        target_w_ = w;
-        target_h_ = h;
     }
-    if ((w != fw || h != fh) && (!full_fbo_ || fw != full_w_ || fh != full_h_)) {
-        if (auto e = make(full_fbo_, full_colour_, fw, fh); !e)
+    if ((w != fw || h != fh) && !full_.use(fw, fh)) {
+        if (auto e = make(full_.now, fw, fh); !e)
             return e;
-        full_w_ = fw;
-        full_h_ = fh;
     }
-    if (first_pass && (!first_fbo_ || w != first_w_ || h != first_h_)) {
-        first_fbo_ = make_framebuffer();
-        first_colour_ = make_texture(GL_TEXTURE_2D);
-        glTextureStorage2D(first_colour_.name(), 1, GL_RGBA32F, w, h);
-        glTextureParameteri(first_colour_.name(), GL_TEXTURE_MIN_FILTER, GL_NEAREST);
-        glTextureParameteri(first_colour_.name(), GL_TEXTURE_MAG_FILTER, GL_NEAREST);
-        glNamedFramebufferTexture(first_fbo_.name(), GL_COLOR_ATTACHMENT0, first_colour_.name(), 0);
-        const GLenum status = glCheckNamedFramebufferStatus(first_fbo_.name(), GL_FRAMEBUFFER);
+    if (first_pass && !first_.use(w, h)) {
+        Target& t = first_.now;
+        t.fbo = make_framebuffer();
+        t.texture = make_texture(GL_TEXTURE_2D);
+        glTextureStorage2D(t.texture.name(), 1, GL_RGBA32F, w, h);
+        glTextureParameteri(t.texture.name(), GL_TEXTURE_MIN_FILTER, GL_NEAREST);
+        glTextureParameteri(t.texture.name(), GL_TEXTURE_MAG_FILTER, GL_NEAREST);
+        glNamedFramebufferTexture(t.fbo.name(), GL_COLOR_ATTACHMENT0, t.texture.name(), 0);
+        const GLenum status = glCheckNamedFramebufferStatus(t.fbo.name(), GL_FRAMEBUFFER);
         if (status != GL_FRAMEBUFFER_COMPLETE) {
-            first_fbo_.reset();
+            t = Target{};
             return std::unexpected(fmt::format("float framebuffer incomplete: 0x{:04x}", status));
         }
-        first_w_ = w;
-        first_h_ = h;
+        t.w = w;
+        t.h = h;
     }
     return check("creating the framebuffers");
 }
@@ -1094,11 +1102,11 @@ std::expected<Image, std::string> Renderer::render(
                 glProgramUniform3f(p, loc("u_dti_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
         }
         if (passes[k].pass == 1) {
-            glBindFramebuffer(GL_FRAMEBUFFER, first_fbo_.name());
+            glBindFramebuffer(GL_FRAMEBUFFER, first_.now.fbo.name());
         } else {
-            glBindFramebuffer(GL_FRAMEBUFFER, fbo_.name());
+            glBindFramebuffer(GL_FRAMEBUFFER, image_.now.fbo.name());
             if (passes[k].pass == 2)
-                glBindTextureUnit(unit::first_pass, first_colour_.name());
+                glBindTextureUnit(unit::first_pass, first_.now.texture.name());
         }
         glViewport(0, 0, w, h);
     };
@@ -1219,11 +1227,11 @@ std::expected<Image, std::string> Renderer::render(
     }
     if (region)
         glDisable(GL_SCISSOR_TEST);
-    GLuint read_fbo = fbo_.name();
+    GLuint read_fbo = image_.now.fbo.name();
     if (w != fw || h != fh) {
-        glBlitNamedFramebuffer(fbo_.name(), full_fbo_.name(), 0, 0, w, h, 0, 0, fw, fh,
-                               GL_COLOR_BUFFER_BIT, GL_LINEAR);
-        read_fbo = full_fbo_.name();
+        glBlitNamedFramebuffer(image_.now.fbo.name(), full_.now.fbo.name(), 0, 0, w, h, 0, 0, fw,
+                               fh, GL_COLOR_BUFFER_BIT, GL_LINEAR);
+        read_fbo = full_.now.fbo.name();
     }
     glFinish();
     if (auto e = check("the ray-casting draw"); !e)

@@ -355,11 +355,22 @@ class Renderer {
     int handoff_misses_in_a_row_ = 0;
     VertexArray empty_vao_;
     // The rendered image (possibly reduced), the delivered one when reduced, and the float
-    // image of the importance mode's first pass.
-    Framebuffer fbo_, full_fbo_, first_fbo_;
-    Renderbuffer colour_, full_colour_;
-    Texture first_colour_;
-    int target_w_ = 0, target_h_ = 0, full_w_ = 0, full_h_ = 0, first_w_ = 0, first_h_ = 0;
+    // image of the importance mode's first pass. Each kind keeps the target of the size used
+    // before as well (`spare`): when frames of two sizes alternate (a large frame in bands
+    // between another client's small frames), no band pays for a new 4096x4096 target.
+    struct Target {
+        Framebuffer fbo;
+        Renderbuffer colour;  // RGBA8 (the image, the delivered image)
+        Texture texture;      // RGBA32F (the first pass)
+        int w = 0, h = 0;
+    };
+    struct Targets {
+        Target now, spare;
+        /// True when `now` is w x h (taken from the spare if that is); else `now` moves to the
+        /// spare and the caller makes a new `now`.
+        bool use(int w, int h);
+    };
+    Targets image_, full_, first_;
     // Baked transfer functions and what they were baked from.
     Texture tf1d_, tf2d_, tf2d_max_;
     std::array<protocol::Curve, 5> baked_rows_;  // what the tables hold, and how often they
