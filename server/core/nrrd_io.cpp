@@ -276,12 +276,49 @@ std::optional<std::string> expand_format(std::string_view format, long long valu
     return std::string(format.substr(0, pct)) + number + std::string(format.substr(i + 1));
 }
 
+/// The most data files one header may name (a pattern's count is worked out before any name).
+constexpr unsigned long long kMaxDataFiles = 65536;
+
+/// The values of a "data file: <format> <min> <max> <step>" pattern, in order: none when `max`
+/// is on the wrong side of `min`; an error for a step of 0 or more than kMaxDataFiles values.
+/// Counted without overflow for any 64-bit bounds.
+std::expected<std::vector<long long>, std::string> pattern_values(long long lo, long long hi,
+                                                                  long long step) {
+    if (step == 0)
+        return std::unexpected(std::string("the data file pattern has a step of 0"));
+    using U = unsigned long long;
+    const bool up = step > 0;
+    if (up ? hi < lo : hi > lo)
+        return std::vector<long long>{};
+    const U span =
+        up ? static_cast<U>(hi) - static_cast<U>(lo) : static_cast<U>(lo) - static_cast<U>(hi);
+    const U stride = up ? static_cast<U>(step) : U{0} - static_cast<U>(step);
+    const U last = span / stride;  // the count is last + 1
+    if (last >= kMaxDataFiles) {
+        const std::string count = last == ~U{0} ? "2^64" : std::to_string(last + 1);
+        return std::unexpected(
+            fmt::format("the data file pattern names {} files (min {}, max {}, step {}); at most "
+                        "{} are read",
+                        count, lo, hi, step, kMaxDataFiles));
+    }
+    std::vector<long long> values;
+    values.reserve(static_cast<std::size_t>(last + 1));
+    for (U k = 0; k <= last; ++k)
+        values.push_back(
+            static_cast<long long>(static_cast<U>(lo) + (up ? k * stride : U{0} - k * stride)));
+    return values;
+}
+
 /// Checks one data file named by a detached header (as written; header-relative unless it
 /// starts with '/', like Teem). Returns the message (without the path prefix) when refused.
 std::optional<std::string> check_data_file(const std::string& name, const fs::path& header_dir,
                                            const ReadLimits& limits) {
     if (name == "-")
         return fmt::format("names standard input (\"-\") as its data file, which is not allowed");
+    // The operating system would read the name only up to the NUL: another file than written.
+    if (name.find('\0') != std::string::npos)
+        return fmt::format("a data file name holds a NUL byte (\"{}\")",
+                           name.substr(0, name.find('\0')));
     const fs::path full = !name.empty() && name[0] == '/' ? fs::path(name) : header_dir / name;
     std::error_code ec;
     if (!limits.root.empty()) {
@@ -309,21 +346,22 @@ std::optional<std::string> check_data_file(const std::string& name, const fs::pa
 std::expected<std::vector<std::string>, std::string> data_file_names(const NrrdIoState* nio) {
     std::vector<std::string> names;
     if (nio->dataFNFormat != nullptr) {
-        const int step = nio->dataFNStep;
-        if (step == 0)
-            return std::unexpected(std::string("the data file pattern has a step of 0"));
-        for (long long i = nio->dataFNMin; step > 0 ? i <= nio->dataFNMax : i >= nio->dataFNMax;
-             i += step) {
+        auto values = pattern_values(nio->dataFNMin, nio->dataFNMax, nio->dataFNStep);
+        if (!values)
+            return std::unexpected(values.error());
+        for (const long long i : *values) {
             auto name = expand_format(nio->dataFNFormat, i);
             if (!name)
                 return std::unexpected(
                     fmt::format("data file pattern \"{}\" is not supported (one %d expected)",
                                 nio->dataFNFormat));
             names.push_back(std::move(*name));
-            if (names.size() > 1'000'000)
-                return std::unexpected(std::string("the header names too many data files"));
         }
     } else {
+        if (nio->dataFNArr->len > kMaxDataFiles)
+            return std::unexpected(
+                fmt::format("the header names {} data files; at most {} are read",
+                            nio->dataFNArr->len, kMaxDataFiles));
         for (unsigned i = 0; i < nio->dataFNArr->len; ++i)
             names.emplace_back(nio->dataFN[i]);
     }
@@ -421,10 +459,10 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
                 std::from_chars(tokens[1].data(), tokens[1].data() + tokens[1].size(), lo);
                 std::from_chars(tokens[2].data(), tokens[2].data() + tokens[2].size(), hi);
                 std::from_chars(tokens[3].data(), tokens[3].data() + tokens[3].size(), step);
-                if (step == 0)
-                    return std::string("the data file pattern has a step of 0");
-                std::size_t count = 0;
-                for (long long i = lo; step > 0 ? i <= hi : i >= hi; i += step) {
+                auto values = pattern_values(lo, hi, step);
+                if (!values)
+                    return values.error();
+                for (const long long i : *values) {
                     auto name = expand_format(tokens[0], i);
                     if (!name)
                         return fmt::format(
@@ -432,8 +470,6 @@ std::optional<std::string> prescan_header(const std::string& path, const ReadLim
                             tokens[0]);
                     if (auto bad = check_data_file(*name, dir, limits))
                         return bad;
-                    if (++count > 1'000'000)
-                        return std::string("the header names too many data files");
                 }
             } else {
                 if (auto bad = check_data_file(std::string(value), dir, limits))

@@ -457,6 +457,43 @@ TEST_F(NrrdIo, MissingDataFile) {
     EXPECT_NRRD_ERROR(missing, path("no_such.nrrd"), "no such file");
 }
 
+// Finding 8 of docs/fuzzing.md: a pattern naming millions of files was listed (and each file
+// looked up) before the count was refused, and a name with a NUL byte resolved to the file
+// named by its part before the NUL (here the header itself), so every name "existed".
+TEST_F(NrrdIo, DataFilePatternsAreCountedBeforeAnyNameAndNamesWithNulAreRefused) {
+    write_file(path("s001.raw"), std::string(4, '\0'));
+    write_file(path("s002.raw"), std::string(4, '\0'));
+    const std::string head =
+        "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 2 2 2\nencoding: raw\ndata file: ";
+    const std::string many = path("many.nhdr");
+    write_file(many, head + "s%03d.raw 1 777777777777777777 1\n");
+    EXPECT_NRRD_ERROR(read_nrrd_header(many, {}), many,
+                      "names 777777777777777777 files (min 1, max 777777777777777777, step 1); at "
+                      "most 65536 are read");
+    // The widest span a 64-bit pattern can have, both ways, without overflow.
+    const std::string widest = path("widest.nhdr");
+    write_file(widest, head + "s%d.raw -9223372036854775808 9223372036854775807 1\n");
+    EXPECT_NRRD_ERROR(read_nrrd_header(widest, {}), widest, "names 2^64 files");
+    const std::string down = path("down.nhdr");
+    write_file(down, head + "s%d.raw 9223372036854775807 -9223372036854775808 -3\n");
+    EXPECT_NRRD_ERROR(read_nrrd_header(down, {}), down, "files (min 9223372036854775807");
+    // The last value of a pattern that ends at the largest 64-bit value is read, not overflowed.
+    const std::string top = path("top.nhdr");
+    write_file(top, head + "s%d.raw 9223372036854775806 9223372036854775807 1\n");
+    EXPECT_NRRD_ERROR(read_nrrd_header(top, {}), top,
+                      "data file \"s9223372036854775806.raw\" does not exist");
+    // A NUL byte in the name: refused, not read as "many.nhdr".
+    const std::string nul = path("nul.nhdr");
+    constexpr char kNulName[] = "many.nhdr\0%d 1 3 1\n";
+    write_file(nul, head + std::string(kNulName, sizeof(kNulName) - 1));
+    EXPECT_NRRD_ERROR(read_nrrd_header(nul, {}), nul, "a data file name holds a NUL byte");
+    // A pattern within the limit still works (one file per slice).
+    const std::string one = path("one.nhdr");
+    write_file(one, head + "s%03d.raw 1 2 1\n");
+    auto fine = read_nrrd_header(one, {});
+    EXPECT_TRUE(fine) << fine.error();
+}
+
 TEST_F(NrrdIo, DetachedDataTooShort) {
     write_file(path("d.raw"), std::string(7, '\0'));
     const std::string p = path("d.nhdr");
