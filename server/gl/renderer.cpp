@@ -335,6 +335,7 @@ std::expected<GLuint, std::string> Renderer::compile_variant(const Variant& v) {
     ++stats_.compiles;
     CachedProgram c;
     c.program = std::move(*prog);
+    c.uniforms = RaycastUniforms::of(c.program.name());
     c.variant = v;
     c.bytes = llvmpipe_ ? kLlvmpipeProgramBytes
                         : std::max<std::uint64_t>(std::uint64_t{256} << 10,
@@ -346,6 +347,17 @@ std::expected<GLuint, std::string> Renderer::compile_variant(const Variant& v) {
     programs_.insert_or_assign(key, std::move(c));
     evict_to_fit();
     return name;
+}
+
+const RaycastUniforms& Renderer::uniforms_of(GLuint program) const {
+    static const RaycastUniforms none;
+    if (program == 0)
+        return none;
+    for (const auto& [key, c] : programs_) {
+        if (c.program.name() == program)
+            return c.uniforms;
+    }
+    return none;
 }
 
 void Renderer::evict_to_fit() {
@@ -1067,7 +1079,7 @@ std::expected<Image, std::string> Renderer::render(
     // A pass's textures, framebuffer and the uniforms that go with them (none for p = 0: the
     // bindings alone, for the compile thread's copy of the draw state).
     const auto bind_pass = [&](std::size_t k, GLuint p) {
-        auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
+        auto loc = [&u = uniforms_of(p)](RaycastUniform which) { return u[which]; };
         if (tensors) {
             glBindTextureUnit(unit::tensor_a, tensors->a.name());
             glBindTextureUnit(unit::tensor_b, tensors->b.name());
@@ -1079,16 +1091,17 @@ std::expected<Image, std::string> Renderer::render(
                 glBindTextureUnit(unit::mri_gradient, m.gradient.name());
             if (p) {
                 const glm::mat4 mw2t(m.grid.world_to_texture());
-                glProgramUniformMatrix4fv(p, loc("u_mri_world_to_tex"), 1, GL_FALSE,
+                glProgramUniformMatrix4fv(p, loc(RaycastUniform::mri_world_to_tex), 1, GL_FALSE,
                                           glm::value_ptr(mw2t));
-                glProgramUniform2f(p, loc("u_mri_norm"), (m.offset - m.min_value) / m.range,
-                                   m.scale / m.range);
+                glProgramUniform2f(p, loc(RaycastUniform::mri_norm),
+                                   (m.offset - m.min_value) / m.range, m.scale / m.range);
             }
             if (d.mri_occupancy) {
                 glBindTextureUnit(unit::mri_occupancy, d.mri_occupancy->grid.name());
                 const glm::vec3 bpt = glm::vec3(m.grid.dims) / static_cast<float>(kOccupancyBlock);
                 if (p)
-                    glProgramUniform3f(p, loc("u_mri_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
+                    glProgramUniform3f(p, loc(RaycastUniform::mri_blocks_per_tex), bpt.x, bpt.y,
+                                       bpt.z);
             }
         }
         glBindTextureUnit(unit::tf1d, tf1d_.name());
@@ -1099,7 +1112,7 @@ std::expected<Image, std::string> Renderer::render(
             glBindTextureUnit(unit::dti_occupancy, o.grid.name());
             const glm::vec3 bpt = glm::vec3(dti_grid.dims) / static_cast<float>(kOccupancyBlock);
             if (p)
-                glProgramUniform3f(p, loc("u_dti_blocks_per_tex"), bpt.x, bpt.y, bpt.z);
+                glProgramUniform3f(p, loc(RaycastUniform::dti_blocks_per_tex), bpt.x, bpt.y, bpt.z);
         }
         if (passes[k].pass == 1) {
             glBindFramebuffer(GL_FRAMEBUFFER, first_.now.fbo.name());
@@ -1162,27 +1175,33 @@ std::expected<Image, std::string> Renderer::render(
     glBindVertexArray(empty_vao_.name());
     for (std::size_t k = 0; k < passes.size(); ++k) {
         const GLuint p = programs[k];
-        auto loc = [p](const char* name) { return glGetUniformLocation(p, name); };
+        auto loc = [&u = uniforms_of(p)](RaycastUniform which) { return u[which]; };
         glUseProgram(p);
-        glProgramUniformMatrix4fv(p, loc("u_inv_view_proj"), 1, GL_FALSE, glm::value_ptr(inv_vp));
-        glProgramUniform3f(p, loc("u_eye"), static_cast<float>(cam.eye.x),
+        glProgramUniformMatrix4fv(p, loc(RaycastUniform::inv_view_proj), 1, GL_FALSE,
+                                  glm::value_ptr(inv_vp));
+        glProgramUniform3f(p, loc(RaycastUniform::eye), static_cast<float>(cam.eye.x),
                            static_cast<float>(cam.eye.y), static_cast<float>(cam.eye.z));
-        glProgramUniform2f(p, loc("u_viewport"), static_cast<float>(w), static_cast<float>(h));
+        glProgramUniform2f(p, loc(RaycastUniform::viewport), static_cast<float>(w),
+                           static_cast<float>(h));
         const glm::mat4 dw2t(dti_grid.world_to_texture());
-        glProgramUniformMatrix4fv(p, loc("u_dti_world_to_tex"), 1, GL_FALSE, glm::value_ptr(dw2t));
-        glProgramUniform1f(p, loc("u_step_mm"), step);
-        glProgramUniform1f(p, loc("u_ref_step_mm"), static_cast<float>(ref_step));
-        glProgramUniform4f(p, loc("u_background"), s.background[0], s.background[1],
+        glProgramUniformMatrix4fv(p, loc(RaycastUniform::dti_world_to_tex), 1, GL_FALSE,
+                                  glm::value_ptr(dw2t));
+        glProgramUniform1f(p, loc(RaycastUniform::step_mm), step);
+        glProgramUniform1f(p, loc(RaycastUniform::ref_step_mm), static_cast<float>(ref_step));
+        glProgramUniform4f(p, loc(RaycastUniform::background), s.background[0], s.background[1],
                            s.background[2], s.background[3]);
-        glProgramUniform1f(p, loc("u_termination"), s.quality.termination);
-        glProgramUniform1f(p, loc("u_tensor_scale"), tensors ? tensors->scale : 1.0f);
-        glProgramUniform2f(p, loc("u_weights_out"), s.dti.weight, s.mri.weight);
-        glProgramUniform2f(p, loc("u_weights_in"), s.lens.dti_weight, s.lens.mri_weight);
-        glProgramUniform1f(p, loc("u_context"), s.dti.context);
+        glProgramUniform1f(p, loc(RaycastUniform::termination), s.quality.termination);
+        glProgramUniform1f(p, loc(RaycastUniform::tensor_scale), tensors ? tensors->scale : 1.0f);
+        glProgramUniform2f(p, loc(RaycastUniform::weights_out), s.dti.weight, s.mri.weight);
+        glProgramUniform2f(p, loc(RaycastUniform::weights_in), s.lens.dti_weight,
+                           s.lens.mri_weight);
+        glProgramUniform1f(p, loc(RaycastUniform::context), s.dti.context);
         // 0 where the scene clips nothing: a broader variant's FA clip then removes nothing.
-        glProgramUniform1f(p, loc("u_fa_clip"), base.fa_clip ? s.dti.fa_clip : 0.0f);
-        glProgramUniform2fv(p, loc("u_tf_domain"), kTfRows, glm::value_ptr(tf_domain_[0]));
-        glProgramUniform4fv(p, loc("u_tf2d_domain"), 2, glm::value_ptr(tf2d_domain_[0]));
+        glProgramUniform1f(p, loc(RaycastUniform::fa_clip), base.fa_clip ? s.dti.fa_clip : 0.0f);
+        glProgramUniform2fv(p, loc(RaycastUniform::tf_domain), kTfRows,
+                            glm::value_ptr(tf_domain_[0]));
+        glProgramUniform4fv(p, loc(RaycastUniform::tf2d_domain), 2,
+                            glm::value_ptr(tf2d_domain_[0]));
         std::array<glm::vec3, protocol::kMaxFilters> dirs{};
         // Slots beyond the scene's filters hold a no-op (read by a broader variant only): a
         // hide filter whose cut-off cosine (2) no direction reaches, so its weight is 0.
@@ -1196,9 +1215,9 @@ std::expected<Image, std::string> Renderer::render(
                        flt.kind == protocol::SmoothStepKind::degree9 ? 1.0f : 0.0f,
                        (flt.hide ? 1.0f : 0.0f) + (flt.mirrored ? 2.0f : 0.0f)};
         }
-        glProgramUniform3fv(p, loc("u_filter_dir"), static_cast<GLsizei>(dirs.size()),
+        glProgramUniform3fv(p, loc(RaycastUniform::filter_dir), static_cast<GLsizei>(dirs.size()),
                             glm::value_ptr(dirs[0]));
-        glProgramUniform4fv(p, loc("u_filter_par"), static_cast<GLsizei>(pars.size()),
+        glProgramUniform4fv(p, loc(RaycastUniform::filter_par), static_cast<GLsizei>(pars.size()),
                             glm::value_ptr(pars[0]));
         // Likewise for planes: a zero normal with a positive offset removes nothing.
         std::array<glm::vec4, protocol::kMaxClipPlanes> clips{};
@@ -1206,18 +1225,19 @@ std::expected<Image, std::string> Renderer::render(
         for (std::size_t c = 0; c < s.clip_planes.size() && c < clips.size(); ++c)
             clips[c] =
                 glm::vec4(glm::normalize(s.clip_planes[c].normal), s.clip_planes[c].offset_mm);
-        glProgramUniform4fv(p, loc("u_clip"), static_cast<GLsizei>(clips.size()),
+        glProgramUniform4fv(p, loc(RaycastUniform::clip), static_cast<GLsizei>(clips.size()),
                             glm::value_ptr(clips[0]));
-        glProgramUniform4f(p, loc("u_lens"), s.lens.centre.x * static_cast<float>(w),
+        glProgramUniform4f(p, loc(RaycastUniform::lens), s.lens.centre.x * static_cast<float>(w),
                            s.lens.centre.y * static_cast<float>(h), s.lens.radius, s.lens.edge);
-        glProgramUniform1f(p, loc("u_contour_exponent"), s.lens.contour_exponent);
+        glProgramUniform1f(p, loc(RaycastUniform::contour_exponent), s.lens.contour_exponent);
         const auto& sh = s.mri.shading;
-        glProgramUniform4f(p, loc("u_material"), sh.ambient, sh.diffuse, sh.specular, sh.shininess);
+        glProgramUniform4f(p, loc(RaycastUniform::material), sh.ambient, sh.diffuse, sh.specular,
+                           sh.shininess);
         const glm::vec3 light =
             glm::length(sh.light_dir) > 0.0f ? glm::normalize(sh.light_dir) : glm::vec3(0, 0, 1);
-        glProgramUniform3f(p, loc("u_light_dir"), light.x, light.y, light.z);
-        glProgramUniform1i(p, loc("u_headlight"), sh.headlight ? 1 : 0);
-        glProgramUniform1f(p, loc("u_importance_strength"), s.importance_strength);
+        glProgramUniform3f(p, loc(RaycastUniform::light_dir), light.x, light.y, light.z);
+        glProgramUniform1i(p, loc(RaycastUniform::headlight), sh.headlight ? 1 : 0);
+        glProgramUniform1f(p, loc(RaycastUniform::importance_strength), s.importance_strength);
         bind_pass(k, p);
         if (!to_warm[k].empty())
             submit_pass_warms(k);

@@ -26,6 +26,7 @@
 #include "core/volume.hpp"
 #include "gl/objects.hpp"
 #include "gl/program.hpp"
+#include "gl/raycast_uniforms.hpp"
 #include "tensorcast/protocol/scene.hpp"
 
 namespace tc::gl {
@@ -330,6 +331,7 @@ class Renderer {
     RendererConfig config_;
     struct CachedProgram {
         Program program;
+        RaycastUniforms uniforms;  // its locations, looked up once at link time
         Variant variant;
         std::uint64_t bytes = 0;
         std::uint64_t last_use = 0;  // use_clock_ at the last look-up
@@ -337,7 +339,9 @@ class Renderer {
         double warmed_ms = 0.0;      // > 0: the compile thread prepared it, in this long
     };
     std::map<std::string, CachedProgram> programs_;  // by Variant::key
-    std::map<int, Program> occupancy_programs_;      // by KIND
+    /// The uniform locations of a cached program (all -1 for 0 or a program not cached).
+    const RaycastUniforms& uniforms_of(GLuint program) const;
+    std::map<int, Program> occupancy_programs_;  // by KIND
     std::uint64_t use_clock_ = 0;
     std::uint64_t frame_start_ = 0;  // entries used at or after it belong to the current frame
     std::uint64_t program_bytes_ = 0;
