@@ -269,6 +269,194 @@ Eigen full_eigen(Tensor d) {
 #endif
 #endif
 
+// ---- The stages of one ray: sample, classify DTI, classify MRI, composite, finish. main()
+// sets the ray up and marches it; a feature lands in the stage it changes.
+
+#if NEED_TENSOR
+// Sample: the tensor field at one point (the FA, the tensor, or the fast solver's eigensystem),
+// what the DTI classification, the FA clip and the MRI's value-FA transfer read.
+struct TensorSample {
+    float fa;
+    Tensor d;
+#if SOLVER == SOLVER_FAST
+    Eigen eig;
+    Anisotropy an;
+#endif
+};
+
+TensorSample sample_tensor_at(vec3 dti_tex, bool in_dti) {
+    TensorSample ts;
+    ts.fa = 0.0;
+#if SOLVER == SOLVER_FAST
+    ts.an = Anisotropy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+#endif
+    if (in_dti) {
+#if SOLVER == SOLVER_FAST
+        ts.eig = fast_eigen(dti_tex);
+        ts.an = tensor_anisotropy(ts.eig.values);
+        ts.fa = ts.an.fa;
+#else
+        ts.d = sample_tensor(dti_tex);
+#if (MEASURE == MEASURE_FA && SOLVER == SOLVER_ROBUST) || FA_CLIP || (COMPOSITE_MRI && MRI_KIND == MRI_VALUE_FA)
+        ts.fa = tensor_fa(ts.d);
+#endif
+#endif
+    }
+    return ts;
+}
+#endif
+
+#if COMPOSITE_DTI
+// Classify DTI: the measure through the transfer function (inside and outside the lens), the FA
+// clip, the directional filters, the colour of the major eigenvector. Returns (colour, opacity).
+vec4 classify_dti(TensorSample ts, float lens, float weight) {
+    // The measure; eigenvalues only where it needs them (and the solver gives them).
+    float m;
+#if SOLVER == SOLVER_ROBUST && MEASURE == MEASURE_FA
+    m = ts.fa;
+#elif SOLVER == SOLVER_ROBUST && MEASURE == MEASURE_MD
+    m = tensor_trace(ts.d) / 3.0 * u_tensor_scale;
+#else
+#if SOLVER != SOLVER_FAST
+    Eigen eig = full_eigen(ts.d);
+    Anisotropy an = tensor_anisotropy(eig.values);
+#else
+    Eigen eig = ts.eig;
+    Anisotropy an = ts.an;
+#endif
+#if MEASURE == MEASURE_FA
+    m = an.fa;
+#elif MEASURE == MEASURE_RA
+    m = an.ra;
+#elif MEASURE == MEASURE_CL
+    m = an.cl;
+#elif MEASURE == MEASURE_CP
+    m = an.cp;
+#elif MEASURE == MEASURE_CS
+    m = an.cs;
+#else
+    m = an.md * u_tensor_scale;
+#endif
+#endif
+#if LENS
+    float tf = mix(tf1d(TF_ROW_DTI_OUT, m), tf1d(TF_ROW_DTI_IN, m), lens);
+#else
+    float tf = tf1d(TF_ROW_DTI_OUT, m);
+#endif
+    float a_d = weight * tf;
+    vec3 c_d = vec3(0.0);
+#if FA_CLIP
+    if (ts.fa < u_fa_clip) {
+        a_d = 0.0;
+    }
+#endif
+    if (a_d > 0.0) {
+#if SOLVER == SOLVER_ROBUST && (MEASURE == MEASURE_FA || MEASURE == MEASURE_MD)
+        vec3 e1 = tensor_major_vector(ts.d);
+#else
+        vec3 e1 = eig.e1;
+#endif
+        a_d = clamp(a_d * filter_factor(e1), 0.0, 1.0);
+        c_d = abs(e1);
+#if BRIGHTNESS
+        c_d *= tf1d(TF_ROW_DTI_BRIGHTNESS, m);
+#endif
+    }
+    return vec4(c_d, a_d);
+}
+#endif
+
+#if COMPOSITE_MRI
+// Classify MRI: the value (and FA or gradient magnitude) through the transfer function, the
+// contour lens, the shading. `fa`: the tensor sample's, for the value-FA transfer. Returns
+// (colour, opacity).
+vec4 classify_mri(vec3 mri_tex, float fa, float lens, float weight, vec3 ray_direction) {
+    float v = u_mri_norm.x + u_mri_norm.y * texture(u_mri, mri_tex).r;
+#if NEED_GRADIENT
+    vec4 g = texture(u_mri_gradient, mri_tex);
+    float glen = length(g.xyz);
+    vec3 normal = glen > 1e-5 ? g.xyz / glen : vec3(0.0);
+#endif
+#if MRI_KIND == MRI_VALUE
+#if LENS
+    float tf = mix(tf1d(TF_ROW_MRI_OUT, v), tf1d(TF_ROW_MRI_IN, v), lens);
+#else
+    float tf = tf1d(TF_ROW_MRI_OUT, v);
+#endif
+#else
+#if MRI_KIND == MRI_VALUE_FA
+    float y = fa;
+#else
+    float y = g.w;
+#endif
+#if LENS
+    float tf = mix(tf2d(0, v, y), tf2d(1, v, y), lens);
+#else
+    float tf = tf2d(0, v, y);
+#endif
+#endif
+    float a_m = clamp(weight * tf, 0.0, 1.0);
+#if LENS && LENS_MODEL == LENS_CONTOUR
+    if (glen > 1e-5) {
+        float facing = abs(dot(normal, ray_direction));
+        a_m *= mix(1.0, pow(max(1.0 - facing, 0.0), u_contour_exponent), lens);
+    }
+#endif
+    vec3 c_m;
+#if SHADING
+    vec3 view = -ray_direction;
+    vec3 light = u_headlight != 0 ? view : u_light_dir;
+    if (glen > 1e-5) {
+        vec3 h = normalize(light + view);
+        c_m = vec3(v * (u_material.x + u_material.y * abs(dot(normal, light))) +
+                   u_material.z * pow(abs(dot(normal, h)), u_material.w));
+    } else {
+        c_m = vec3(v * (u_material.x + u_material.y));
+    }
+#else
+    c_m = vec3(v);
+#endif
+    return vec4(c_m, a_m);
+}
+#endif
+
+// Composite: one sample of the two layers, front to back, their opacities corrected for the
+// step. True once the ray is opaque enough to stop (early ray termination).
+bool composite(vec4 dti, vec4 mri, float exponent, inout vec3 acc, inout float alpha) {
+    float ad = step_corrected(dti.a, exponent);
+    float am = step_corrected(mri.a, exponent);
+    float sample_alpha = 1.0 - (1.0 - ad) * (1.0 - am);
+    if (sample_alpha > 0.0) {
+        vec3 colour = sample_alpha * (ad * dti.rgb + am * mri.rgb) / (ad + am);
+        acc += (1.0 - alpha) * colour;
+        alpha += (1.0 - alpha) * sample_alpha;
+        return alpha >= u_termination;
+    }
+    return false;
+}
+
+// Finish: the importance mode's second pass over the first's image, then the background; the
+// output has straight (unassociated) alpha, as PNG defines it. The first pass writes its
+// premultiplied image as it is.
+vec4 finish(vec3 acc, float alpha, uvec2 pixel_index) {
+#if PASS == PASS_DTI
+    return vec4(acc, alpha);  // premultiplied, no background: read by pass 2
+#else
+#if PASS == PASS_MRI
+    vec4 first = texelFetch(u_first_pass, ivec2(pixel_index), 0);
+    float k = 1.0 - u_importance_strength * first.a;
+    vec3 m_c = k * acc;
+    float m_a = k * alpha;
+    acc = m_c + (1.0 - m_a) * first.rgb;
+    alpha = m_a + (1.0 - m_a) * first.a;
+#endif
+    vec3 premultiplied = acc + (1.0 - alpha) * u_background.a * u_background.rgb;
+    float out_alpha = alpha + (1.0 - alpha) * u_background.a;
+    return clamp(vec4(out_alpha > 0.0 ? premultiplied / out_alpha : vec3(0.0), out_alpha), 0.0,
+                 1.0);
+#endif
+}
+
 void main() {
     uvec2 pixel_index = uvec2(gl_FragCoord.xy);
     Ray ray = camera_ray(u_inv_view_proj, u_eye, gl_FragCoord.xy, u_viewport);
@@ -299,6 +487,7 @@ void main() {
     float lens = lens_weight(gl_FragCoord.xy, u_viewport, u_lens);
     vec2 weights = mix(u_weights_out, u_weights_in, lens);
 #else
+    float lens = 0.0;
     vec2 weights = u_weights_out;
 #endif
 #if JITTER
@@ -368,138 +557,25 @@ void main() {
             vec3 mri_tex = mri_origin + mri_dir * t;
             bool in_mri = inside_unit_box(mri_tex);
 #endif
-            float a_d = 0.0, a_m = 0.0;
-            vec3 c_d = vec3(0.0), c_m = vec3(0.0);
+            vec4 dti = vec4(0.0), mri = vec4(0.0);  // (colour, opacity) of each layer
 #if NEED_TENSOR
-            float fa = 0.0;
-            Tensor d;
-#if SOLVER == SOLVER_FAST
-            Eigen eig;
-            Anisotropy an = Anisotropy(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-#endif
-            if (in_dti) {
-#if SOLVER == SOLVER_FAST
-                eig = fast_eigen(dti_tex);
-                an = tensor_anisotropy(eig.values);
-                fa = an.fa;
+            TensorSample ts = sample_tensor_at(dti_tex, in_dti);
+            float fa = ts.fa;
 #else
-                d = sample_tensor(dti_tex);
-#if (MEASURE == MEASURE_FA && SOLVER == SOLVER_ROBUST) || FA_CLIP || (COMPOSITE_MRI && MRI_KIND == MRI_VALUE_FA)
-                fa = tensor_fa(d);
-#endif
-#endif
-            }
+            float fa = 0.0;
 #endif
 #if COMPOSITE_DTI
             if (in_dti) {
-                // The measure; eigenvalues only where it needs them (and the solver gives them).
-                float m;
-#if SOLVER == SOLVER_ROBUST && MEASURE == MEASURE_FA
-                m = fa;
-#elif SOLVER == SOLVER_ROBUST && MEASURE == MEASURE_MD
-                m = tensor_trace(d) / 3.0 * u_tensor_scale;
-#else
-#if SOLVER != 2
-                Eigen eig = full_eigen(d);
-                Anisotropy an = tensor_anisotropy(eig.values);
-#endif
-#if MEASURE == MEASURE_FA
-                m = an.fa;
-#elif MEASURE == MEASURE_RA
-                m = an.ra;
-#elif MEASURE == MEASURE_CL
-                m = an.cl;
-#elif MEASURE == MEASURE_CP
-                m = an.cp;
-#elif MEASURE == MEASURE_CS
-                m = an.cs;
-#else
-                m = an.md * u_tensor_scale;
-#endif
-#endif
-#if LENS
-                float tf = mix(tf1d(TF_ROW_DTI_OUT, m), tf1d(TF_ROW_DTI_IN, m), lens);
-#else
-                float tf = tf1d(TF_ROW_DTI_OUT, m);
-#endif
-                a_d = weights.x * tf;
-#if FA_CLIP
-                if (fa < u_fa_clip) {
-                    a_d = 0.0;
-                }
-#endif
-                if (a_d > 0.0) {
-#if SOLVER == SOLVER_ROBUST && (MEASURE == MEASURE_FA || MEASURE == MEASURE_MD)
-                    vec3 e1 = tensor_major_vector(d);
-#else
-                    vec3 e1 = eig.e1;
-#endif
-                    a_d = clamp(a_d * filter_factor(e1), 0.0, 1.0);
-                    c_d = abs(e1);
-#if BRIGHTNESS
-                    c_d *= tf1d(TF_ROW_DTI_BRIGHTNESS, m);
-#endif
-                }
+                dti = classify_dti(ts, lens, weights.x);
             }
 #endif
 #if COMPOSITE_MRI
             if (in_mri) {
-                float v = u_mri_norm.x + u_mri_norm.y * texture(u_mri, mri_tex).r;
-#if NEED_GRADIENT
-                vec4 g = texture(u_mri_gradient, mri_tex);
-                float glen = length(g.xyz);
-                vec3 normal = glen > 1e-5 ? g.xyz / glen : vec3(0.0);
-#endif
-#if MRI_KIND == MRI_VALUE
-#if LENS
-                float tf = mix(tf1d(TF_ROW_MRI_OUT, v), tf1d(TF_ROW_MRI_IN, v), lens);
-#else
-                float tf = tf1d(TF_ROW_MRI_OUT, v);
-#endif
-#else
-#if MRI_KIND == MRI_VALUE_FA
-                float y = fa;
-#else
-                float y = g.w;
-#endif
-#if LENS
-                float tf = mix(tf2d(0, v, y), tf2d(1, v, y), lens);
-#else
-                float tf = tf2d(0, v, y);
-#endif
-#endif
-                a_m = clamp(weights.y * tf, 0.0, 1.0);
-#if LENS && LENS_MODEL == LENS_CONTOUR
-                if (glen > 1e-5) {
-                    float facing = abs(dot(normal, ray.direction));
-                    a_m *= mix(1.0, pow(max(1.0 - facing, 0.0), u_contour_exponent), lens);
-                }
-#endif
-#if SHADING
-                vec3 view = -ray.direction;
-                vec3 light = u_headlight != 0 ? view : u_light_dir;
-                if (glen > 1e-5) {
-                    vec3 h = normalize(light + view);
-                    c_m = vec3(v * (u_material.x + u_material.y * abs(dot(normal, light))) +
-                               u_material.z * pow(abs(dot(normal, h)), u_material.w));
-                } else {
-                    c_m = vec3(v * (u_material.x + u_material.y));
-                }
-#else
-                c_m = vec3(v);
-#endif
+                mri = classify_mri(mri_tex, fa, lens, weights.y, ray.direction);
             }
 #endif
-            float ad = step_corrected(a_d, exponent);
-            float am = step_corrected(a_m, exponent);
-            float sample_alpha = 1.0 - (1.0 - ad) * (1.0 - am);
-            if (sample_alpha > 0.0) {
-                vec3 colour = sample_alpha * (ad * c_d + am * c_m) / (ad + am);
-                acc += (1.0 - alpha) * colour;
-                alpha += (1.0 - alpha) * sample_alpha;
-                if (alpha >= u_termination) {
-                    break;
-                }
+            if (composite(dti, mri, exponent, acc, alpha)) {
+                break;
             }
 #if ESS_GRID
             ++i;
@@ -512,21 +588,5 @@ void main() {
 #endif
         }
     }
-#if PASS == PASS_DTI
-    o_colour = vec4(acc, alpha);  // premultiplied, no background: read by pass 2
-#else
-#if PASS == PASS_MRI
-    vec4 first = texelFetch(u_first_pass, ivec2(pixel_index), 0);
-    float k = 1.0 - u_importance_strength * first.a;
-    vec3 m_c = k * acc;
-    float m_a = k * alpha;
-    acc = m_c + (1.0 - m_a) * first.rgb;
-    alpha = m_a + (1.0 - m_a) * first.a;
-#endif
-    // Over the background; the output has straight (unassociated) alpha, as PNG defines it.
-    vec3 premultiplied = acc + (1.0 - alpha) * u_background.a * u_background.rgb;
-    float out_alpha = alpha + (1.0 - alpha) * u_background.a;
-    o_colour = clamp(vec4(out_alpha > 0.0 ? premultiplied / out_alpha : vec3(0.0), out_alpha),
-                     0.0, 1.0);
-#endif
+    o_colour = finish(acc, alpha, pixel_index);
 }
