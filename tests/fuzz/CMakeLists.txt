@@ -77,7 +77,11 @@ add_library(tensorcast_fuzz_server STATIC
     ${net}/outbox.cpp
     ${net}/rate_limit.cpp
     ${net}/review.cpp
+    ${net}/review_binding.cpp
     ${net}/server.cpp
+    ${net}/session.cpp
+    ${net}/stream_controller.cpp
+    ${net}/ws_transport.cpp
     ${render}/cpu_backend.cpp
     ${render}/render_service.cpp
     ${proto}/src/any_stream.cpp
