@@ -74,4 +74,30 @@ TokenBucket::Clock::duration TokenBucket::time_until(Clock::time_point now, doub
     return std::chrono::ceil<Clock::duration>(wait);
 }
 
+MessageGate::MessageGate(double rate_per_second, double burst, Clock::duration flood_after,
+                         Clock::time_point now, Clock::duration tell_every,
+                         Clock::duration episode_gap)
+    : bucket_(rate_per_second, burst, now),
+      flood_after_(flood_after),
+      tell_every_(tell_every),
+      episode_gap_(episode_gap) {}
+
+MessageGate::Verdict MessageGate::admit(Clock::time_point now) {
+    if (bucket_.try_take(now))
+        return Verdict::admit;
+    if (!over_ || now - last_drop_ > episode_gap_) {
+        over_ = true;
+        over_since_ = now;
+    }
+    last_drop_ = now;
+    if (now - over_since_ >= flood_after_)
+        return Verdict::flood;
+    if (!told_ || now - last_told_ >= tell_every_) {
+        told_ = true;
+        last_told_ = now;
+        return Verdict::drop_and_tell;
+    }
+    return Verdict::drop;
+}
+
 }  // namespace tc

@@ -1,7 +1,9 @@
 #pragma once
 // A token bucket: `rate` tokens per second refill it up to `burst`; each request takes `cost`.
-// The caller passes the time in, so tests need no real clock. Not thread-safe: one per
-// connection, used on that connection's strand (or behind the caller's lock).
+// MessageGate: a connection's rate limit on messages (the bucket, when to tell the client it is
+// over, when it counts as a flood). The caller passes the time in, so tests need no real clock.
+// Not thread-safe: one per connection, used on that connection's strand (or behind the caller's
+// lock).
 
 #include <chrono>
 
@@ -36,6 +38,35 @@ class TokenBucket {
     double burst_;
     double tokens_;
     Clock::time_point last_;
+};
+
+/// A connection's messages through a token bucket: a message over the rate is dropped; the
+/// client is told at most every `tell_every` (a flood of drops must not flood the replies); a
+/// client over the rate for `flood_after` is a flood (the connection closes). An episode of
+/// dropping lasts while drops come less than `episode_gap` apart.
+class MessageGate {
+  public:
+    using Clock = TokenBucket::Clock;
+    enum class Verdict {
+        admit,          // within the rate
+        drop,           // over it: dropped silently (told recently)
+        drop_and_tell,  // over it: dropped, and the client is to be told
+        flood,          // over it for flood_after: close the connection
+    };
+
+    MessageGate(double rate_per_second, double burst, Clock::duration flood_after,
+                Clock::time_point now, Clock::duration tell_every = std::chrono::milliseconds(250),
+                Clock::duration episode_gap = std::chrono::seconds(1));
+
+    Verdict admit(Clock::time_point now);
+
+  private:
+    TokenBucket bucket_;
+    Clock::duration flood_after_, tell_every_, episode_gap_;
+    bool over_ = false;  // in an episode of dropping
+    Clock::time_point over_since_{}, last_drop_{};
+    bool told_ = false;
+    Clock::time_point last_told_{};
 };
 
 }  // namespace tc

@@ -89,7 +89,7 @@ class Session : public Connection,
                       .metrics = config_.metrics.get()}),
           slots_(std::move(slots)),
           deadline_(transport_.executor()),
-          bucket_(config_.rate_per_s, config_.rate_burst, Clock::now()),
+          gate_(config_.rate_per_s, config_.rate_burst, config_.flood_after, Clock::now()),
           doc_(protocol::default_scene_json()) {
         me_.peer = peer_;
     }
@@ -246,25 +246,19 @@ class Session : public Connection,
     /// The rate limit: a message over it is dropped with `rate_limited` (at most 4 such
     /// replies a second); a connection over it for `flood_after` is closed.
     bool admit(Clock::time_point now) {
-        if (bucket_.try_take(now))
+        const auto verdict = gate_.admit(now);
+        if (verdict == MessageGate::Verdict::admit)
             return true;
         if (config_.metrics)
             config_.metrics->rate_limited_total.inc();
-        // An episode of dropping lasts while drops come less than a second apart.
-        if (!over_since_ || now - last_drop_ > std::chrono::seconds(1))
-            over_since_ = now;
-        last_drop_ = now;
-        if (now - *over_since_ >= config_.flood_after) {
+        if (verdict == MessageGate::Verdict::flood) {
             fatal({protocol::ErrorCode::flood,
                    fmt::format("over the rate limit ({} messages/s, burst {}) for {} s",
                                config_.rate_per_s, config_.rate_burst,
                                config_.flood_after.count() / 1000.0),
                    std::nullopt,
                    {}});
-            return false;
-        }
-        if (now - last_rate_error_ >= std::chrono::milliseconds(250)) {
-            last_rate_error_ = now;
+        } else if (verdict == MessageGate::Verdict::drop_and_tell) {
             send_error({protocol::ErrorCode::rate_limited,
                         fmt::format("over the rate limit of {} messages/s (burst {}): messages "
                                     "are dropped until the rate falls",
@@ -890,10 +884,7 @@ class Session : public Connection,
     asio::steady_timer deadline_;  // hello and idle timeouts
     Clock::time_point last_rx_{};
 
-    TokenBucket bucket_;
-    std::optional<Clock::time_point> over_since_;
-    Clock::time_point last_drop_{};
-    Clock::time_point last_rate_error_{};
+    MessageGate gate_;  // the rate limit (net/rate_limit.hpp)
 
     bool shutting_down_ = false;
 

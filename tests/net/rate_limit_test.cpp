@@ -116,5 +116,49 @@ TEST(TokenBucket, TimeUntil) {
     EXPECT_TRUE(b.try_take(t0 + 250ms));
 }
 
+// ---- MessageGate: a connection's messages over the rate --------------------------------------
+
+TEST(MessageGate, DropsOverTheRateTellingAtMostEveryQuarterSecond) {
+    MessageGate gate(10.0, 2.0, std::chrono::seconds(5), t0);
+    using V = MessageGate::Verdict;
+    EXPECT_EQ(gate.admit(t0), V::admit);
+    EXPECT_EQ(gate.admit(t0), V::admit);
+    EXPECT_EQ(gate.admit(t0), V::drop_and_tell);  // the first drop is told
+    EXPECT_EQ(gate.admit(t0 + std::chrono::milliseconds(10)), V::drop);
+    EXPECT_EQ(gate.admit(t0 + std::chrono::milliseconds(20)), V::drop);
+    // 100 ms refill one token (10/s).
+    EXPECT_EQ(gate.admit(t0 + std::chrono::milliseconds(130)), V::admit);
+    EXPECT_EQ(gate.admit(t0 + std::chrono::milliseconds(140)), V::drop);
+    EXPECT_EQ(gate.admit(t0 + std::chrono::milliseconds(250)), V::admit);
+    EXPECT_EQ(gate.admit(t0 + std::chrono::milliseconds(260)), V::drop_and_tell);  // 260 ms on
+}
+
+TEST(MessageGate, AFloodIsOverTheRateForFloodAfterWithoutAPause) {
+    using V = MessageGate::Verdict;
+    MessageGate gate(1.0, 1.0, std::chrono::seconds(3), t0);
+    EXPECT_EQ(gate.admit(t0), V::admit);
+    // Dropping every 100 ms (the bucket's one token a second is taken as it comes back).
+    V last = V::admit;
+    int floods = 0;
+    for (int ms = 100; ms <= 3100; ms += 100) {
+        last = gate.admit(t0 + std::chrono::milliseconds(ms));
+        if (last == V::flood)
+            ++floods;
+    }
+    // Dropped from 100 ms on (a message a second still gets through): at 3,100 ms, 3 s over.
+    EXPECT_EQ(last, V::flood);
+    EXPECT_EQ(floods, 1);
+    // A pause of more than a second ends the episode: the next drop starts a new one.
+    MessageGate calm(1.0, 1.0, std::chrono::seconds(3), t0);
+    EXPECT_EQ(calm.admit(t0), V::admit);
+    EXPECT_EQ(calm.admit(t0 + std::chrono::milliseconds(100)), V::drop_and_tell);
+    EXPECT_EQ(calm.admit(t0 + std::chrono::milliseconds(2500)), V::admit);  // refilled
+    EXPECT_EQ(calm.admit(t0 + std::chrono::milliseconds(2600)), V::drop_and_tell);
+    EXPECT_EQ(calm.admit(t0 + std::chrono::milliseconds(4000)), V::admit);
+    EXPECT_EQ(calm.admit(t0 + std::chrono::milliseconds(4100)), V::drop_and_tell);
+    // Episodes of 100 ms each, never 3 s: no flood.
+    EXPECT_NE(calm.admit(t0 + std::chrono::milliseconds(4200)), V::flood);
+}
+
 }  // namespace
 }  // namespace tc
