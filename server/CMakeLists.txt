@@ -57,6 +57,7 @@ add_library(tensorcast_net STATIC
     net/auth.cpp
     net/bookmarks.cpp
     net/floor.cpp
+    net/frame_cost.cpp
     net/http_front.cpp
     net/http_session.cpp
     net/metrics.cpp

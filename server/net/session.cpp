@@ -22,6 +22,7 @@
 #include "net/auth.hpp"
 #include "net/bookmarks.hpp"
 #include "net/connection.hpp"
+#include "net/frame_cost.hpp"
 #include "net/metrics.hpp"
 #include "net/rate_limit.hpp"
 #include "net/review.hpp"
@@ -66,6 +67,51 @@ std::string_view message_type(const protocol::ClientMessage& m) {
 #undef TC_X
             "none"};
     return names[m.index()];
+}
+
+/// What a connection offers: the encodings its hello accepts, TLS.
+struct Offers {
+    bool png = true;
+    bool jpeg = true;
+    bool tls = false;
+};
+
+/// The reply to a valid hello: the server, the caller as authenticated, the catalogue and the
+/// capabilities (encodings, features, the limits and the ladder's settings).
+protocol::Welcome welcome_for(const ServerConfig& config, const BackendInfo& info,
+                              std::vector<protocol::DatasetInfo> datasets,
+                              const ReviewHost::Caller& me, Offers offers) {
+    protocol::Welcome w;
+    w.server = config.server_name;
+    w.renderer = info.renderer;
+    w.gl_version = info.gl_version;
+    w.datasets = std::move(datasets);
+    w.user = me.user;
+    w.role = std::string(to_string(me.role));
+    auto& c = w.capabilities;
+    if (offers.jpeg)
+        c.encodings.push_back(protocol::Encoding::jpeg);
+    if (offers.png)
+        c.encodings.push_back(protocol::Encoding::png);
+    c.features = {"merge_patch", "render", "stream", "ack", "ladder", "progress", "sessions"};
+    if (config.bookmarks)
+        c.features.push_back("bookmarks");
+    if (offers.png)
+        c.features.push_back("lossless");
+    if (offers.tls)
+        c.features.push_back("tls");
+    c.max_message_bytes = protocol::kMaxMessageBytes;
+    c.max_frames_in_flight = static_cast<int>(config.max_frames_in_flight);
+    c.max_renders_in_flight = static_cast<int>(config.max_renders_in_flight);
+    c.rate_per_s = config.rate_per_s;
+    c.rate_burst = config.rate_burst;
+    c.idle_timeout_s = static_cast<double>(config.idle_timeout.count()) / 1000.0;
+    c.settle_ms = static_cast<int>(config.settle.count());
+    c.interactive_preset = std::string(protocol::to_string(config.interactive_preset));
+    c.interactive_jpeg_quality = config.interactive_jpeg_quality;
+    c.interactive_subsampled = config.interactive_subsampled;
+    c.full_jpeg_quality = config.full_jpeg_quality;
+    return w;
 }
 
 /// One client connection, ws:// or (with an ssl::context) wss://.
@@ -368,79 +414,24 @@ class Session : public Connection,
             accept_jpeg_ =
                 std::ranges::find(*h.accept, protocol::Encoding::jpeg) != h.accept->end();
         }
-        protocol::Welcome w;
-        w.server = config_.server_name;
-        w.renderer = renderer_.info().renderer;
-        w.gl_version = renderer_.info().gl_version;
-        w.datasets = store_.list();
-        w.user = me_.user;
-        w.role = std::string(to_string(me_.role));
-        auto& c = w.capabilities;
-        if (accept_jpeg_)
-            c.encodings.push_back(protocol::Encoding::jpeg);
-        if (accept_png_)
-            c.encodings.push_back(protocol::Encoding::png);
-        c.features = {"merge_patch", "render", "stream", "ack", "ladder", "progress", "sessions"};
-        if (config_.bookmarks)
-            c.features.push_back("bookmarks");
-        if (accept_png_)
-            c.features.push_back("lossless");
-        if (transport_.is_tls())
-            c.features.push_back("tls");
-        c.max_message_bytes = protocol::kMaxMessageBytes;
-        c.max_frames_in_flight = static_cast<int>(config_.max_frames_in_flight);
-        c.max_renders_in_flight = static_cast<int>(config_.max_renders_in_flight);
-        c.rate_per_s = config_.rate_per_s;
-        c.rate_burst = config_.rate_burst;
-        c.idle_timeout_s = static_cast<double>(config_.idle_timeout.count()) / 1000.0;
-        c.settle_ms = static_cast<int>(config_.settle.count());
-        c.interactive_preset = std::string(protocol::to_string(config_.interactive_preset));
-        c.interactive_jpeg_quality = config_.interactive_jpeg_quality;
-        c.interactive_subsampled = config_.interactive_subsampled;
-        c.full_jpeg_quality = config_.full_jpeg_quality;
+        const protocol::Welcome w =
+            welcome_for(config_, renderer_.info(), store_.list(), me_,
+                        {.png = accept_png_, .jpeg = accept_jpeg_, .tls = transport_.is_tls()});
         send_json(protocol::to_json(w));
         log_info("{}: hello from \"{}\" as {} ({})", peer_, h.client, me_.user,
                  to_string(me_.role));
     }
 
-    // ---- the cost of a frame (ServerConfig::max_frame_samples_*) --------------------------------
+    // ---- the cost of a frame (net/frame_cost.hpp) ------------------------------------------
 
-    double max_frame_samples() const {
-        switch (me_.role) {
-            case Role::viewer:
-                return config_.max_frame_samples_viewer;
-            case Role::presenter:
-                return config_.max_frame_samples_presenter;
-            case Role::admin:
-                break;
-        }
-        return config_.max_frame_samples_admin;
-    }
+    double max_frame_samples() const { return tc::max_frame_samples(config_, me_.role); }
 
-    /// Whether a frame of `scene` on `dataset` (at `preset`'s quality, else the scene's own) is
-    /// within what this connection's role may ask for; else the error to send.
     std::optional<protocol::ProtocolError> cost_error(const Dataset& dataset,
                                                       const protocol::Scene& scene,
                                                       std::optional<protocol::Preset> preset,
                                                       std::optional<std::uint64_t> seq,
                                                       std::string_view what) const override {
-        const double limit = max_frame_samples();
-        if (limit <= 0.0)
-            return std::nullopt;
-        const double cost = RenderService::frame_samples(dataset, scene, preset);
-        if (cost <= limit)
-            return std::nullopt;
-        return protocol::ProtocolError{
-            protocol::ErrorCode::too_costly,
-            fmt::format("{} would cost {:.3g} ray samples ({}x{} pixels at {} samples per voxel "
-                        "on \"{}\"); a {} may ask for at most {:.3g} (--max-frame-gsamples-{}): "
-                        "lower the viewport, quality.samples_per_voxel or the preset",
-                        what, cost, scene.viewport.width, scene.viewport.height,
-                        preset ? protocol::preset_quality(*preset).samples_per_voxel
-                               : scene.quality.samples_per_voxel,
-                        dataset.id, to_string(me_.role), limit, to_string(me_.role)),
-            seq,
-            {}};
+        return frame_cost_error(config_, me_.role, dataset, scene, preset, seq, what);
     }
 
     bool require_hello(std::optional<std::uint64_t> seq) override {
