@@ -586,11 +586,9 @@ int drive_main(int argc, char** argv) {
         }
     }
 
-    int rc = kExitOk;
     std::optional<Clock::time_point> quit_since;
-    auto last_status = Clock::now();
-    while (g_quit_signal.load() == 0) {
-        const auto now = Clock::now();
+    StreamLoop loop;
+    loop.before = [&](Clock::time_point now) -> std::optional<int> {
         for (auto* d : devices)
             d->poll(driver);
         if (window) {
@@ -598,56 +596,43 @@ int drive_main(int argc, char** argv) {
             if (ev.resized)
                 driver.set_viewport(ev.resized->first, ev.resized->second);
             if (ev.closed)
-                break;
+                return kExitOk;
         }
         // Scripted keys end with the settled frame of the last one.
         const bool scripted_done = keyboard.scripted() && (keyboard.ended() && !window);
         if (driver.quit_requested() || scripted_done) {
             if (!keyboard.scripted())
-                break;
+                return kExitOk;
             if (!quit_since)
                 quit_since = now;
             if (driver.settled())
-                break;
+                return kExitOk;
             if (now - *quit_since > cn.timeout()) {
                 std::cerr << "tensorcast drive: quitting without the settled frame (none came "
                              "within --timeout)\n";
-                rc = kExitProtocol;
-                break;
+                return kExitProtocol;
             }
         }
-        if (auto ok = driver.flush(now); !ok) {
-            rc = report(kCmd, ok.error());
-            break;
-        }
-        auto drained = drain_messages(
-            cn.ws(), std::chrono::milliseconds(5),
-            [&](const client::Message& m) -> std::expected<Next, Failure> {
-                if (auto ok = driver.frame(m, window.get()); !ok)
-                    return std::unexpected(ok.error());
-                return Next::go_on;
-            },
-            [&](const json& j, const std::string& type) {
-                if (type == "error")
-                    std::cerr << "\ntensorcast drive: the server answered: " << describe_error(j)
-                              << "\n";
-                else if (type == "shutdown")
-                    std::cerr << "\ntensorcast drive: the server is shutting down\n";
-                else
-                    driver.session_message(j);
-                return Next::go_on;
-            });
-        if (!drained) {
-            rc = report(kCmd, drained.error().failure);
-            break;
-        }
-        if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
-            last_status = now;
-            std::cout << "\r\x1b[K" << driver.status(now) << std::flush;
-        }
-    }
-    if (tty_out)
-        std::cout << "\r\x1b[K" << driver.status(Clock::now()) << "\n";
+        return std::nullopt;
+    };
+    loop.flush = [&](Clock::time_point now) { return driver.flush(now); };
+    loop.on_frame = [&](const client::Message& m) -> std::expected<Next, Failure> {
+        if (auto ok = driver.frame(m, window.get()); !ok)
+            return std::unexpected(ok.error());
+        return Next::go_on;
+    };
+    loop.on_message = [&](const json& j, const std::string& type) {
+        if (type == "error")
+            std::cerr << "\ntensorcast drive: the server answered: " << describe_error(j) << "\n";
+        else if (type == "shutdown")
+            std::cerr << "\ntensorcast drive: the server is shutting down\n";
+        else
+            driver.session_message(j);
+        return Next::go_on;
+    };
+    loop.on_failure = [&](const DrainFailure& f) { return report(kCmd, f.failure); };
+    loop.status = [&](Clock::time_point now) { return driver.status(now); };
+    const int rc = run_stream_loop(cn.ws(), kCmd, tty_out, loop);
     raw.reset();  // the terminal back as it was
     window.reset();
     if (driver.session())

@@ -453,70 +453,57 @@ int join_or_watch(int argc, char** argv, bool watch) {
     }
     KeyboardInput keyboard(STDIN_FILENO, !tty_in);
 
-    int rc = kExitOk;
     bool shutting_down = false;
     const auto start = Clock::now();
-    auto last_status = start;
-    while (g_quit_signal.load() == 0) {
-        const auto now = Clock::now();
+    StreamLoop loop;
+    loop.before = [&](Clock::time_point now) -> std::optional<int> {
         if (!watch)
             keyboard.poll(joiner);
         if (window) {
             const WindowEvents ev = apply_window_events(*window, joiner, opt.steps.zoom, watch);
             if (ev.closed)
-                break;
+                return kExitOk;
         }
         if (joiner.quit_requested())
-            break;
+            return kExitOk;
         if (opt.frames > 0 && joiner.frames() >= opt.frames)
-            break;
+            return kExitOk;
         if (opt.duration_s > 0.0 && now - start >= std::chrono::duration<double>(opt.duration_s)) {
             if (opt.frames > 0 && joiner.frames() < opt.frames) {
                 std::cerr << fmt::format(
                     "tensorcast {}: only {} of {} frame(s) came within --duration {}\n", cmd,
                     joiner.frames(), opt.frames, opt.duration_s);
-                rc = kExitFailed;
+                return kExitFailed;
             }
-            break;
+            return kExitOk;
         }
-        if (auto ok = joiner.flush(now); !ok) {
-            rc = report(cmd, ok.error());
-            break;
+        return std::nullopt;
+    };
+    loop.flush = [&](Clock::time_point now) { return joiner.flush(now); };
+    loop.on_frame = [&](const client::Message& m) -> std::expected<Next, Failure> {
+        if (auto ok = joiner.frame(m, window.get()); !ok)
+            return std::unexpected(ok.error());
+        return opt.frames > 0 && joiner.frames() >= opt.frames ? Next::pause : Next::go_on;
+    };
+    loop.on_message = [&](const json& js, const std::string& type) {
+        if (type == "error") {
+            joiner.log("the server answered: " + describe_error(js), true);
+        } else if (type == "shutdown") {
+            joiner.log("the server is shutting down", true);
+            shutting_down = true;
+        } else {
+            joiner.session_message(js);
+            if (joiner.session().left)
+                return Next::end;
         }
-        auto drained = drain_messages(
-            cn.ws(), std::chrono::milliseconds(5),
-            [&](const client::Message& m) -> std::expected<Next, Failure> {
-                if (auto ok = joiner.frame(m, window.get()); !ok)
-                    return std::unexpected(ok.error());
-                return opt.frames > 0 && joiner.frames() >= opt.frames ? Next::pause : Next::go_on;
-            },
-            [&](const json& js, const std::string& type) {
-                if (type == "error") {
-                    joiner.log("the server answered: " + describe_error(js), true);
-                } else if (type == "shutdown") {
-                    joiner.log("the server is shutting down", true);
-                    shutting_down = true;
-                } else {
-                    joiner.session_message(js);
-                    if (joiner.session().left)
-                        return Next::end;
-                }
-                return Next::go_on;
-            });
-        if (!drained) {
-            if (!drained.error().connection_lost || !shutting_down)
-                rc = report(cmd, drained.error().failure);
-            break;
-        }
-        if (*drained == Next::end)
-            break;
-        if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
-            last_status = now;
-            std::cout << "\r\x1b[K" << joiner.status(now) << std::flush;
-        }
-    }
-    if (tty_out)
-        std::cout << "\r\x1b[K" << joiner.status(Clock::now()) << "\n";
+        return Next::go_on;
+    };
+    loop.on_failure = [&](const DrainFailure& f) {
+        // A connection the server closes while shutting down ends the join normally.
+        return f.connection_lost && shutting_down ? kExitOk : report(cmd, f.failure);
+    };
+    loop.status = [&](Clock::time_point now) { return joiner.status(now); };
+    const int rc = run_stream_loop(cn.ws(), cmd, tty_out, loop);
     raw.reset();
     window.reset();
     if (!joiner.session().left)

@@ -8,6 +8,7 @@
 #include "core/encoder.hpp"
 #include "drive_control.hpp"
 #include "frame_window.hpp"
+#include "terminal.hpp"
 
 namespace tc::cli {
 
@@ -117,6 +118,39 @@ std::expected<Next, DrainFailure> drain_messages(
         if (next != Next::go_on)
             return next;
     }
+}
+
+int run_stream_loop(client::WsClient& ws, std::string_view command, bool tty_out,
+                    const StreamLoop& loop) {
+    using Clock = StreamLoop::Clock;
+    int rc = kExitOk;
+    auto last_status = Clock::now();
+    while (g_quit_signal.load() == 0) {
+        const auto now = Clock::now();
+        if (auto stop = loop.before(now)) {
+            rc = *stop;
+            break;
+        }
+        if (auto ok = loop.flush(now); !ok) {
+            rc = report(command, ok.error());
+            break;
+        }
+        auto drained =
+            drain_messages(ws, std::chrono::milliseconds(5), loop.on_frame, loop.on_message);
+        if (!drained) {
+            rc = loop.on_failure(drained.error());
+            break;
+        }
+        if (*drained == Next::end)
+            break;
+        if (tty_out && now - last_status > std::chrono::milliseconds(200)) {
+            last_status = now;
+            std::cout << "\r\x1b[K" << loop.status(now) << std::flush;
+        }
+    }
+    if (tty_out)
+        std::cout << "\r\x1b[K" << loop.status(Clock::now()) << "\n";
+    return rc;
 }
 
 void StreamView::log(const std::string& line, bool always) const {

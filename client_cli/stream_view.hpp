@@ -51,6 +51,25 @@ std::expected<Next, DrainFailure> drain_messages(
     const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
     const std::function<Next(const nlohmann::json&, const std::string& type)>& on_message);
 
+/// The loop of a command that shows a stream (drive, join, watch). Until the quit signal, or
+/// until `before` returns an exit code, each turn: `before` (the inputs, the window's events,
+/// the command's own ends), `flush` (what is due to be sent), the frames and messages that came
+/// (drain_messages, waiting up to 5 ms; a handler's Next::end ends the loop), and on a terminal
+/// the status line every 200 ms. The status line is written once more at the end. Returns the
+/// exit code: `before`'s, report()'s for a failed flush, `on_failure`'s for a failed drain, else
+/// kExitOk.
+struct StreamLoop {
+    using Clock = std::chrono::steady_clock;
+    std::function<std::optional<int>(Clock::time_point now)> before;
+    std::function<std::expected<void, Failure>(Clock::time_point now)> flush;
+    std::function<std::expected<Next, Failure>(const client::Message&)> on_frame;
+    std::function<Next(const nlohmann::json&, const std::string& type)> on_message;
+    std::function<int(const DrainFailure&)> on_failure;
+    std::function<std::string(Clock::time_point now)> status;
+};
+int run_stream_loop(client::WsClient& ws, std::string_view command, bool tty_out,
+                    const StreamLoop& loop);
+
 class StreamView {
   public:
     using Clock = std::chrono::steady_clock;
