@@ -15,8 +15,8 @@
 #include <vector>
 
 #include "cli_common.hpp"
+#include "codec/encoder.hpp"
 #include "commands.hpp"
-#include "core/encoder.hpp"
 #include "drive_control.hpp"
 #include "frame_output.hpp"
 #include "frame_window.hpp"

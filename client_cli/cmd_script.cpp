@@ -12,8 +12,8 @@
 #include <thread>
 
 #include "cli_common.hpp"
+#include "codec/encoder.hpp"
 #include "commands.hpp"
-#include "core/encoder.hpp"
 #include "frame_output.hpp"
 #include "script.hpp"
 

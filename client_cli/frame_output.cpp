@@ -12,7 +12,7 @@
 #include <limits>
 #include <vector>
 
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
 #include "oiio_module.hpp"
 
 namespace tc::cli {

@@ -11,7 +11,7 @@
 #include <string>
 #include <string_view>
 
-#include "core/image.hpp"
+#include "codec/image.hpp"
 #include "tensorcast/protocol/messages.hpp"
 
 namespace tc::cli {

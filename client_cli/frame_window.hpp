@@ -9,7 +9,7 @@
 #include <string>
 #include <vector>
 
-#include "core/image.hpp"
+#include "codec/image.hpp"
 #include "drive_control.hpp"
 
 namespace tc::cli {

@@ -5,7 +5,7 @@
 #include <cmath>
 #include <iostream>
 
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
 #include "drive_control.hpp"
 #include "frame_window.hpp"
 #include "terminal.hpp"

@@ -3,37 +3,44 @@
 pkg_check_modules(TurboJPEG REQUIRED IMPORTED_TARGET GLOBAL libturbojpeg)
 pkg_check_modules(LibDeflate REQUIRED IMPORTED_TARGET GLOBAL libdeflate)
 
-# tensorcast_core: everything without GL or networking (tests link it under the sanitizers).
+# The GL-free server, by what it is (docs/architecture.md, "Layout"):
+#   codec/    the frame encoders and decoders, images and image files
+#   volume/   volumes, the NIfTI and NRRD readers, the tensor fit, the phantom
+#   raycast/  what the CPU and GPU paths share: camera, tensor math and solvers, occupancy grids,
+#             the shader sources, and the CPU reference renderer
+#   data/     the dataset catalogue and the threaded store
+#   core/     the log and the work queue
 # tensorcast_codecs: the frame encoders and decoders (TurboJPEG, the PNG writer over libdeflate,
-# libpng to decode), the one part of the server's core that the client needs: no OpenImageIO.
+# libpng to decode), the one part of the server that the client needs: no OpenImageIO.
+# tensorcast_core: the rest of it, without GL or networking (tests link it under the sanitizers).
 find_package(PNG REQUIRED)
-add_library(tensorcast_codecs STATIC core/encoder.cpp core/jpeg_turbo.cpp core/png_writer.cpp)
+add_library(tensorcast_codecs STATIC codec/encoder.cpp codec/jpeg_turbo.cpp codec/png_writer.cpp)
 target_include_directories(tensorcast_codecs PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")
 target_link_libraries(tensorcast_codecs
     PUBLIC tensorcast_protocol Threads::Threads
     PRIVATE PkgConfig::TurboJPEG PkgConfig::LibDeflate ZLIB::ZLIB PNG::PNG)
 
 add_library(tensorcast_core STATIC
-    core/camera.cpp
-    core/cpu_raycast.cpp
-    core/datasets.cpp
-    core/dti_fit.cpp
-    core/image_files.cpp
+    codec/image_files.cpp
     core/log.cpp
-    core/nifti_io.cpp
-    core/nrrd_io.cpp
-    core/occupancy.cpp
-    core/phantom.cpp
-    core/shader_source.cpp
-    core/volume.cpp
-    core/volume_file.cpp
-    core/volume_loader.cpp
-    core/work_queue.cpp)
+    core/work_queue.cpp
+    data/datasets.cpp
+    raycast/camera.cpp
+    raycast/cpu_raycast.cpp
+    raycast/occupancy.cpp
+    raycast/shader_source.cpp
+    volume/dti_fit.cpp
+    volume/nifti_io.cpp
+    volume/nrrd_io.cpp
+    volume/phantom.cpp
+    volume/volume.cpp
+    volume/volume_file.cpp
+    volume/volume_loader.cpp)
 if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
     # GCC 12's -O2 vectorises only loops that need no runtime checks or epilogue; the PNG row
     # filters and the opacity scan need its cost model (measured on a 1024x768 frame: the
     # average filter's pass from about 3 ms down to the cost of a copy).
-    set_source_files_properties(core/png_writer.cpp PROPERTIES COMPILE_OPTIONS
+    set_source_files_properties(codec/png_writer.cpp PROPERTIES COMPILE_OPTIONS
                                 -fvect-cost-model=dynamic)
 endif()
 target_include_directories(tensorcast_core PUBLIC "${CMAKE_CURRENT_SOURCE_DIR}")

@@ -16,16 +16,16 @@
 #include <boost/program_options.hpp>
 #include <nlohmann/json.hpp>
 
-#include "core/datasets.hpp"
-#include "core/dti_fit.hpp"
 #include "core/log.hpp"
-#include "core/nifti_io.hpp"
-#include "core/tensor_solvers.hpp"
-#include "core/volume_file.hpp"
-#include "core/volume_loader.hpp"
+#include "data/datasets.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/auth.hpp"
+#include "raycast/tensor_solvers.hpp"
 #include "serve.hpp"
+#include "volume/dti_fit.hpp"
+#include "volume/nifti_io.hpp"
+#include "volume/volume_file.hpp"
+#include "volume/volume_loader.hpp"
 
 namespace po = boost::program_options;
 

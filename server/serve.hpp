@@ -9,7 +9,7 @@
 #include <string>
 #include <vector>
 
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/server.hpp"
 

@@ -1,4 +1,4 @@
-// Rays through pixel centres; mirrors core/camera.cpp (pixel_ray).
+// Rays through pixel centres; mirrors raycast/camera.cpp (pixel_ray).
 
 struct Ray {
     vec3 origin;

@@ -1,4 +1,4 @@
-// Symmetric 3x3 tensors; mirrors core/tensor_math.hpp and core/tensor_solvers.hpp.
+// Symmetric 3x3 tensors; mirrors raycast/tensor_math.hpp and raycast/tensor_solvers.hpp.
 
 struct Tensor {
     vec3 diag;  // xx yy zz
@@ -23,7 +23,7 @@ float tensor_fa(Tensor t) {
     return clamp(sqrt(1.5 * dev / norm), 0.0, 1.0);
 }
 
-// ---- the robust solver; mirrors eigen_robust in core/tensor_solvers.hpp ----------------
+// ---- the robust solver; mirrors eigen_robust in raycast/tensor_solvers.hpp ----------------
 
 // A unit vector orthogonal to unit n, from the axis least aligned with it.
 vec3 tensor_any_orthogonal(vec3 n) {
@@ -176,7 +176,7 @@ vec3 tensor_eigen_hasan(Tensor d, out vec3 e1, out bool valid) {
     return l;
 }
 
-// ---- measures, smooth steps, the directional filter; mirror core/tensor_solvers.hpp ----
+// ---- measures, smooth steps, the directional filter; mirror raycast/tensor_solvers.hpp ----
 
 struct Anisotropy {
     float fa, ra, cl, cp, cs, md;

@@ -1,4 +1,4 @@
-// Transfer-function tables, the jitter hash and the lens weight; mirrors core/cpu_raycast.cpp
+// Transfer-function tables, the jitter hash and the lens weight; mirrors raycast/cpu_raycast.cpp
 // (see protocol/RENDERING.md).
 
 // The rows of the 1-D table (TF_ROW_DTI_OUT, _DTI_IN, _DTI_BRIGHTNESS, _MRI_OUT, _MRI_IN; TF_ROWS

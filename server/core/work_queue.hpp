@@ -1,6 +1,6 @@
 #pragma once
 // Worker threads that run posted jobs in order: the encoder pool (render/render_service.cpp),
-// the dataset loader (core/datasets.cpp) and the bookmark store's database thread
+// the dataset loader (data/datasets.cpp) and the bookmark store's database thread
 // (net/bookmarks.cpp). The render thread keeps its own queue: it serves connections by fair
 // queuing, not in order.
 //

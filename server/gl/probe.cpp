@@ -5,8 +5,8 @@
 
 #include <fmt/format.h>
 
-#include "core/shader_source.hpp"
 #include "gl/program.hpp"
+#include "raycast/shader_source.hpp"
 
 namespace tc::gl {
 

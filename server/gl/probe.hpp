@@ -7,8 +7,8 @@
 #include <string>
 #include <vector>
 
-#include "core/tensor_math.hpp"
 #include "gl/objects.hpp"
+#include "raycast/tensor_math.hpp"
 
 namespace tc::gl {
 

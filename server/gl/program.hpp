@@ -15,8 +15,8 @@
 #include <thread>
 #include <vector>
 
-#include "core/shader_source.hpp"
 #include "gl/objects.hpp"
+#include "raycast/shader_source.hpp"
 
 namespace tc::gl {
 

@@ -17,9 +17,9 @@
 #include <glm/gtc/type_ptr.hpp>
 
 #include "core/log.hpp"
-#include "core/occupancy.hpp"
-#include "core/tensor_solvers.hpp"
 #include "gl/program.hpp"
+#include "raycast/occupancy.hpp"
+#include "raycast/tensor_solvers.hpp"
 
 namespace tc::gl {
 namespace {

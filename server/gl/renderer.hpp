@@ -20,14 +20,14 @@
 #include <string_view>
 #include <vector>
 
-#include "core/camera.hpp"
-#include "core/image.hpp"
-#include "core/shader_source.hpp"
-#include "core/volume.hpp"
+#include "codec/image.hpp"
 #include "gl/objects.hpp"
 #include "gl/program.hpp"
 #include "gl/raycast_uniforms.hpp"
+#include "raycast/camera.hpp"
+#include "raycast/shader_source.hpp"
 #include "tensorcast/protocol/scene.hpp"
+#include "volume/volume.hpp"
 
 namespace tc::gl {
 

@@ -2,7 +2,7 @@
 
 #include <fmt/format.h>
 
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 #include "render/render_service.hpp"
 
 namespace tc {

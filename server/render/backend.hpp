@@ -9,8 +9,8 @@
 #include <memory>
 #include <string>
 
-#include "core/datasets.hpp"
-#include "core/image.hpp"
+#include "codec/image.hpp"
+#include "data/datasets.hpp"
 #include "tensorcast/protocol/scene.hpp"
 
 namespace tc {

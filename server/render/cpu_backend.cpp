@@ -1,6 +1,6 @@
 #include <chrono>
 
-#include "core/cpu_raycast.hpp"
+#include "raycast/cpu_raycast.hpp"
 #include "render/backend.hpp"
 
 namespace tc {

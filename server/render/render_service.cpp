@@ -7,9 +7,9 @@
 
 #include <glm/geometric.hpp>
 
-#include "core/camera.hpp"
-#include "core/cpu_raycast.hpp"
 #include "core/log.hpp"
+#include "raycast/camera.hpp"
+#include "raycast/cpu_raycast.hpp"
 
 namespace tc {
 namespace {

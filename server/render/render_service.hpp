@@ -21,10 +21,10 @@
 #include <unordered_map>
 #include <vector>
 
-#include "core/datasets.hpp"
-#include "core/encoder.hpp"
-#include "core/image.hpp"
+#include "codec/encoder.hpp"
+#include "codec/image.hpp"
 #include "core/work_queue.hpp"
+#include "data/datasets.hpp"
 #include "render/backend.hpp"
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"

@@ -1,6 +1,6 @@
 // The server's frame encoding, on real rendered frames: TurboJPEG against OpenImageIO's JPEG, the
 // project's encode_image against a bare tjCompress2 call, and the PNG candidates (OpenImageIO,
-// libpng, and core/png_writer over every filter, zlib level and strategy, libdeflate level, and
+// libpng, and codec/png_writer over every filter, zlib level and strategy, libdeflate level, and
 // parallel strips), each row time and bytes; then a table of the ratios, all from one run.
 //
 // Frames (GPU renderer, default scene and preset, rendered once at start): the phantom at
@@ -37,10 +37,10 @@
 #include <string>
 #include <vector>
 
-#include "core/datasets.hpp"
-#include "core/encoder.hpp"
-#include "core/image_files.hpp"
-#include "core/png_writer.hpp"
+#include "codec/encoder.hpp"
+#include "codec/image_files.hpp"
+#include "codec/png_writer.hpp"
+#include "data/datasets.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/renderer.hpp"
 #include "tensorcast/protocol/scene.hpp"

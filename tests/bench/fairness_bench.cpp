@@ -42,7 +42,7 @@
 #include <boost/asio/write.hpp>
 #include <nlohmann/json.hpp>
 
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/server.hpp"
 #include "render/render_service.hpp"

@@ -56,8 +56,8 @@
 #include <boost/beast/websocket.hpp>
 #include <nlohmann/json.hpp>
 
-#include "core/datasets.hpp"
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
+#include "data/datasets.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/server.hpp"
 #include "render/render_service.hpp"

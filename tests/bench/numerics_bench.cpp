@@ -8,7 +8,7 @@
 
 #include <glm/gtc/quaternion.hpp>
 
-#include "core/tensor_solvers.hpp"
+#include "raycast/tensor_solvers.hpp"
 
 namespace {
 

@@ -43,10 +43,10 @@
 #include <fmt/format.h>
 #include <nlohmann/json.hpp>
 
-#include "core/cpu_raycast.hpp"
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/renderer.hpp"
+#include "raycast/cpu_raycast.hpp"
 #include "tensorcast/protocol/scene.hpp"
 
 namespace {

@@ -19,8 +19,8 @@
 #include <thread>
 #include <vector>
 
-#include "core/datasets.hpp"
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
+#include "data/datasets.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/probe.hpp"
 #include "gl/renderer.hpp"

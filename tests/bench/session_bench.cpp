@@ -65,7 +65,7 @@
 #include <boost/beast/websocket.hpp>
 #include <nlohmann/json.hpp>
 
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 #include "gl/gl_backend.hpp"
 #include "net/metrics.hpp"
 #include "net/server.hpp"

@@ -19,12 +19,12 @@
 #include <fmt/format.h>
 #include <glm/matrix.hpp>
 
-#include "core/dti_fit.hpp"
-#include "core/encoder.hpp"
-#include "core/nifti_io.hpp"
-#include "core/tensor_solvers.hpp"
+#include "codec/encoder.hpp"
 #include "e2e/e2e_support.hpp"
+#include "raycast/tensor_solvers.hpp"
 #include "tensorcast/protocol/frame.hpp"
+#include "volume/dti_fit.hpp"
+#include "volume/nifti_io.hpp"
 #include "ws_client.hpp"
 
 namespace {

@@ -8,15 +8,15 @@ set(fuzz_link -fsanitize=fuzzer,address,undefined)
 
 # The subset of tensorcast_core the volume targets reach, instrumented for coverage and the
 # sanitizers.
-set(core "${PROJECT_SOURCE_DIR}/server/core")
+set(server "${PROJECT_SOURCE_DIR}/server")
 add_library(tensorcast_fuzz_core STATIC
-    ${core}/dti_fit.cpp
-    ${core}/log.cpp
-    ${core}/nifti_io.cpp
-    ${core}/nrrd_io.cpp
-    ${core}/volume.cpp
-    ${core}/volume_file.cpp
-    ${core}/volume_loader.cpp)
+    ${server}/volume/dti_fit.cpp
+    ${server}/core/log.cpp
+    ${server}/volume/nifti_io.cpp
+    ${server}/volume/nrrd_io.cpp
+    ${server}/volume/volume.cpp
+    ${server}/volume/volume_file.cpp
+    ${server}/volume/volume_loader.cpp)
 target_include_directories(tensorcast_fuzz_core PUBLIC "${PROJECT_SOURCE_DIR}/server")
 target_compile_options(tensorcast_fuzz_core PUBLIC ${fuzz_compile})
 target_link_libraries(tensorcast_fuzz_core
@@ -56,18 +56,18 @@ find_package(SQLite3 REQUIRED)
 pkg_check_modules(TurboJPEG REQUIRED IMPORTED_TARGET libturbojpeg)
 pkg_check_modules(LibDeflate REQUIRED IMPORTED_TARGET libdeflate)
 find_package(PNG REQUIRED)
-set(net "${PROJECT_SOURCE_DIR}/server/net")
-set(render "${PROJECT_SOURCE_DIR}/server/render")
+set(net "${server}/net")
+set(render "${server}/render")
 add_library(tensorcast_fuzz_server STATIC
-    ${core}/camera.cpp
-    ${core}/cpu_raycast.cpp
-    ${core}/datasets.cpp
-    ${core}/work_queue.cpp
-    ${core}/encoder.cpp
-    ${core}/jpeg_turbo.cpp
-    ${core}/occupancy.cpp
-    ${core}/phantom.cpp
-    ${core}/png_writer.cpp
+    ${server}/raycast/camera.cpp
+    ${server}/raycast/cpu_raycast.cpp
+    ${server}/data/datasets.cpp
+    ${server}/core/work_queue.cpp
+    ${server}/codec/encoder.cpp
+    ${server}/codec/jpeg_turbo.cpp
+    ${server}/raycast/occupancy.cpp
+    ${server}/volume/phantom.cpp
+    ${server}/codec/png_writer.cpp
     ${net}/auth.cpp
     ${net}/bookmarks.cpp
     ${net}/floor.cpp

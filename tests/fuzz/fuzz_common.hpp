@@ -23,8 +23,8 @@
 #include <string>
 #include <vector>
 
-#include "core/volume_file.hpp"
-#include "core/volume_loader.hpp"
+#include "volume/volume_file.hpp"
+#include "volume/volume_loader.hpp"
 
 namespace tc::fuzz {
 

@@ -9,7 +9,7 @@
 #include <string_view>
 #include <vector>
 
-#include "core/dti_fit.hpp"
+#include "volume/dti_fit.hpp"
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
     const std::string_view in(reinterpret_cast<const char*>(data), size);

@@ -41,12 +41,12 @@
 #include <glm/mat3x3.hpp>
 #include <glm/mat4x4.hpp>
 
-#include "core/camera.hpp"
-#include "core/cpu_raycast.hpp"
-#include "core/phantom.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/gl_world.hpp"
 #include "gl/renderer.hpp"
+#include "raycast/camera.hpp"
+#include "raycast/cpu_raycast.hpp"
+#include "volume/phantom.hpp"
 
 namespace tc::gl {
 namespace {

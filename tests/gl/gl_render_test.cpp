@@ -13,14 +13,14 @@
 #include <cmath>
 #include <filesystem>
 
-#include "core/cpu_raycast.hpp"
-#include "core/nifti_io.hpp"
-#include "core/phantom.hpp"
-#include "core/volume_loader.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/gl_world.hpp"
 #include "gl/program.hpp"
 #include "gl/renderer.hpp"
+#include "raycast/cpu_raycast.hpp"
+#include "volume/nifti_io.hpp"
+#include "volume/phantom.hpp"
+#include "volume/volume_loader.hpp"
 
 namespace tc::gl {
 namespace {

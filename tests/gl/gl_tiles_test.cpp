@@ -14,9 +14,9 @@
 
 #include "gl/gl.hpp"
 
-#include "core/camera.hpp"
 #include "gl/gl_world.hpp"
 #include "gl/renderer.hpp"
+#include "raycast/camera.hpp"
 
 namespace tc::gl {
 namespace {

@@ -8,9 +8,9 @@
 #include <optional>
 #include <string>
 
-#include "core/phantom.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/renderer.hpp"
+#include "volume/phantom.hpp"
 
 namespace tc::gl::testing {
 

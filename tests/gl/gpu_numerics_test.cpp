@@ -6,10 +6,10 @@
 #include <cstdlib>
 #include <map>
 
-#include "core/tensor_solvers.hpp"
 #include "gl/egl_platform.hpp"
 #include "gl/probe.hpp"
 #include "numerics/cases.hpp"
+#include "raycast/tensor_solvers.hpp"
 
 namespace tc::gl {
 namespace {

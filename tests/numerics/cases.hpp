@@ -8,7 +8,7 @@
 
 #include <glm/gtc/quaternion.hpp>
 
-#include "core/tensor_math.hpp"
+#include "raycast/tensor_math.hpp"
 
 namespace tc {
 

@@ -11,8 +11,8 @@
 
 #include <glm/gtc/quaternion.hpp>
 
-#include "core/tensor_solvers.hpp"
 #include "numerics/cases.hpp"
+#include "raycast/tensor_solvers.hpp"
 
 namespace tc {
 namespace {

@@ -17,10 +17,10 @@
 #include <boost/asio/read.hpp>
 #include <boost/asio/write.hpp>
 
-#include "core/cpu_raycast.hpp"
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
 #include "net/auth.hpp"
 #include "protocol_fixture.hpp"
+#include "raycast/cpu_raycast.hpp"
 
 namespace tc {
 namespace {

@@ -16,9 +16,9 @@
 #include <boost/asio/executor_work_guard.hpp>
 #include <boost/asio/io_context.hpp>
 
-#include "core/cpu_raycast.hpp"
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
 #include "net/server.hpp"
+#include "raycast/cpu_raycast.hpp"
 #include "render/render_service.hpp"
 #include "small_phantom.hpp"
 #include "tensorcast/protocol/frame.hpp"

@@ -1,7 +1,7 @@
 #pragma once
 // The small phantom the protocol tests serve: quick to build and to render on the CPU.
 
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 
 namespace tc {
 

@@ -18,7 +18,7 @@
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
 
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
 #include "net/auth.hpp"
 #include "net/metrics.hpp"
 #include "net/server.hpp"

@@ -1,4 +1,4 @@
-#include "core/camera.hpp"
+#include "raycast/camera.hpp"
 
 #include <gtest/gtest.h>
 

@@ -8,7 +8,7 @@
 
 #include <fmt/format.h>
 
-#include "core/encoder.hpp"
+#include "codec/encoder.hpp"
 #include "frame_output.hpp"
 
 namespace {

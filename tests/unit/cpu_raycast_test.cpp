@@ -1,4 +1,4 @@
-#include "core/cpu_raycast.hpp"
+#include "raycast/cpu_raycast.hpp"
 
 #include <gtest/gtest.h>
 
@@ -8,8 +8,8 @@
 #include <limits>
 #include <set>
 
-#include "core/phantom.hpp"
-#include "core/tensor_solvers.hpp"
+#include "raycast/tensor_solvers.hpp"
+#include "volume/phantom.hpp"
 
 namespace tc {
 namespace {

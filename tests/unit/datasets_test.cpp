@@ -1,4 +1,4 @@
-#include "core/datasets.hpp"
+#include "data/datasets.hpp"
 
 #include <gtest/gtest.h>
 
@@ -10,7 +10,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "core/nifti_io.hpp"
+#include "volume/nifti_io.hpp"
 
 namespace tc {
 namespace {

@@ -1,5 +1,5 @@
 // Tensor fitting on synthetic DWI generated from known tensors.
-#include "core/dti_fit.hpp"
+#include "volume/dti_fit.hpp"
 
 #include <gtest/gtest.h>
 

@@ -1,5 +1,5 @@
-#include "core/encoder.hpp"
-#include "core/image_files.hpp"
+#include "codec/encoder.hpp"
+#include "codec/image_files.hpp"
 
 #include <fmt/format.h>
 #include <gtest/gtest.h>
@@ -8,7 +8,7 @@
 #include <cstdlib>
 #include <thread>
 
-#include "core/png_writer.hpp"
+#include "codec/png_writer.hpp"
 
 namespace tc {
 namespace {

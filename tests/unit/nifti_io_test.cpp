@@ -1,4 +1,4 @@
-#include "core/nifti_io.hpp"
+#include "volume/nifti_io.hpp"
 
 #include <fmt/format.h>
 #include <gtest/gtest.h>

@@ -1,4 +1,4 @@
-#include "core/volume_file.hpp"
+#include "volume/volume_file.hpp"
 
 #include <gtest/gtest.h>
 

@@ -1,11 +1,11 @@
-#include "core/occupancy.hpp"
+#include "raycast/occupancy.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <random>
 
-#include "core/cpu_raycast.hpp"
+#include "raycast/cpu_raycast.hpp"
 
 namespace tc {
 namespace {

@@ -1,12 +1,12 @@
 // Invariants of the synthetic phantom: symmetry, ground truth, isotropic regions, the MRI.
-#include "core/phantom.hpp"
+#include "volume/phantom.hpp"
 
 #include <gtest/gtest.h>
 
 #include <map>
 
-#include "core/tensor_math.hpp"
-#include "core/tensor_solvers.hpp"
+#include "raycast/tensor_math.hpp"
+#include "raycast/tensor_solvers.hpp"
 
 namespace tc {
 namespace {

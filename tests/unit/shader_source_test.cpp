@@ -1,5 +1,5 @@
 // Shader assembly without a GPU: include resolution, variant defines, line mapping.
-#include "core/shader_source.hpp"
+#include "raycast/shader_source.hpp"
 
 #include <gtest/gtest.h>
 

@@ -1,6 +1,6 @@
 // The closed-form solver and FA on known tensors (the numerics issue adds the extreme cases).
-#include "core/tensor_math.hpp"
-#include "core/tensor_solvers.hpp"
+#include "raycast/tensor_math.hpp"
+#include "raycast/tensor_solvers.hpp"
 
 #include <gtest/gtest.h>
 

@@ -1,7 +1,7 @@
 // From files to world tensors: NIfTI data types and scaling, transform precedence, the tensor
 // frames (checked against hand-derived matrices), every tensor layout against one known field,
 // DWI fitted on load, masks, and the refusals (each naming the file and saying why).
-#include "core/volume_loader.hpp"
+#include "volume/volume_loader.hpp"
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
@@ -25,7 +25,7 @@
 
 #include <glm/matrix.hpp>
 
-#include "core/nifti_io.hpp"
+#include "volume/nifti_io.hpp"
 
 namespace tc {
 namespace {

@@ -3,7 +3,7 @@
 // (RFC 7396) of it; the server keeps the JSON document and a validated, typed copy.
 //
 // The rendering semantics below are the contract between the GPU ray caster
-// (shaders/raycast.frag) and the CPU reference renderer (core/cpu_raycast.cpp); protocol/
+// (shaders/raycast.frag) and the CPU reference renderer (raycast/cpu_raycast.cpp); protocol/
 // RENDERING.md spells them out for client authors. In short, per ray sample at world point p:
 //
 //   DTI layer (tensor grid, where p is inside it): the tensor is interpolated trilinearly as six
