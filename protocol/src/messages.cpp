@@ -67,6 +67,12 @@ std::expected<std::optional<std::uint64_t>, ProtocolError> seq_field(const json&
     return seq;
 }
 
+/// A member's name as an error echoes it: at most kMaxEchoedNameBytes, and the empty name as
+/// `""` (an empty field would name nothing).
+std::string echoed_name(const std::string& key) {
+    return key.empty() ? std::string("\"\"") : truncate_utf8(key, kMaxEchoedNameBytes);
+}
+
 /// Unknown members are errors naming the member: they are usually typos.
 std::expected<void, ProtocolError> known_members(const json& j, std::string_view type,
                                                  std::initializer_list<std::string_view> known) {
@@ -77,10 +83,11 @@ std::expected<void, ProtocolError> known_members(const json& j, std::string_view
         std::string list;
         for (auto k : known)
             list += fmt::format("{}{}", list.empty() ? "" : ", ", k);
-        return fail(ErrorCode::bad_field,
-                    fmt::format("{}: unknown field \"{}\" (known: {})", type,
-                                truncate_utf8(key, kMaxEchoedNameBytes), list),
-                    optional_seq(j), truncate_utf8(key, kMaxEchoedNameBytes));
+        return fail(
+            ErrorCode::bad_field,
+            fmt::format("{}: unknown field {} (known: {})", type,
+                        key.empty() ? echoed_name(key) : "\"" + echoed_name(key) + "\"", list),
+            optional_seq(j), echoed_name(key));
     }
     return {};
 }

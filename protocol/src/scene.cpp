@@ -44,7 +44,9 @@ Result only_fields(const json& obj, const std::string& path,
             known = known || key == name;
         }
         if (!known) {
-            const std::string name = truncate_utf8(key, kMaxEchoedNameBytes);
+            // The empty name as `""`: an empty field would name nothing (finding 5).
+            const std::string name =
+                key.empty() ? std::string("\"\"") : truncate_utf8(key, kMaxEchoedNameBytes);
             return fail(path.empty() ? name : path + "." + name, "unknown field");
         }
     }

@@ -131,6 +131,18 @@ TEST(Messages, UnknownMembersAreErrorsNamingThem) {
         EXPECT_NE(e.message.find(field), std::string::npos) << e.message;
     }
     EXPECT_EQ(parse_error(R"({"type":"render","seq":3,"x":1})").seq, 3u);
+    // The empty name is named too (finding 5 of docs/fuzzing.md: the field was empty, so the
+    // reply named nothing), as `""`, in the message and in the field; likewise in a scene patch.
+    const auto empty = parse_error(R"({"type":"update","seq":2,"scene":{},"":{}})");
+    EXPECT_EQ(empty.field, R"("")");
+    EXPECT_NE(empty.message.find(R"(unknown field "" (known)"), std::string::npos) << empty.message;
+    auto patched = apply_scene_patch(default_scene_json(), nlohmann::json::parse(R"({"":{}})"));
+    ASSERT_FALSE(patched);
+    EXPECT_EQ(patched.error().field, R"("")");
+    auto nested =
+        apply_scene_patch(default_scene_json(), nlohmann::json::parse(R"({"camera":{"":1}})"));
+    ASSERT_FALSE(nested);
+    EXPECT_EQ(nested.error().field, R"(camera."")");
 }
 
 TEST(Messages, FatalErrorsAndCloseCodes) {
