@@ -89,20 +89,11 @@ class Driver final : public DriveControl {
                 scene_.set_lossless(!scene_.lossless());
                 stream_changed_ = true;
                 break;
-            case Action::orbit_left:
-            case Action::orbit_right:
-            case Action::orbit_up:
-            case Action::orbit_down:
-            case Action::pan_left:
-            case Action::pan_right:
-            case Action::pan_up:
-            case Action::pan_down:
-            case Action::zoom_in:
-            case Action::zoom_out:
-            case Action::reset_view:
-                apply_camera(scene_.moved(a));
-                break;
             default: {
+                if (is_camera_action(a)) {
+                    apply_camera(scene_.moved(a));
+                    break;
+                }
                 auto patch = scene_.apply(a);
                 if (!patch.is_null())
                     view_.change(patch);
