@@ -1078,8 +1078,8 @@ std::expected<Image, std::string> Renderer::render(
     glDisable(GL_BLEND);
     // A pass's textures, framebuffer and the uniforms that go with them (none for p = 0: the
     // bindings alone, for the compile thread's copy of the draw state).
-    const auto bind_pass = [&](std::size_t k, GLuint p) {
-        auto loc = [&u = uniforms_of(p)](RaycastUniform which) { return u[which]; };
+    const auto bind_pass = [&](std::size_t k, GLuint p, const RaycastUniforms& u) {
+        auto loc = [&u](RaycastUniform which) { return u[which]; };
         if (tensors) {
             glBindTextureUnit(unit::tensor_a, tensors->a.name());
             glBindTextureUnit(unit::tensor_b, tensors->b.name());
@@ -1146,7 +1146,7 @@ std::expected<Image, std::string> Renderer::render(
         for (std::size_t k = 0; k < passes.size(); ++k) {
             if (programs[k] != 0)
                 continue;
-            bind_pass(k, 0);
+            bind_pass(k, 0, uniforms_of(0));
             const bool queued = submit_pass_warms(k);
             const auto since = deferred_since_.try_emplace(passes[k].key(), now).first->second;
             if (queued && now - since < kMaxDeferral) {
@@ -1175,7 +1175,8 @@ std::expected<Image, std::string> Renderer::render(
     glBindVertexArray(empty_vao_.name());
     for (std::size_t k = 0; k < passes.size(); ++k) {
         const GLuint p = programs[k];
-        auto loc = [&u = uniforms_of(p)](RaycastUniform which) { return u[which]; };
+        const RaycastUniforms& uniforms = uniforms_of(p);  // looked up once per pass
+        auto loc = [&uniforms](RaycastUniform which) { return uniforms[which]; };
         glUseProgram(p);
         glProgramUniformMatrix4fv(p, loc(RaycastUniform::inv_view_proj), 1, GL_FALSE,
                                   glm::value_ptr(inv_vp));
@@ -1238,7 +1239,7 @@ std::expected<Image, std::string> Renderer::render(
         glProgramUniform3f(p, loc(RaycastUniform::light_dir), light.x, light.y, light.z);
         glProgramUniform1i(p, loc(RaycastUniform::headlight), sh.headlight ? 1 : 0);
         glProgramUniform1f(p, loc(RaycastUniform::importance_strength), s.importance_strength);
-        bind_pass(k, p);
+        bind_pass(k, p, uniforms);
         if (!to_warm[k].empty())
             submit_pass_warms(k);
         draw_pass(drawn[k]);

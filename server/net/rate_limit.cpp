@@ -85,15 +85,12 @@ MessageGate::MessageGate(double rate_per_second, double burst, Clock::duration f
 MessageGate::Verdict MessageGate::admit(Clock::time_point now) {
     if (bucket_.try_take(now))
         return Verdict::admit;
-    if (!over_ || now - last_drop_ > episode_gap_) {
-        over_ = true;
+    if (!over_since_ || now - last_drop_ > episode_gap_)
         over_since_ = now;
-    }
     last_drop_ = now;
-    if (now - over_since_ >= flood_after_)
+    if (now - *over_since_ >= flood_after_)
         return Verdict::flood;
-    if (!told_ || now - last_told_ >= tell_every_) {
-        told_ = true;
+    if (!last_told_ || now - *last_told_ >= tell_every_) {
         last_told_ = now;
         return Verdict::drop_and_tell;
     }

@@ -6,6 +6,7 @@
 // lock).
 
 #include <chrono>
+#include <optional>
 
 namespace tc {
 
@@ -63,10 +64,9 @@ class MessageGate {
   private:
     TokenBucket bucket_;
     Clock::duration flood_after_, tell_every_, episode_gap_;
-    bool over_ = false;  // in an episode of dropping
-    Clock::time_point over_since_{}, last_drop_{};
-    bool told_ = false;
-    Clock::time_point last_told_{};
+    std::optional<Clock::time_point> over_since_;  // the episode of dropping, if in one
+    Clock::time_point last_drop_{};
+    std::optional<Clock::time_point> last_told_;
 };
 
 }  // namespace tc

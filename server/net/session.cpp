@@ -16,7 +16,6 @@
 #include <boost/asio/strand.hpp>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
-#include <boost/beast/websocket.hpp>
 
 #include "core/log.hpp"
 #include "net/auth.hpp"
@@ -39,10 +38,7 @@ namespace tc {
 
 namespace beast = boost::beast;
 namespace http = beast::http;
-namespace websocket = beast::websocket;
 namespace asio = boost::asio;
-namespace ssl = asio::ssl;
-using tcp = asio::ip::tcp;
 using nlohmann::json;
 using Clock = std::chrono::steady_clock;
 
@@ -619,7 +615,8 @@ class Session : public Connection,
                  {}});
             return;
         }
-        RenderService::Snapshot state = review_.shared_state().value_or(snapshot());
+        auto shared_state = review_.shared_state();
+        RenderService::Snapshot state = shared_state ? std::move(*shared_state) : snapshot();
         if (state.dataset) {
             if (auto e =
                     cost_error(*state.dataset, state.scene, spec.preset, r.seq, "this frame")) {
