@@ -222,8 +222,6 @@ class Session : public Connection,
     }
 
     void stalled(std::uint64_t frame) override {
-        log_warn("{}: frame {} unacknowledged for {} s; closing (not_reading)", peer_, frame,
-                 config_.stall_timeout.count() / 1000.0);
         fatal({protocol::ErrorCode::not_reading,
                fmt::format("frame {} was not acknowledged within {} s: send ack "
                            "{{\"type\":\"ack\",\"frame\":N}} for the frames you have read",
@@ -386,8 +384,6 @@ class Session : public Connection,
                 if (h.token)
                     who = config_.tokens->authenticate(*h.token);
                 if (!who) {
-                    log_warn("{}: hello with {} token; closing (4001)", peer_,
-                             h.token ? "an unknown" : "no");
                     fatal({protocol::ErrorCode::unauthorized,
                            h.token ? "the token is not valid"
                                    : "this server needs a token: send hello.token",
@@ -837,6 +833,7 @@ class Session : public Connection,
         if (!transport_.open())
             return;
         review_.vanish();  // at once, not after the close handshake
+        log_warn("{}: closing ({}): {}", peer_, protocol::to_string(e.code), e.message);
         send_error(e);
         close_after_flush(protocol::close_code_for(e.code),
                           std::string(protocol::to_string(e.code)));

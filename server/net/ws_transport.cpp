@@ -170,7 +170,7 @@ void WsTransport::on_write(beast::error_code ec, std::size_t bytes) {
         // Failed, or the connection was closed (a cut, a read error) while the write was in
         // flight: nothing more is written, and what is queued is released.
         if (ec)
-            log_debug("{}: write: {}", settings_.peer, ec.message());
+            log_info("{}: write failed ({}); connection closed", settings_.peer, ec.message());
         outbox_.drop_unsent();
         mark_closed(Closed::write_failed);
         return;

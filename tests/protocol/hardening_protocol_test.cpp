@@ -22,14 +22,18 @@ namespace beast = boost::beast;
 namespace websocket = beast::websocket;
 using tcp = asio::ip::tcp;
 
-/// A WebSocket client that reads only when told to, with a small receive buffer so that what the
-/// server sends piles up in the server quickly. Every operation has a timeout.
+/// A WebSocket client that reads only when told to. Every operation has a timeout. Its receive
+/// buffer is the kernel's default unless given: a tiny one (a few KiB, once used here to make
+/// the replies pile up sooner) stalls a loopback connection for seconds, since Linux drops
+/// the 64 KiB loopback segments that cannot fit and both ends back off into retransmission
+/// timeouts (seen under load: cwnd 1, RTO 3.6 s), so that a flood never reaches the server.
 class RawClient {
   public:
-    explicit RawClient(std::uint16_t port, int receive_buffer = 4096) {
+    explicit RawClient(std::uint16_t port, std::optional<int> receive_buffer = std::nullopt) {
         auto& s = ws_.next_layer();
         s.open(tcp::v4());
-        s.set_option(asio::socket_base::receive_buffer_size(receive_buffer));
+        if (receive_buffer)
+            s.set_option(asio::socket_base::receive_buffer_size(*receive_buffer));
         s.connect(tcp::endpoint(asio::ip::make_address("127.0.0.1"), port));
         ws_.handshake("127.0.0.1", "/v1");
         ws_.text(true);
@@ -129,30 +133,50 @@ class Hardening : public LoopbackProtocol {
     static double not_reading_closes(std::uint16_t port) {
         return metric(port, "tensorcast_errors_total{code=\"not_reading\"} ");
     }
+    /// The metrics lines of the errors sent that are not zero (what a failed expectation shows).
+    static std::string errors_sent(std::uint16_t port) {
+        const auto [status, body] = http_get(port, "/metrics");
+        std::string out;
+        for (std::size_t at = 0; at < body.size();) {
+            const std::size_t end = std::min(body.find('\n', at), body.size());
+            const std::string line = body.substr(at, end - at);
+            if (line.starts_with("tensorcast_errors_total{") && !line.ends_with(" 0"))
+                out += line + "\n";
+            at = end + 1;
+        }
+        return out.empty() ? "no errors sent\n" : out;
+    }
     /// Sends `message(i)` without reading until the server cuts the connection or `max`
-    /// messages have gone; returns how many were sent.
+    /// messages have gone; returns how many were sent. A send that waits 5 s means that the
+    /// server stopped reading without closing the connection: a failure.
     template <class Message>
     static int flood(RawClient& c, int max, Message message) {
         int i = 0;
         for (; i < max; ++i) {
-            if (c.send(message(i), 5s))
+            const auto ec = c.send(message(i), 5s);
+            if (ec) {
+                EXPECT_NE(ec, asio::error::timed_out)
+                    << "message " << i << " waited 5 s: the server neither read nor cut";
                 break;
+            }
         }
         return i;
     }
 };
 
 TEST_F(Hardening, AnUpdateFloodWithoutReadingClosesOnlyThatClient) {
-    // Issue 15's sequence: hello, then 2,000+ updates whose seq starts at 0 (each answered with
-    // stale_seq) without reading a reply.
+    // Issue 15's sequence: hello, then 2,000+ updates (each answered with an error: the first is
+    // stale_seq, the rest bad_field, a camera without an eye) without reading a reply.
     auto& s = server(flood_config());
     const std::size_t before = s.server.connections();
+    int sent = 0;
     {
         RawClient c(s.port);
         ASSERT_FALSE(c.send(json{{"type", "hello"}, {"protocol", 1}}));
-        // Until the server cuts it: first the kernel's socket buffers take the replies, then
-        // they pile up in the server's queue (over 64 for a second, or over 1 MiB: cut).
-        const int sent = flood(c, 400000, [](int i) {
+        // Until the server cuts it: first the kernel's socket buffers take the replies (a few
+        // MiB on loopback), then they pile up in the server's queue (over 64 for a second, or
+        // over 1 MiB: cut).
+        sent = flood(c, 400000, [](int i) {
             return json{{"type", "update"}, {"seq", i}, {"scene", {{"camera", {{"fov_deg", 30}}}}}};
         });
         EXPECT_GE(sent, 64);
@@ -160,7 +184,9 @@ TEST_F(Hardening, AnUpdateFloodWithoutReadingClosesOnlyThatClient) {
         // The server cut it (a close frame would wait behind the unread queue).
         EXPECT_EQ(c.drain_until_closed(), 0);
     }
-    EXPECT_GE(not_reading_closes(s.port), 1.0) << "the flood did not reach the queue's limit";
+    EXPECT_GE(not_reading_closes(s.port), 1.0)
+        << "the flood did not reach the queue's limit; sent " << sent << ", errors:\n"
+        << errors_sent(s.port);
     another_client_renders(s);
     clients_.clear();
     connections_return_to(s, before);
