@@ -137,24 +137,33 @@ std::expected<std::optional<std::string>, Failure> read_token(const ConnectOptio
     return std::optional<std::string>{};
 }
 
-std::string describe_error(const json& j) {
-    auto e = protocol::error_from_json(j);
-    if (!e)
-        return j.dump();
-    std::string s = fmt::format("{}: {}", protocol::to_string(e->code), e->message);
-    if (!e->field.empty())
-        s += fmt::format(" (field {})", e->field);
+std::string describe_error(const protocol::ProtocolError& e) {
+    std::string s = fmt::format("{}: {}", protocol::to_string(e.code), e.message);
+    if (!e.field.empty())
+        s += fmt::format(" (field {})", e.field);
     return s;
 }
 
-Failure server_failure(const json& error) {
-    if (error.value("code", "") == "unauthorized") {
+std::string describe_error(const json& j) {
+    auto e = protocol::error_from_json(j);
+    return e ? describe_error(*e) : j.dump();
+}
+
+Failure server_failure(const protocol::ProtocolError& error) {
+    if (error.code == protocol::ErrorCode::unauthorized) {
         return {kExitConnect,
                 "the server refused the token: " + describe_error(error) +
                     "\n  Give a valid token in TENSORCAST_TOKEN or with --token-file FILE (an "
                     "admin makes one with 'tensorcast-server token NAME ROLE')."};
     }
     return {kExitServerError, "the server answered: " + describe_error(error)};
+}
+
+Failure server_failure(const json& error) {
+    auto e = protocol::error_from_json(error);
+    if (!e)
+        return {kExitServerError, "the server answered: " + error.dump()};
+    return server_failure(*e);
 }
 
 namespace {
@@ -222,17 +231,16 @@ std::expected<std::unique_ptr<Connection>, Failure> Connection::open(const Conne
         if (!j) {
             return std::unexpected(Failure{kExitProtocol, "waiting for the welcome: " + j.error()});
         }
-        const std::string type = j->value("type", "");
-        if (type == "error")
-            return std::unexpected(server_failure(*j));
-        if (type != "welcome")
-            continue;
-        auto w = protocol::welcome_from_json(*j);
-        if (!w)
-            return std::unexpected(Failure{kExitProtocol, "bad welcome: " + w.error()});
-        c->welcome_ = *w;
-        c->welcome_json_ = *j;
-        return c;
+        auto m = protocol::parse_server_message(*j);
+        if (!m)
+            return std::unexpected(Failure{kExitProtocol, "waiting for the welcome: " + m.error()});
+        if (auto* e = std::get_if<protocol::ProtocolError>(&*m))
+            return std::unexpected(server_failure(*e));
+        if (auto* w = std::get_if<protocol::Welcome>(&*m)) {
+            c->welcome_ = std::move(*w);
+            c->welcome_json_ = std::move(*j);
+            return c;
+        }
     }
 }
 
@@ -241,6 +249,26 @@ json Connection::hello_json() const {
     hello.client = "tensorcast-cli/" TENSORCAST_VERSION " " + command_;
     hello.token = token_;
     return protocol::to_json(hello);
+}
+
+std::expected<void, Failure> Connection::send(const protocol::ClientMessage& message) {
+    return send(protocol::to_json(message));
+}
+
+std::expected<protocol::ServerMessage, Failure> Connection::next_message(std::string_view what) {
+    for (;;) {
+        auto m = ws_->read(timeout_);
+        if (!m)
+            return std::unexpected(
+                Failure{kExitProtocol, fmt::format("waiting for {}: {}", what, m.error())});
+        if (m->binary)
+            continue;
+        auto decoded = decode_control(*m);
+        if (!decoded)
+            decoded.error().message =
+                fmt::format("waiting for {}: {}", what, decoded.error().message);
+        return decoded;
+    }
 }
 
 std::expected<void, Failure> Connection::send(const json& message) {
@@ -261,30 +289,28 @@ std::expected<json, Failure> Connection::load_reply(const std::string& dataset,
             return std::unexpected(Failure{kExitProtocol, "waiting for the load: " + m.error()});
         if (m->binary)
             continue;  // a frame of the previous dataset
-        auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
-        if (j.is_discarded() || !j.is_object())
-            return std::unexpected(Failure{kExitProtocol, "the server sent invalid JSON"});
-        const std::string type = j.value("type", "");
-        if (type == "progress") {
-            if (auto p = protocol::progress_from_json(j)) {
-                const int pct = static_cast<int>(p->fraction * 100.0 + 0.5);
-                if (tty) {
-                    std::cerr << fmt::format("\rloading {}: {} {:3d}%", p->dataset, p->stage, pct)
-                              << std::flush;
-                } else if (p->stage != last_stage) {
-                    std::cerr << fmt::format("loading {}: {}\n", p->dataset, p->stage);
-                }
-                last_stage = p->stage;
+        auto decoded = decode_control(*m);
+        if (!decoded)
+            return std::unexpected(decoded.error());
+        if (const auto* p = std::get_if<protocol::Progress>(&*decoded)) {
+            const int pct = static_cast<int>(p->fraction * 100.0 + 0.5);
+            if (tty) {
+                std::cerr << fmt::format("\rloading {}: {} {:3d}%", p->dataset, p->stage, pct)
+                          << std::flush;
+            } else if (p->stage != last_stage) {
+                std::cerr << fmt::format("loading {}: {}\n", p->dataset, p->stage);
             }
+            last_stage = p->stage;
             continue;
         }
-        if (type != "loaded" && type != "error")
+        const auto* e = std::get_if<protocol::ProtocolError>(&*decoded);
+        if (!e && !std::holds_alternative<protocol::Loaded>(*decoded))
             continue;
-        if (type == "error" && j.contains("seq") && seq && j["seq"] != *seq)
+        if (e && e->seq && seq && *e->seq != *seq)
             continue;  // the answer to something else
         if (tty && !last_stage.empty())
             std::cerr << "\n";
-        return j;
+        return json::parse(m->data.begin(), m->data.end());
     }
 }
 
@@ -293,11 +319,9 @@ std::expected<protocol::Loaded, Failure> Connection::load(const std::string& dat
     auto j = load_reply(dataset, seq);
     if (!j)
         return std::unexpected(j.error());
-    if ((*j)["type"] == "error")
-        return std::unexpected(server_failure(*j));
     auto loaded = protocol::loaded_from_json(*j);
     if (!loaded)
-        return std::unexpected(Failure{kExitProtocol, "bad loaded reply: " + loaded.error()});
+        return std::unexpected(server_failure(*j));
     for (const auto& w : loaded->warnings)
         std::cerr << "tensorcast " << command_ << ": warning: " << w << "\n";
     return *loaded;
@@ -336,6 +360,16 @@ std::expected<protocol::DecodedFrame, Failure> decode(const client::Message& m) 
     if (!f)
         return std::unexpected(Failure{kExitProtocol, "bad frame: " + f.error()});
     return *f;
+}
+
+std::expected<protocol::ServerMessage, Failure> decode_control(const client::Message& m) {
+    auto j = json::parse(m.data.begin(), m.data.end(), nullptr, false);
+    auto decoded = protocol::parse_server_message(j);
+    if (!decoded)
+        return std::unexpected(
+            Failure{kExitProtocol,
+                    "the server sent a message this client cannot read: " + decoded.error()});
+    return std::move(*decoded);
 }
 
 std::string describe_quality(const protocol::FrameHeader& h) {

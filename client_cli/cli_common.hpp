@@ -17,6 +17,7 @@
 
 #include "tensorcast/protocol/frame.hpp"
 #include "tensorcast/protocol/messages.hpp"
+#include "tensorcast/protocol/server_messages.hpp"
 #include "ws_client.hpp"
 
 namespace tc::cli {
@@ -95,8 +96,10 @@ void add_frame_save_options(boost::program_options::options_description& opts, s
 std::expected<std::optional<std::string>, Failure> read_token(const ConnectOptions& o);
 
 /// "code: message (field F)" of an error reply.
+std::string describe_error(const protocol::ProtocolError& error);
 std::string describe_error(const nlohmann::json& error);
 /// The failure an error reply means: exit 3 for unauthorized (with what to do), else 4.
+Failure server_failure(const protocol::ProtocolError& error);
 Failure server_failure(const nlohmann::json& error);
 
 /// One connection that has said hello.
@@ -132,7 +135,13 @@ class Connection {
     /// error reply.
     std::expected<nlohmann::json, Failure> load_reply(const std::string& dataset,
                                                       std::optional<std::uint64_t> seq);
+    std::expected<void, Failure> send(const protocol::ClientMessage& message);
+    /// A message as JSON (one the protocol's structs cannot say, such as a test's bad input).
     std::expected<void, Failure> send(const nlohmann::json& message);
+    /// The next control message, decoded (frames that come first are skipped); a lost
+    /// connection, no message within the timeout or a malformed one is the failure, told as
+    /// "waiting for `what`: ...".
+    std::expected<protocol::ServerMessage, Failure> next_message(std::string_view what);
     /// The hello message this connection sent (a second one is a barrier: see script).
     nlohmann::json hello_json() const;
 
@@ -153,6 +162,9 @@ std::optional<std::pair<int, int>> parse_size(const std::string& s);
 
 /// Decodes a binary message as a frame; a Failure (kExitProtocol) when it is not one.
 std::expected<protocol::DecodedFrame, Failure> decode(const client::Message& m);
+/// Decodes a text message as a server control message; a Failure (kExitProtocol) when it is
+/// not one (a type this client does not know is std::monostate: skip it).
+std::expected<protocol::ServerMessage, Failure> decode_control(const client::Message& m);
 
 /// "interactive lossy JPEG 4:2:0" and the like.
 std::string describe_quality(const protocol::FrameHeader& h);

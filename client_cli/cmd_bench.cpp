@@ -51,16 +51,18 @@ std::expected<void, Failure> pump(Connection& c, std::chrono::milliseconds wait,
             if (!f)
                 return std::unexpected(f.error());
             if (f->header.streamed) {
-                if (auto ok = c.send({{"type", "ack"}, {"frame", f->header.frame_number}}); !ok)
+                if (auto ok = c.send(protocol::Ack{f->header.frame_number}); !ok)
                     return std::unexpected(ok.error());
             }
             on_frame(FrameRecord{at, f->header});
             deadline = at;  // drain what is already there, then return
             continue;
         }
-        auto j = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
-        if (!j.is_discarded() && j.value("type", "") == "error")
-            return std::unexpected(server_failure(j));
+        auto message = decode_control(**m);
+        if (!message)
+            return std::unexpected(message.error());
+        if (const auto* e = std::get_if<protocol::ProtocolError>(&*message))
+            return std::unexpected(server_failure(*e));
         deadline = at;
     }
 }
@@ -138,9 +140,9 @@ int bench_main(int argc, char** argv) {
     json first = scene->patch;
     first["camera"] = protocol::camera_to_json(home);
     std::uint64_t seq = 2;
-    if (auto ok = cn.send({{"type", "update"}, {"seq", seq}, {"scene", first}}); !ok)
+    if (auto ok = cn.send(protocol::Update{seq, first}); !ok)
         return report(kCmd, ok.error());
-    if (auto ok = cn.send({{"type", "stream"}, {"enabled", true}}); !ok)
+    if (auto ok = cn.send(protocol::Stream{.enabled = true}); !ok)
         return report(kCmd, ok.error());
     // Warm up: the first frame of the starting view (shaders compiled, textures resident).
     {
@@ -194,11 +196,8 @@ int bench_main(int argc, char** argv) {
         const double angle = 360.0 * turns * i / steps;
         ++seq;
         tracker.sent(seq, Clock::now());  // before the send: the server may read it at once
-        if (auto ok =
-                cn.send({{"type", "update"},
-                         {"seq", seq},
-                         {"scene", {{"camera", protocol::camera_to_json(orbit(home, angle, 0))}}}});
-            !ok)
+        const json step{{"camera", protocol::camera_to_json(orbit(home, angle, 0))}};
+        if (auto ok = cn.send(protocol::Update{seq, step}); !ok)
             return report(kCmd, ok.error());
     }
     const auto deadline = Clock::now() + cn.timeout();
@@ -206,7 +205,7 @@ int bench_main(int argc, char** argv) {
         if (auto ok = pump(cn, std::chrono::milliseconds(20), on_frame); !ok)
             return report(kCmd, ok.error());
     }
-    (void)cn.send({{"type", "stream"}, {"enabled", false}});
+    (void)cn.send(protocol::Stream{.enabled = false});
     cn.ws().close();
 
     const double duration =

@@ -110,7 +110,7 @@ class Driver final : public DriveControl {
     // ---- review sessions (--share) ----
     /// The session is created: from now on the frames are its shared frames. The first update
     /// is part of the session's scene, whose frames show state seq 0 until the next one.
-    void start_session(const json& session) {
+    void start_session(const protocol::SessionDescription& session) {
         session_.emplace(session);
         view_.reset_latency();
         if (scene_.lossless())
@@ -118,7 +118,7 @@ class Driver final : public DriveControl {
     }
     const std::optional<SessionState>& session() const { return session_; }
     /// A session message: told (one line), and the camera followed while others drive.
-    void session_message(const json& m) {
+    void session_message(const protocol::ServerMessage& m) {
         if (!session_)
             return;
         const std::string line = session_->apply(m);
@@ -135,7 +135,7 @@ class Driver final : public DriveControl {
     /// A SpaceMouse button asked for a snapshot: a lossless render of the view, saved.
     void request_snapshot() {
         snapshot_seq_ = ++ctl_seq_;
-        view_.queue({{"type", "render"}, {"level", "lossless"}, {"seq", snapshot_seq_}});
+        view_.queue(protocol::Render{.seq = snapshot_seq_, .level = protocol::Level::lossless});
     }
 
     // ---- the loop's side ----
@@ -159,10 +159,10 @@ class Driver final : public DriveControl {
         if (stream_changed_) {
             stream_changed_ = false;
             // In a session the stream is the session's: lossless is a view setting.
-            view_.queue(
-                session_
-                    ? json{{"type", "view"}, {"lossless", scene_.lossless()}}
-                    : json{{"type", "stream"}, {"enabled", true}, {"lossless", scene_.lossless()}});
+            if (session_)
+                view_.queue(protocol::View{.lossless = scene_.lossless()});
+            else
+                view_.queue(protocol::Stream{.enabled = true, .lossless = scene_.lossless()});
         }
         // Above every seq the session has shown, so that frames of another driver's updates
         // (before the floor came back) never count as showing ours.
@@ -263,7 +263,7 @@ class Driver final : public DriveControl {
         if (a == Action::save_bookmark) {
             const std::string base = session_->name().empty() ? "bookmark" : session_->name();
             const std::string name = fmt::format("{} {}", base, ++bookmarks_);
-            view_.queue({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
+            view_.queue(protocol::BookmarkSave{++ctl_seq_, name});
             log(fmt::format("action save_bookmark: \"{}\"", name), true);
         } else if (a == Action::grant_floor) {
             auto to = session_->oldest_requester();
@@ -271,17 +271,14 @@ class Driver final : public DriveControl {
                 log("action grant_floor: nobody has asked for the floor", true);
                 return true;
             }
-            view_.queue({{"type", "floor"},
-                         {"action", "grant"},
-                         {"participant", *to},
-                         {"seq", ++ctl_seq_}});
+            view_.queue(protocol::FloorRequest{++ctl_seq_, protocol::FloorAction::grant, *to});
             log(fmt::format("action grant_floor: to {}", session_->who(*to)), true);
         } else {
             if (session_->driving()) {
                 log("action take_floor: you hold the floor already", true);
                 return true;
             }
-            view_.queue({{"type", "floor"}, {"action", "take"}, {"seq", ++ctl_seq_}});
+            view_.queue(protocol::FloorRequest{++ctl_seq_, protocol::FloorAction::take, {}});
             log("action take_floor", true);
         }
         return true;
@@ -513,36 +510,33 @@ int drive_main(int argc, char** argv) {
     json first = scene->patch;
     if (opt.share && !first.contains("camera"))  // joiners see (and may orbit) the same camera
         first["camera"] = protocol::camera_to_json(home);
-    if (auto ok = cn.send({{"type", "update"}, {"seq", 2}, {"scene", first}}); !ok)
+    if (auto ok = cn.send(protocol::Update{2, first}); !ok)
         return report(kCmd, ok.error());
     if (opt.share) {
         // The session starts from this connection's view; its frames replace the stream.
-        json create{{"type", "session_create"}, {"dataset", scene_flags.dataset}, {"seq", 3}};
-        if (!opt.session_name.empty())
-            create["name"] = opt.session_name;
+        protocol::SessionCreate create{.seq = 3,
+                                       .dataset = scene_flags.dataset,
+                                       .name = opt.session_name,
+                                       .from_bookmark = std::nullopt};
         if (auto ok = cn.send(create); !ok)
             return report(kCmd, ok.error());
         for (;;) {
-            auto m = cn.ws().read(cn.timeout());
+            auto m = cn.next_message("the session");
             if (!m)
-                return report(kCmd, {kExitProtocol, "waiting for the session: " + m.error()});
-            if (m->binary)
-                continue;  // no stream yet: nothing to show
-            auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
-            const std::string type = j.is_object() ? j.value("type", "") : "";
-            if (type == "error") {
-                Failure f = server_failure(j);
-                if (j.value("code", "") == "forbidden")
+                return report(kCmd, m.error());
+            if (const auto* e = std::get_if<protocol::ProtocolError>(&*m)) {
+                Failure f = server_failure(*e);
+                if (e->code == protocol::ErrorCode::forbidden)
                     f.message += fmt::format(
                         "\n  Creating a review session needs a presenter or admin token (you "
                         "are {}, {}); without --share drive works with any token.",
                         cn.welcome().user, cn.welcome().role);
                 return report(kCmd, f);
             }
-            if (type != "session")
-                continue;
-            driver.start_session(j);
-            break;
+            if (const auto* session = std::get_if<protocol::SessionDescription>(&*m)) {
+                driver.start_session(*session);
+                break;
+            }
         }
         const std::string id = driver.session()->id();
         std::cout << "session " << id << "\n" << std::flush;
@@ -550,8 +544,7 @@ int drive_main(int argc, char** argv) {
             "tensorcast drive: review session {} created; others follow with\n"
             "  tensorcast join --session {} --server {}\n",
             id, id, conn.server);
-    } else if (auto ok =
-                   cn.send({{"type", "stream"}, {"enabled", true}, {"lossless", opt.lossless}});
+    } else if (auto ok = cn.send(protocol::Stream{.enabled = true, .lossless = opt.lossless});
                !ok) {
         return report(kCmd, ok.error());
     }
@@ -612,13 +605,13 @@ int drive_main(int argc, char** argv) {
             return std::unexpected(ok.error());
         return Next::go_on;
     };
-    loop.on_message = [&](const json& j, const std::string& type) {
-        if (type == "error")
-            std::cerr << "\ntensorcast drive: the server answered: " << describe_error(j) << "\n";
-        else if (type == "shutdown")
+    loop.on_message = [&](const protocol::ServerMessage& m) {
+        if (const auto* e = std::get_if<protocol::ProtocolError>(&m))
+            std::cerr << "\ntensorcast drive: the server answered: " << describe_error(*e) << "\n";
+        else if (std::holds_alternative<protocol::Shutdown>(m))
             std::cerr << "\ntensorcast drive: the server is shutting down\n";
         else
-            driver.session_message(j);
+            driver.session_message(m);
         return Next::go_on;
     };
     loop.on_failure = [&](const DrainFailure& f) { return report(kCmd, f.failure); };
@@ -627,9 +620,9 @@ int drive_main(int argc, char** argv) {
     raw.reset();  // the terminal back as it was
     window.reset();
     if (driver.session())
-        (void)cn.send({{"type", "session_leave"}});
+        (void)cn.send(protocol::SessionLeave{});
     else
-        (void)cn.send({{"type", "stream"}, {"enabled", false}});
+        (void)cn.send(protocol::Stream{.enabled = false});
     cn.ws().close();
     driver.summary(std::cerr);
     return rc;

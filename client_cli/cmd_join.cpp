@@ -54,7 +54,8 @@ struct JoinOptions {
 
 class Joiner final : public DriveControl {
   public:
-    Joiner(Connection& c, const JoinOptions& o, const json& session, bool log_lines)
+    Joiner(Connection& c, const JoinOptions& o, const protocol::SessionDescription& session,
+           bool log_lines)
         : view_(c, 0, o.max_rate, log_lines), opt_(o), session_(session), detached_(o.detach) {
         if (session_.camera())
             scene_.emplace(*session_.camera(), opt_.steps);
@@ -80,7 +81,7 @@ class Joiner final : public DriveControl {
                 return;
             case Action::toggle_lossless:
                 lossless_ = !lossless_;
-                view_.queue({{"type", "view"}, {"lossless", lossless_}});
+                view_.queue(protocol::View{.lossless = lossless_});
                 log(fmt::format("action toggle_lossless: lossless {}", lossless_ ? "on" : "off"),
                     true);
                 return;
@@ -90,7 +91,8 @@ class Joiner final : public DriveControl {
                 return;
             case Action::grant_floor:
                 if (auto to = session_.oldest_requester(); to && session_.driving()) {
-                    view_.queue({{"type", "floor"}, {"action", "grant"}, {"participant", *to}});
+                    view_.queue(protocol::FloorRequest{.action = protocol::FloorAction::grant,
+                                                       .participant = *to});
                     log(fmt::format("action grant_floor: to {}", session_.who(*to)), true);
                 } else {
                     log("action grant_floor: you do not hold the floor, or nobody asked for it",
@@ -98,7 +100,7 @@ class Joiner final : public DriveControl {
                 }
                 return;
             case Action::take_floor:
-                view_.queue({{"type", "floor"}, {"action", "take"}});
+                view_.queue(protocol::FloorRequest{.action = protocol::FloorAction::take});
                 log("action take_floor (presenters only)", true);
                 return;
             default:
@@ -135,14 +137,14 @@ class Joiner final : public DriveControl {
     SessionState& session() { return session_; }
 
     void save_bookmark(const std::string& name) {
-        view_.queue({{"type", "bookmark_save"}, {"name", name}, {"seq", ++ctl_seq_}});
+        view_.queue(protocol::BookmarkSave{++ctl_seq_, name});
         log(fmt::format("action save_bookmark: \"{}\"", name), true);
     }
-    void queue(json message) { view_.queue(std::move(message)); }
+    void queue(protocol::ClientMessage message) { view_.queue(std::move(message)); }
 
     /// A session message: told, and the shared camera followed (when not detached and not
     /// driving: then the camera is this participant's).
-    void session_message(const json& m) {
+    void session_message(const protocol::ServerMessage& m) {
         const std::string line = session_.apply(m);
         if (!line.empty())
             log(line, true);
@@ -270,21 +272,21 @@ class Joiner final : public DriveControl {
 };
 
 /// What a refused session_join means, and what to do.
-Failure join_failure(const json& error, const std::string& id, const std::string& server,
-                     const protocol::Welcome& w) {
+Failure join_failure(const protocol::ProtocolError& error, const std::string& id,
+                     const std::string& server, const protocol::Welcome& w) {
     Failure f = server_failure(error);
-    const std::string code = error.value("code", "");
-    if (code == "unknown_session")
+    const auto code = error.code;
+    if (code == protocol::ErrorCode::unknown_session)
         f.message += fmt::format(
             "\n  No review session \"{}\" on {}. Check the id (the presenter's 'tensorcast drive "
             "--share' prints it as 'session ID'); a session closes when everyone has left.",
             id, server);
-    else if (code == "forbidden")
+    else if (code == protocol::ErrorCode::forbidden)
         f.message += fmt::format("\n  Your token ({}, {}) does not allow it; ask for another.",
                                  w.user, w.role);
-    else if (code == "limit_reached")
+    else if (code == protocol::ErrorCode::limit_reached)
         f.message += "\n  The session (or the server) is full; try again later.";
-    else if (code == "in_session")
+    else if (code == protocol::ErrorCode::in_session)
         f.message += "\n  This connection is in a session already.";
     return f;
 }
@@ -382,19 +384,15 @@ int join_or_watch(int argc, char** argv, bool watch) {
     Connection& cn = **c;
     if (auto ok = cn.send(protocol::to_json(protocol::SessionJoin{1, opt.session, *tier})); !ok)
         return report(cmd, ok.error());
-    json session;
+    protocol::SessionDescription session;
     for (;;) {
-        auto m = cn.ws().read(cn.timeout());
+        auto m = cn.next_message("the session");  // frames come after the session message
         if (!m)
-            return report(cmd, {kExitProtocol, "waiting for the session: " + m.error()});
-        if (m->binary)
-            continue;  // frames come after the session message
-        auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
-        const std::string type = j.is_object() ? j.value("type", "") : "";
-        if (type == "error")
-            return report(cmd, join_failure(j, opt.session, conn.server, cn.welcome()));
-        if (type == "session") {
-            session = std::move(j);
+            return report(cmd, m.error());
+        if (const auto* e = std::get_if<protocol::ProtocolError>(&*m))
+            return report(cmd, join_failure(*e, opt.session, conn.server, cn.welcome()));
+        if (auto* s = std::get_if<protocol::SessionDescription>(&*m)) {
+            session = std::move(*s);
             break;
         }
     }
@@ -403,8 +401,8 @@ int join_or_watch(int argc, char** argv, bool watch) {
     const bool tty_in = !watch && ::isatty(STDIN_FILENO) != 0;
     const bool tty_out = ::isatty(STDOUT_FILENO) != 0;
     int width = 512, height = 512;
-    if (session.contains("scene") && session["scene"].is_object()) {
-        const json& vp = session["scene"].value("viewport", json::object());
+    if (session.scene.is_object()) {
+        const json& vp = session.scene.value("viewport", json::object());
         width = vp.value("width", width);
         height = vp.value("height", height);
     }
@@ -430,17 +428,16 @@ int join_or_watch(int argc, char** argv, bool watch) {
                                  fs::absolute(opt.out_dir).string(), opt.pattern);
     }
     Joiner joiner(cn, opt, session, !tty_out);
-    joiner.log(
-        fmt::format("joined {}{}", joiner.session().describe(),
-                    session.value("rejoined", false) ? " (rejoined: your place was kept)" : ""),
-        true);
+    joiner.log(fmt::format("joined {}{}", joiner.session().describe(),
+                           session.rejoined ? " (rejoined: your place was kept)" : ""),
+               true);
     // The options' requests go out on the first turn of the loop.
     if (opt.detach)
-        joiner.queue({{"type", "view"}, {"follow", false}, {"seq", 2}});
+        joiner.queue(protocol::View{.seq = 2, .follow = false});
     if (opt.lossless)
-        joiner.queue({{"type", "view"}, {"lossless", true}, {"seq", 3}});
+        joiner.queue(protocol::View{.seq = 3, .lossless = true});
     if (opt.request_floor)
-        joiner.queue({{"type", "floor"}, {"action", "request"}, {"seq", 4}});
+        joiner.queue(protocol::FloorRequest{.seq = 4, .action = protocol::FloorAction::request});
     if (!opt.bookmark.empty())
         joiner.save_bookmark(opt.bookmark);
 
@@ -485,14 +482,14 @@ int join_or_watch(int argc, char** argv, bool watch) {
             return std::unexpected(ok.error());
         return opt.frames > 0 && joiner.frames() >= opt.frames ? Next::pause : Next::go_on;
     };
-    loop.on_message = [&](const json& js, const std::string& type) {
-        if (type == "error") {
-            joiner.log("the server answered: " + describe_error(js), true);
-        } else if (type == "shutdown") {
+    loop.on_message = [&](const protocol::ServerMessage& m) {
+        if (const auto* e = std::get_if<protocol::ProtocolError>(&m)) {
+            joiner.log("the server answered: " + describe_error(*e), true);
+        } else if (std::holds_alternative<protocol::Shutdown>(m)) {
             joiner.log("the server is shutting down", true);
             shutting_down = true;
         } else {
-            joiner.session_message(js);
+            joiner.session_message(m);
             if (joiner.session().left)
                 return Next::end;
         }
@@ -507,7 +504,7 @@ int join_or_watch(int argc, char** argv, bool watch) {
     raw.reset();
     window.reset();
     if (!joiner.session().left)
-        (void)cn.send({{"type", "session_leave"}});
+        (void)cn.send(protocol::SessionLeave{});
     cn.ws().close();
     joiner.summary(std::cerr, cmd);
     return rc;

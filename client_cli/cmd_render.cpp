@@ -82,9 +82,9 @@ int render_main(int argc, char** argv) {
     if (!lvl || !encoding.empty())
         render.encoding = enc;
     render.quality = quality;
-    if (auto ok = cn.send(protocol::to_json(protocol::Update{2, scene->patch})); !ok)
+    if (auto ok = cn.send(protocol::Update{2, scene->patch}); !ok)
         return report(kCmd, ok.error());
-    if (auto ok = cn.send(protocol::to_json(render)); !ok)
+    if (auto ok = cn.send(render); !ok)
         return report(kCmd, ok.error());
     // An update error arrives before the frame (messages are answered in order).
     for (;;) {
@@ -92,9 +92,11 @@ int render_main(int argc, char** argv) {
         if (!msg)
             return report(kCmd, {kExitProtocol, msg.error()});
         if (!msg->binary) {
-            auto j = json::parse(msg->text(), nullptr, false);
-            if (!j.is_discarded() && j.value("type", "") == "error")
-                return report(kCmd, server_failure(j));
+            auto message = decode_control(*msg);
+            if (!message)
+                return report(kCmd, message.error());
+            if (const auto* e = std::get_if<protocol::ProtocolError>(&*message))
+                return report(kCmd, server_failure(*e));
             continue;  // not for us
         }
         auto frame = decode(*msg);

@@ -151,26 +151,23 @@ class Runner {
                 last_frame_ = Frame{f->header, std::move(msg.data)};
                 decoded_.reset();
                 if (last_frame_->header.streamed) {
-                    if (auto ok = conn_.send(
-                            {{"type", "ack"}, {"frame", last_frame_->header.frame_number}});
-                        !ok)
+                    if (auto ok = conn_.send(protocol::Ack{last_frame_->header.frame_number}); !ok)
                         return std::unexpected(fail(ok.error().code, ok.error().message));
                 }
                 client::Message marker;
                 marker.binary = true;
                 return marker;  // the frame is in last_frame_
             }
-            auto j = json::parse(msg.data.begin(), msg.data.end(), nullptr, false);
-            if (j.is_discarded() || !j.is_object())
-                return std::unexpected(fail(kExitProtocol, "the server sent invalid JSON"));
-            const std::string type = j.value("type", "");
-            if (type == "error") {
-                last_error_ = j;
-                last_reply_ = j;
-                if (j.value("fatal", false))
+            auto decoded = decode_control(msg);
+            if (!decoded)
+                return std::unexpected(fail(decoded.error().code, decoded.error().message));
+            if (const auto* e = std::get_if<protocol::ProtocolError>(&*decoded)) {
+                last_error_ = json::parse(msg.data.begin(), msg.data.end());
+                last_reply_ = last_error_;
+                if (e->fatal())
                     return std::unexpected(
-                        fail(server_failure(j).code, "fatal error: " + describe_error(j)));
-            } else if (type == "shutdown") {
+                        fail(server_failure(*e).code, "fatal error: " + describe_error(*e)));
+            } else if (std::holds_alternative<protocol::Shutdown>(*decoded)) {
                 notes_ += " (the server is shutting down)";
             }
             return msg;
@@ -188,8 +185,7 @@ class Runner {
                 return std::unexpected(m.error());
             if (m->binary)
                 continue;
-            auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
-            if (j.value("type", "") == "welcome")
+            if (auto d = decode_control(*m); d && std::holds_alternative<protocol::Welcome>(*d))
                 return {};
         }
     }
@@ -242,8 +238,8 @@ class Runner {
 
     Result do_load(const Step& step) {
         const std::uint64_t seq = ++seq_;
-        if (auto ok = conn_.send(protocol::to_json(
-                protocol::Load{step.spec["dataset"].get<std::string>(), seq, false}));
+        if (auto ok =
+                conn_.send(protocol::Load{step.spec["dataset"].get<std::string>(), seq, false});
             !ok)
             return std::unexpected(fail(ok.error().code, ok.error().message));
         const auto deadline = Clock::now() + timeout(step);
@@ -253,15 +249,18 @@ class Runner {
                 return std::unexpected(m.error());
             if (m->binary)
                 continue;
-            auto j = json::parse(m->data.begin(), m->data.end(), nullptr, false);
-            const std::string type = j.value("type", "");
-            if (type == "loaded" && j.value("seq", std::uint64_t{0}) == seq) {
-                last_reply_ = j;
-                std::string dims = j.contains("dims") ? j["dims"].dump() : "?";
-                return fmt::format("loaded {} dims {}", j.value("dataset", ""), dims) + notes_;
+            // next() has decoded it (and kept an error as last_error_).
+            const auto d = decode_control(*m);
+            if (const auto* l = d ? std::get_if<protocol::Loaded>(&*d) : nullptr;
+                l && l->seq == seq) {
+                last_reply_ = json::parse(m->data.begin(), m->data.end());
+                return fmt::format("loaded {} dims [{},{},{}]", l->id, l->dims[0], l->dims[1],
+                                   l->dims[2]) +
+                       notes_;
             }
-            if (type == "error" && (!j.contains("seq") || j["seq"] == seq))
-                return error_result(j, "load");
+            if (const auto* e = d ? std::get_if<protocol::ProtocolError>(&*d) : nullptr;
+                e && (!e->seq || *e->seq == seq))
+                return error_result(last_error_, "load");
         }
     }
 
@@ -273,8 +272,7 @@ class Runner {
         } else {
             seq = ++seq_;
         }
-        if (auto ok = conn_.send({{"type", "update"}, {"seq", seq}, {"scene", step.spec["scene"]}});
-            !ok)
+        if (auto ok = conn_.send(protocol::Update{seq, step.spec["scene"]}); !ok)
             return std::unexpected(fail(ok.error().code, ok.error().message));
         if (auto ok = barrier(); !ok)
             return std::unexpected(ok.error());

@@ -10,93 +10,47 @@ using nlohmann::json;
 
 namespace {
 
-std::optional<std::uint64_t> id_of(const json& j, const char* key) {
-    if (!j.is_object())
-        return std::nullopt;
-    auto it = j.find(key);
-    if (it == j.end() || !it->is_number_integer() || it->get<std::int64_t>() < 0)
-        return std::nullopt;
-    return it->get<std::uint64_t>();
-}
-
-std::string str_of(const json& j, const char* key) {
-    if (!j.is_object())
-        return {};
-    auto it = j.find(key);
-    return it != j.end() && it->is_string() ? it->get<std::string>() : std::string();
-}
-
-bool bool_of(const json& j, const char* key, bool fallback) {
-    if (!j.is_object())
-        return fallback;
-    auto it = j.find(key);
-    return it != j.end() && it->is_boolean() ? it->get<bool>() : fallback;
-}
-
-std::string numbers(const json& a) {
+std::string numbers(const auto& a) {
     std::string s = "[";
-    for (std::size_t i = 0; i < a.size(); ++i) {
-        if (i)
-            s += ", ";
-        s += a[i].is_number() ? fmt::format("{:g}", a[i].get<double>()) : a[i].dump();
-    }
+    for (std::size_t i = 0; i < a.size(); ++i)
+        s += fmt::format("{}{:g}", i ? ", " : "", a[i]);
     return s + "]";
 }
 
 /// " \"label\"" or "".
-std::string label_of(const json& m) {
-    const std::string l = str_of(m, "label");
-    return l.empty() ? std::string() : fmt::format(" \"{}\"", l);
+std::string quoted(const std::string& label) {
+    return label.empty() ? std::string() : fmt::format(" \"{}\"", label);
 }
 
 }  // namespace
 
-std::string describe_place(const json& m) {
-    if (!m.is_object())
-        return {};
-    if (auto s = m.find("screen"); s != m.end() && s->is_array())
-        return numbers(*s) + " on screen";
-    if (auto w = m.find("world"); w != m.end() && w->is_array())
-        return numbers(*w) + " mm";
+std::string describe_place(const protocol::Place& place) {
+    if (place.screen)
+        return numbers(*place.screen) + " on screen";
+    if (place.world)
+        return numbers(*place.world) + " mm";
     return {};
 }
 
-SessionState::SessionState(const json& s)
-    : id_(str_of(s, "id")),
-      name_(str_of(s, "name")),
-      dataset_(str_of(s, "dataset")),
-      you_(id_of(s, "you").value_or(0)),
-      state_seq_(id_of(s, "state_seq").value_or(0)) {
-    if (auto p = s.find("participants"); p != s.end() && p->is_array()) {
-        for (const auto& x : *p)
-            take_participant(x);
-    }
-    if (auto f = s.find("floor"); f != s.end())
-        take_floor(*f);
-    if (auto sc = s.find("scene"); sc != s.end())
-        take_camera(*sc);
+SessionState::SessionState(const protocol::SessionDescription& s)
+    : id_(s.id), name_(s.name), dataset_(s.dataset), you_(s.you), state_seq_(s.state_seq) {
+    for (const auto& p : s.participants)
+        take_participant(p);
+    take_floor(s.floor);
+    take_camera(s.scene);
     camera_changed = false;
 }
 
-void SessionState::take_floor(const json& floor) {
-    holder_ = id_of(floor, "holder");
-    requests_.clear();
-    if (auto r = floor.find("requests"); floor.is_object() && r != floor.end() && r->is_array()) {
-        for (const auto& x : *r) {
-            if (x.is_number_integer() && x.get<std::int64_t>() > 0)
-                requests_.push_back(x.get<std::uint64_t>());
-        }
-    }
+void SessionState::take_floor(const protocol::FloorStatus& floor) {
+    holder_ = floor.holder;
+    requests_ = floor.requests;
 }
 
-void SessionState::take_participant(const json& p) {
-    auto id = id_of(p, "id");
-    if (!id)
-        return;
-    Participant& x = participants_[*id];
-    x.user = str_of(p, "user");
-    x.role = str_of(p, "role");
-    x.present = bool_of(p, "present", true);
+void SessionState::take_participant(const protocol::ParticipantInfo& p) {
+    Participant& x = participants_[p.id];
+    x.user = p.user;
+    x.role = p.role;
+    x.present = p.present;
 }
 
 void SessionState::take_camera(const json& scene) {
@@ -140,119 +94,133 @@ std::string SessionState::describe() const {
                        you_, present(), holder_ ? who(*holder_) : std::string("free"));
 }
 
-std::string SessionState::apply(const json& m) {
-    if (!m.is_object())
-        return {};
-    const std::string type = str_of(m, "type");
-    if (type == "participant") {
-        const json& p = m.contains("participant") ? m["participant"] : json();
-        take_participant(p);
-        const std::string event = str_of(m, "event");
-        const std::string w = who(id_of(p, "id").value_or(0));
-        if (event == "joined")
-            return fmt::format("participant joined: {}, {}, tier {}", w, str_of(p, "role"),
-                               str_of(p, "tier"));
-        if (event == "away")
+std::string SessionState::apply(const protocol::ServerMessage& m) {
+    return std::visit(
+        [this](const auto& x) -> std::string {
+            if constexpr (requires { this->tell(x); })
+                return tell(x);
+            else
+                return {};  // not a session event
+        },
+        m);
+}
+
+std::string SessionState::tell(const protocol::ParticipantEvent& m) {
+    using protocol::ParticipantChange;
+    const protocol::ParticipantInfo& p = m.participant;
+    take_participant(p);
+    const std::string w = who(p.id);
+    switch (m.event) {
+        case ParticipantChange::joined:
+            return fmt::format("participant joined: {}, {}, tier {}", w, p.role,
+                               protocol::to_string(p.tier));
+        case ParticipantChange::away:
             return fmt::format("participant away: {} (the connection dropped; the place is kept)",
                                w);
-        if (event == "back")
+        case ParticipantChange::back:
             return fmt::format("participant back: {}", w);
-        if (event == "left")
+        case ParticipantChange::left:
             return fmt::format("participant left: {}", w);
-        if (event == "changed")
+        case ParticipantChange::changed:
             return fmt::format("participant changed: {}: {}, tier {}, lossless {}", w,
-                               bool_of(p, "following", true) ? "following" : "detached",
-                               str_of(p, "tier"), bool_of(p, "lossless", false) ? "on" : "off");
-        return fmt::format("participant {}: {}", event, w);
+                               p.following ? "following" : "detached", protocol::to_string(p.tier),
+                               p.lossless ? "on" : "off");
     }
-    if (type == "floor_state") {
-        const bool was = driving();
-        if (auto f = m.find("floor"); f != m.end())
-            take_floor(*f);
-        const std::string event = str_of(m, "event");
-        const auto by = id_of(m, "by"), from = id_of(m, "from"), to = id_of(m, "to"),
-                   subject = id_of(m, "subject");
-        auto name = [&](std::optional<std::uint64_t> id) {
-            return id ? who(*id) : std::string("nobody");
-        };
-        std::string line;
-        if (event == "requested")
-            line = fmt::format("floor: {} asks for it (held by {})", name(subject ? subject : by),
-                               name(holder_));
-        else if (event == "granted")
-            line = fmt::format("floor: granted to {}", name(to ? to : holder_));
-        else if (event == "handed_over")
-            line = fmt::format("floor: handed over from {} to {}", name(from), name(to));
-        else if (event == "taken")
-            line = fmt::format("floor: taken by {} from {}", name(to ? to : by), name(from));
-        else if (event == "released")
-            line = fmt::format("floor: released by {}", name(from ? from : by));
-        else if (event == "cancelled")
-            line = fmt::format("floor: {} withdrew its request", name(subject ? subject : by));
-        else if (event == "denied")
-            line = fmt::format("floor: the request of {} denied by {}", name(subject), name(by));
-        else
-            line = fmt::format("floor: {}", event);
-        if (!was && driving())
-            line += " (you have the floor)";
-        else if (was && !driving())
-            line += " (you no longer have the floor)";
-        return line;
+    return fmt::format("participant {}: {}", protocol::to_string(m.event), w);
+}
+
+std::string SessionState::tell(const protocol::FloorState& m) {
+    using protocol::FloorEvent;
+    const bool was = driving();
+    take_floor(m.floor);
+    auto name = [&](std::optional<std::uint64_t> id) {
+        return id ? who(*id) : std::string("nobody");
+    };
+    const std::optional<std::uint64_t> by = m.by;
+    std::string line;
+    switch (m.event) {
+        case FloorEvent::requested:
+            line = fmt::format("floor: {} asks for it (held by {})",
+                               name(m.subject ? m.subject : by), name(holder_));
+            break;
+        case FloorEvent::granted:
+            line = fmt::format("floor: granted to {}", name(m.to ? m.to : holder_));
+            break;
+        case FloorEvent::handed_over:
+            line = fmt::format("floor: handed over from {} to {}", name(m.from), name(m.to));
+            break;
+        case FloorEvent::taken:
+            line = fmt::format("floor: taken by {} from {}", name(m.to ? m.to : by), name(m.from));
+            break;
+        case FloorEvent::released:
+            line = fmt::format("floor: released by {}", name(m.from ? m.from : by));
+            break;
+        case FloorEvent::cancelled:
+            line = fmt::format("floor: {} withdrew its request", name(m.subject ? m.subject : by));
+            break;
+        case FloorEvent::denied:
+            line = fmt::format("floor: the request of {} denied by {}", name(m.subject), name(by));
+            break;
     }
-    if (type == "scene") {
-        if (auto s = id_of(m, "state_seq"))
-            state_seq_ = std::max(state_seq_, *s);
-        const std::string by = who(id_of(m, "by").value_or(0));
-        if (auto r = id_of(m, "restored")) {
-            if (auto sc = m.find("scene"); sc != m.end())
-                take_camera(*sc);
-            return fmt::format("scene: bookmark {} restored by {}, state seq {}", *r, by,
-                               state_seq_);
-        }
-        std::string what;
-        if (auto p = m.find("patch"); p != m.end() && p->is_object()) {
-            take_camera(*p);
-            for (const auto& [k, v] : p->items())
-                what += (what.empty() ? "" : ", ") + k;
-        }
-        return fmt::format("scene: state seq {} by {}: {}", state_seq_, by,
-                           what.empty() ? std::string("-") : what);
+    if (!was && driving())
+        line += " (you have the floor)";
+    else if (was && !driving())
+        line += " (you no longer have the floor)";
+    return line;
+}
+
+std::string SessionState::tell(const protocol::SceneChange& m) {
+    state_seq_ = std::max(state_seq_, m.state_seq);
+    const std::string by = who(m.by);
+    if (m.restored) {
+        if (m.scene)
+            take_camera(*m.scene);
+        return fmt::format("scene: bookmark {} restored by {}, state seq {}", *m.restored, by,
+                           state_seq_);
     }
-    if (type == "pointer") {
-        const std::string w = who(id_of(m, "from").value_or(0));
-        if (!bool_of(m, "visible", true) || describe_place(m).empty())
-            return fmt::format("pointer: {} hidden", w);
-        return fmt::format("pointer: {} at {}{}", w, describe_place(m), label_of(m));
+    std::string what;
+    if (m.patch && m.patch->is_object()) {
+        take_camera(*m.patch);
+        for (const auto& [k, v] : m.patch->items())
+            what += (what.empty() ? "" : ", ") + k;
     }
-    if (type == "annotation") {
-        return fmt::format("annotation {} by {} at {}{}", id_of(m, "id").value_or(0),
-                           who(id_of(m, "by").value_or(0)), describe_place(m), label_of(m));
-    }
-    if (type == "annotation_removed") {
-        return fmt::format("annotation {} removed by {}", id_of(m, "id").value_or(0),
-                           who(id_of(m, "by").value_or(0)));
-    }
-    if (type == "bookmark") {
-        const json& b = m.contains("bookmark") ? m["bookmark"] : json();
-        return fmt::format("bookmark {} saved: \"{}\" by {}", id_of(b, "id").value_or(0),
-                           str_of(b, "name"), str_of(b, "created_by"));
-    }
-    if (type == "bookmarks") {
-        const json& items = m.contains("items") ? m["items"] : json::array();
-        std::string s = fmt::format("bookmarks: {}", items.is_array() ? items.size() : 0);
-        if (items.is_array()) {
-            for (const auto& b : items)
-                s += fmt::format("\n  bookmark {}: \"{}\" by {} (session {})",
-                                 id_of(b, "id").value_or(0), str_of(b, "name"),
-                                 str_of(b, "created_by"), str_of(b, "session"));
-        }
-        return s;
-    }
-    if (type == "session_left") {
-        left = true;
-        return fmt::format("left session {}", id_);
-    }
-    return {};
+    return fmt::format("scene: state seq {} by {}: {}", state_seq_, by,
+                       what.empty() ? std::string("-") : what);
+}
+
+std::string SessionState::tell(const protocol::PointerEvent& m) {
+    const std::string w = who(m.from);
+    if (!m.visible || describe_place(m.place).empty())
+        return fmt::format("pointer: {} hidden", w);
+    return fmt::format("pointer: {} at {}{}", w, describe_place(m.place), quoted(m.label));
+}
+
+std::string SessionState::tell(const protocol::AnnotationEvent& m) {
+    const protocol::AnnotationItem& a = m.annotation;
+    return fmt::format("annotation {} by {} at {}{}", a.id, who(a.by), describe_place(a.place),
+                       quoted(a.label));
+}
+
+std::string SessionState::tell(const protocol::AnnotationRemoved& m) {
+    return fmt::format("annotation {} removed by {}", m.id, who(m.by));
+}
+
+std::string SessionState::tell(const protocol::BookmarkSaved& m) {
+    return fmt::format("bookmark {} saved: \"{}\" by {}", m.bookmark.id, m.bookmark.name,
+                       m.bookmark.created_by);
+}
+
+std::string SessionState::tell(const protocol::BookmarkListing& m) {
+    std::string s = fmt::format("bookmarks: {}", m.items.size());
+    for (const auto& b : m.items)
+        s += fmt::format("\n  bookmark {}: \"{}\" by {} (session {})", b.id, b.name, b.created_by,
+                         b.session);
+    return s;
+}
+
+std::string SessionState::tell(const protocol::SessionLeft&) {
+    left = true;
+    return fmt::format("left session {}", id_);
 }
 
 }  // namespace tc::cli

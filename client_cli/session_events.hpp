@@ -13,21 +13,22 @@
 #include <nlohmann/json.hpp>
 
 #include "tensorcast/protocol/scene.hpp"
+#include "tensorcast/protocol/server_messages.hpp"
 
 namespace tc::cli {
 
-/// "[0.25, 0.75] on screen", "[1.5, -2.0, 30.0] mm", or "" when the message has neither.
-std::string describe_place(const nlohmann::json& message);
+/// "[0.25, 0.75] on screen", "[1.5, -2.0, 30.0] mm", or "" when the place has neither.
+std::string describe_place(const protocol::Place& place);
 
 class SessionState {
   public:
     /// From a `session` message (the reply to session_create or session_join).
-    explicit SessionState(const nlohmann::json& session);
+    explicit SessionState(const protocol::SessionDescription& session);
 
     /// Applies one server message of the session (participant, floor_state, scene, pointer,
     /// annotation, annotation_removed, bookmark, bookmarks, session_left); returns the line
     /// that tells it, or "" for a message that is not one of them (or tells nothing).
-    std::string apply(const nlohmann::json& message);
+    std::string apply(const protocol::ServerMessage& message);
 
     const std::string& id() const { return id_; }
     const std::string& name() const { return name_; }
@@ -56,9 +57,18 @@ class SessionState {
     bool left = false;
 
   private:
-    void take_floor(const nlohmann::json& floor);
-    void take_participant(const nlohmann::json& p);
+    void take_floor(const protocol::FloorStatus& floor);
+    void take_participant(const protocol::ParticipantInfo& p);
     void take_camera(const nlohmann::json& scene);
+    std::string tell(const protocol::ParticipantEvent& m);
+    std::string tell(const protocol::FloorState& m);
+    std::string tell(const protocol::SceneChange& m);
+    std::string tell(const protocol::PointerEvent& m);
+    std::string tell(const protocol::AnnotationEvent& m);
+    std::string tell(const protocol::AnnotationRemoved& m);
+    std::string tell(const protocol::BookmarkSaved& m);
+    std::string tell(const protocol::BookmarkListing& m);
+    std::string tell(const protocol::SessionLeft& m);
 
     std::string id_, name_, dataset_;
     std::uint64_t you_ = 0;

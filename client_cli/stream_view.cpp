@@ -27,7 +27,7 @@ std::expected<void, Failure> StreamView::flush(Clock::time_point now, std::uint6
         return {};
     seq_ = std::max(seq_, above) + 1;
     tracker_.sent(seq_, Clock::now());  // before the send: the server may read it at once
-    if (auto ok = conn_.send({{"type", "update"}, {"seq", seq_}, {"scene", pending_}}); !ok)
+    if (auto ok = conn_.send(protocol::Update{seq_, pending_}); !ok)
         return ok;
     if (log_lines_) {
         std::string what;
@@ -48,7 +48,7 @@ std::expected<StreamView::Shown, Failure> StreamView::frame(const protocol::Deco
                                                             const std::string& pattern, bool save) {
     const auto& h = f.header;
     if (h.streamed) {  // flow control: every stream frame
-        if (auto ok = conn_.send({{"type", "ack"}, {"frame", h.frame_number}}); !ok)
+        if (auto ok = conn_.send(protocol::Ack{h.frame_number}); !ok)
             return std::unexpected(ok.error());
     }
     Shown shown;
@@ -93,7 +93,7 @@ WindowEvents apply_window_events(FrameWindow& window, DriveControl& control, dou
 std::expected<Next, DrainFailure> drain_messages(
     client::WsClient& ws, std::chrono::milliseconds wait,
     const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
-    const std::function<Next(const json&, const std::string& type)>& on_message) {
+    const std::function<Next(const protocol::ServerMessage&)>& on_message) {
     for (;;) {
         auto m = ws.poll(wait);
         wait = std::chrono::milliseconds(0);
@@ -109,11 +109,13 @@ std::expected<Next, DrainFailure> drain_messages(
                 return std::unexpected(DrainFailure{r.error(), false});
             next = *r;
         } else {
-            auto j = json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false);
-            const std::string type = j.is_object() ? j.value("type", "") : "";
-            if (type == "error" && j.value("fatal", false))
-                return std::unexpected(DrainFailure{server_failure(j), false});
-            next = on_message(j, type);
+            auto decoded = decode_control(**m);
+            if (!decoded)
+                return std::unexpected(DrainFailure{decoded.error(), false});
+            const auto* e = std::get_if<protocol::ProtocolError>(&*decoded);
+            if (e && e->fatal())
+                return std::unexpected(DrainFailure{server_failure(*e), false});
+            next = on_message(*decoded);
         }
         if (next != Next::go_on)
             return next;

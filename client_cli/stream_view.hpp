@@ -43,13 +43,13 @@ struct DrainFailure {
     bool connection_lost = false;  // else a fatal error reply
 };
 /// The messages that have arrived on `ws`: the first poll waits up to `wait`, the rest take only
-/// what is there. Frames go to `on_frame`; JSON messages to `on_message` with their type
+/// what is there. Frames go to `on_frame`; control messages, decoded, to `on_message`
 /// (non-fatal errors and shutdown included); a fatal error reply or a lost connection is the
 /// failure. Returns go_on once nothing is left, or what a handler returned.
 std::expected<Next, DrainFailure> drain_messages(
     client::WsClient& ws, std::chrono::milliseconds wait,
     const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
-    const std::function<Next(const nlohmann::json&, const std::string& type)>& on_message);
+    const std::function<Next(const protocol::ServerMessage&)>& on_message);
 
 /// The loop of a command that shows a stream (drive, join, watch). Until the quit signal, or
 /// until `before` returns an exit code, each turn: `before` (the inputs, the window's events,
@@ -63,7 +63,7 @@ struct StreamLoop {
     std::function<std::optional<int>(Clock::time_point now)> before;
     std::function<std::expected<void, Failure>(Clock::time_point now)> flush;
     std::function<std::expected<Next, Failure>(const client::Message&)> on_frame;
-    std::function<Next(const nlohmann::json&, const std::string& type)> on_message;
+    std::function<Next(const protocol::ServerMessage&)> on_message;
     std::function<int(const DrainFailure&)> on_failure;
     std::function<std::string(Clock::time_point now)> status;
 };
@@ -78,7 +78,7 @@ class StreamView {
 
     Connection& connection() { return conn_; }
     /// A control message for the next flush (sent before the update).
-    void queue(nlohmann::json message) { outbox_.push_back(std::move(message)); }
+    void queue(protocol::ClientMessage message) { outbox_.push_back(std::move(message)); }
     /// Merges `patch` into the update not yet sent.
     void change(const nlohmann::json& patch) { pending_.merge_patch(patch); }
     bool has_pending() const { return !pending_.is_null(); }
@@ -126,7 +126,7 @@ class StreamView {
     std::uint64_t seq_;
     double max_rate_;
     bool log_lines_;
-    std::vector<nlohmann::json> outbox_;
+    std::vector<protocol::ClientMessage> outbox_;
     nlohmann::json pending_;  // the patch not yet sent (null: none)
     std::optional<Clock::time_point> last_update_;
     LatencyTracker tracker_;

@@ -9,45 +9,18 @@
 
 #include <fmt/format.h>
 
+#include "decode.hpp"
+
 namespace tc::protocol {
 namespace {
 
 using nlohmann::json;
-
-/// A decoder's field that is there but not what it must be (guarded() makes it the error).
-struct DecodeError : std::runtime_error {
-    using std::runtime_error::runtime_error;
-};
-
-/// Runs a decoder of a server reply; a field of the wrong type (a json exception) becomes an
-/// error instead of taking the client down.
-template <class T>
-std::expected<T, std::string> guarded(std::expected<T, std::string> (*decode)(const json&),
-                                      const json& j) {
-    try {
-        return decode(j);
-    } catch (const json::exception& e) {
-        return std::unexpected(std::string("malformed reply: ") + e.what());
-    } catch (const DecodeError& e) {
-        return std::unexpected(std::string("malformed reply: ") + e.what());
-    }
-}
+using namespace detail;
 
 std::unexpected<ProtocolError> fail(ErrorCode code, std::string message,
                                     std::optional<std::uint64_t> seq = std::nullopt,
                                     std::string field = {}) {
     return std::unexpected(ProtocolError{code, std::move(message), seq, std::move(field)});
-}
-
-std::optional<std::uint64_t> optional_seq(const json& j) {
-    auto it = j.find("seq");
-    if (it != j.end() && it->is_number_unsigned()) {
-        return it->get<std::uint64_t>();
-    }
-    if (it != j.end() && it->is_number_integer() && it->get<std::int64_t>() >= 0) {
-        return static_cast<std::uint64_t>(it->get<std::int64_t>());
-    }
-    return std::nullopt;
 }
 
 /// seq is optional for some messages; when present it must be a non-negative integer.
@@ -518,15 +491,6 @@ std::expected<ClientMessage, ProtocolError> decode_bookmark_restore(const json& 
 
 #undef TC_TRY
 
-json place_json(const Place& p) {
-    json j = json::object();
-    if (p.screen)
-        j["screen"] = *p.screen;
-    if (p.world)
-        j["world"] = *p.world;
-    return j;
-}
-
 json vec(const glm::vec3& v) {
     return json::array({v.x, v.y, v.z});
 }
@@ -550,50 +514,8 @@ std::expected<glm::vec3, std::string> vec_from(const json& j, const char* name) 
     return v;
 }
 
-/// A T from a JSON number that holds an integer in T's range (a float, a negative number for
-/// an unsigned T or a huge number has no T value: get<T>() would be undefined behaviour);
-/// nothing otherwise.
-template <class T>
-std::optional<T> integer_from(const json& v) {
-    if (v.is_number_unsigned()) {
-        const auto u = v.get<std::uint64_t>();
-        if (std::in_range<T>(u))
-            return static_cast<T>(u);
-        return std::nullopt;
-    }
-    if (v.is_number_integer()) {
-        const auto i = v.get<std::int64_t>();
-        if (std::in_range<T>(i))
-            return static_cast<T>(i);
-        return std::nullopt;
-    }
-    if (v.is_number_float()) {
-        // [min, 2^digits): both bounds are exact doubles, and every integral double in them
-        // converts exactly.
-        const double d = v.get<double>();
-        const double lo = static_cast<double>(std::numeric_limits<T>::min());
-        const double hi = std::ldexp(1.0, std::numeric_limits<T>::digits);
-        if (std::isfinite(d) && d == std::floor(d) && d >= lo && d < hi)
-            return static_cast<T>(d);
-    }
-    return std::nullopt;
-}
-
 std::optional<int> int_from(const json& v) {
     return integer_from<int>(v);
-}
-
-/// The integer at `key` of the object `o`: `fallback` when absent; an integer in T's range
-/// otherwise, or a DecodeError naming `where`.`key`.
-template <class T>
-T integer_or(const json& o, const char* key, T fallback, std::string_view where) {
-    const auto it = o.find(key);
-    if (it == o.end())
-        return fallback;
-    if (auto v = integer_from<T>(*it))
-        return *v;
-    throw DecodeError(fmt::format("{}.{} must be an integer from {} to {}", where, key,
-                                  std::numeric_limits<T>::min(), std::numeric_limits<T>::max()));
 }
 
 json session_message_json(const SessionCreate& m) {
@@ -835,6 +757,19 @@ std::expected<ClientMessage, ProtocolError> parse_client_message(std::string_vie
 #undef TC_X
     return fail(ErrorCode::unknown_type, fmt::format("unknown message type \"{}\"", type),
                 optional_seq(j), "type");
+}
+
+std::optional<std::uint64_t> seq_of(const ClientMessage& message) {
+    return seq_in(message);
+}
+
+std::string_view type_name(const ClientMessage& message) {
+    static constexpr std::string_view names[] = {
+#define TC_X(name, type) #name,
+        TC_CLIENT_MESSAGES(TC_X)
+#undef TC_X
+            "none"};
+    return names[message.index()];
 }
 
 json to_json(const ClientMessage& message) {

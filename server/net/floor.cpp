@@ -6,26 +6,6 @@
 
 namespace tc {
 
-std::string_view to_string(FloorEvent e) {
-    switch (e) {
-        case FloorEvent::granted:
-            return "granted";
-        case FloorEvent::requested:
-            return "requested";
-        case FloorEvent::cancelled:
-            return "cancelled";
-        case FloorEvent::released:
-            return "released";
-        case FloorEvent::handed_over:
-            return "handed_over";
-        case FloorEvent::taken:
-            return "taken";
-        case FloorEvent::denied:
-            return "denied";
-    }
-    return "unknown";
-}
-
 bool Floor::requested(ParticipantId who) const {
     return std::find(requests_.begin(), requests_.end(), who) != requests_.end();
 }

@@ -17,14 +17,14 @@
 #include <string_view>
 #include <vector>
 
+#include "tensorcast/protocol/server_messages.hpp"
+
 namespace tc {
 
 using ParticipantId = std::uint64_t;
 
-enum class FloorEvent { granted, requested, cancelled, released, handed_over, taken, denied };
-
-/// "granted", "requested", "cancelled", "released", "handed_over", "taken", "denied".
-std::string_view to_string(FloorEvent e);
+/// The protocol's floor_state events (to_string gives their wire names).
+using protocol::FloorEvent;
 
 struct FloorChange {
     FloorEvent event;

@@ -29,15 +29,6 @@ std::shared_ptr<const std::string> text_of(const json& j) {
         j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace));
 }
 
-json place_to_json(const protocol::Place& p) {
-    json j = json::object();
-    if (p.screen)
-        j["screen"] = *p.screen;
-    if (p.world)
-        j["world"] = *p.world;
-    return j;
-}
-
 std::size_t tier_index(Tier t) {
     return static_cast<std::size_t>(t);
 }
@@ -50,9 +41,8 @@ std::int64_t unix_ms_now() {
 
 }  // namespace
 
-nlohmann::json bookmark_json(const Bookmark& b) {
-    return json{{"id", b.id},     {"session", b.session},       {"dataset", b.dataset},
-                {"name", b.name}, {"created_by", b.created_by}, {"created_at_ms", b.created_at_ms}};
+protocol::BookmarkItem bookmark_item(const Bookmark& b) {
+    return {b.id, b.session, b.dataset, b.name, b.created_by, b.created_at_ms};
 }
 
 std::shared_ptr<Review> Review::create(Origin origin, ReviewSettings settings, Deps deps) {
@@ -90,61 +80,43 @@ Review::Participant* Review::find_locked(ParticipantId id) {
     return nullptr;
 }
 
-json Review::participant_json(const Participant& p) const {
-    return json{{"id", p.id},
-                {"user", p.who.user},
-                {"role", to_string(p.who.role)},
-                {"client", p.who.client},
-                {"present", p.present},
-                {"following", p.following},
-                {"tier", protocol::to_string(p.tier)},
-                {"lossless", p.lossless},
-                {"driver", floor_.holds(p.id)}};
+protocol::ParticipantInfo Review::participant_info(const Participant& p) const {
+    return {p.id,         p.who.user, std::string(to_string(p.who.role)),
+            p.who.client, p.present,  p.following,
+            p.tier,       p.lossless, floor_.holds(p.id)};
 }
 
-json Review::floor_json() const {
-    json j{{"holder", floor_.holder() ? json(*floor_.holder()) : json(nullptr)},
-           {"requests", json::array()}};
-    for (auto id : floor_.requests())
-        j["requests"].push_back(id);
-    return j;
+protocol::FloorStatus Review::floor_status() const {
+    return {floor_.holder(), {floor_.requests().begin(), floor_.requests().end()}};
 }
 
-json Review::state_json_locked(ParticipantId you, bool rejoined,
-                               std::optional<std::uint64_t> seq) const {
-    json people = json::array();
+protocol::SessionDescription Review::state_locked(ParticipantId you, bool rejoined,
+                                                  std::optional<std::uint64_t> seq) const {
+    protocol::SessionDescription s;
+    s.id = id_;
+    s.name = name_;
+    s.dataset = dataset_id_;
+    s.created_by = created_by_;
+    s.you = you;
+    s.rejoined = rejoined;
     for (const auto& p : participants_)
-        people.push_back(participant_json(p));
-    json notes = json::array();
-    for (const auto& a : annotations_) {
-        json n = place_to_json(a.place);
-        n["id"] = a.id;
-        n["by"] = a.by;
-        n["user"] = a.user;
-        n["label"] = a.label;
-        notes.push_back(std::move(n));
-    }
-    json j{{"type", "session"},
-           {"id", id_},
-           {"name", name_},
-           {"dataset", dataset_id_},
-           {"created_by", created_by_},
-           {"you", you},
-           {"rejoined", rejoined},
-           {"participants", std::move(people)},
-           {"floor", floor_json()},
-           {"scene", doc_},
-           {"state_seq", state_seq_},
-           {"annotations", std::move(notes)},
-           {"limits",
-            {{"max_participants", settings_.max_participants},
-             {"rejoin_grace_s", static_cast<double>(settings_.rejoin_grace.count()) / 1000.0},
-             {"max_detached", deps_.detached ? deps_.detached->limit : 0}}}};
-    if (from_bookmark_)
-        j["from_bookmark"] = *from_bookmark_;
-    if (seq)
-        j["seq"] = *seq;
-    return j;
+        s.participants.push_back(participant_info(p));
+    s.floor = floor_status();
+    s.scene = doc_;
+    s.state_seq = state_seq_;
+    s.annotations = annotations_;
+    s.limits = {settings_.max_participants,
+                static_cast<double>(settings_.rejoin_grace.count()) / 1000.0,
+                deps_.detached ? deps_.detached->limit : 0};
+    s.from_bookmark = from_bookmark_;
+    s.seq = seq;
+    return s;
+}
+
+void Review::broadcast_participant_locked(protocol::ParticipantChange event,
+                                          const protocol::ParticipantInfo& p,
+                                          ParticipantId except) const {
+    broadcast_locked(protocol::to_json(protocol::ParticipantEvent{id_, event, p}), except);
 }
 
 void Review::send_to(const Participant& p, const std::shared_ptr<const std::string>& text,
@@ -165,18 +137,8 @@ void Review::broadcast_locked(const json& j, ParticipantId except, std::uint64_t
 
 void Review::broadcast_floor_locked(const std::vector<FloorChange>& changes) {
     for (const auto& c : changes) {
-        json j{{"type", "floor_state"},
-               {"session", id_},
-               {"event", to_string(c.event)},
-               {"by", c.by},
-               {"floor", floor_json()}};
-        if (c.from)
-            j["from"] = *c.from;
-        if (c.to)
-            j["to"] = *c.to;
-        if (c.subject)
-            j["subject"] = *c.subject;
-        broadcast_locked(j);
+        broadcast_locked(protocol::to_json(
+            protocol::FloorState{id_, c.event, c.by, c.from, c.to, c.subject, floor_status()}));
     }
 }
 
@@ -192,12 +154,9 @@ std::expected<Review::Joined, ProtocolError> Review::join(
             p.present = true;
             p.member = member;
             p.who = who;
-            broadcast_locked(json{{"type", "participant"},
-                                  {"session", id_},
-                                  {"event", "back"},
-                                  {"participant", participant_json(p)}},
-                             p.id);
-            member->review_send(text_of(state_json_locked(p.id, true, seq)));
+            broadcast_participant_locked(protocol::ParticipantChange::back, participant_info(p),
+                                         p.id);
+            member->review_send(text_of(protocol::to_json(state_locked(p.id, true, seq))));
             if (p.following) {
                 send_newest_locked(p);
             } else {
@@ -228,12 +187,9 @@ std::expected<Review::Joined, ProtocolError> Review::join(
     }
     // The joiner hears of the session first; the others of the joiner (and of the floor, for
     // a creator: its grant is in the state already).
-    member->review_send(text_of(state_json_locked(added.id, false, seq)));
-    broadcast_locked(json{{"type", "participant"},
-                          {"session", id_},
-                          {"event", "joined"},
-                          {"participant", participant_json(added)}},
-                     added.id);
+    member->review_send(text_of(protocol::to_json(state_locked(added.id, false, seq))));
+    broadcast_participant_locked(protocol::ParticipantChange::joined, participant_info(added),
+                                 added.id);
     if (!creator)
         broadcast_floor_locked(changes);
     send_newest_locked(added);
@@ -257,10 +213,7 @@ void Review::leave(ParticipantId id, bool vanished) {
         p->away_since = Clock::now();
         p->following = true;  // it gets its slot back only if one is free then; it follows
         const auto changes = floor_.drop(id);
-        broadcast_locked(json{{"type", "participant"},
-                              {"session", id_},
-                              {"event", "away"},
-                              {"participant", participant_json(*p)}});
+        broadcast_participant_locked(protocol::ParticipantChange::away, participant_info(*p));
         broadcast_floor_locked(changes);
         arm_grace_locked();
         log_info("session {}: participant {} ({}) vanished; its place is kept for {} s", id_, id,
@@ -268,21 +221,19 @@ void Review::leave(ParticipantId id, bool vanished) {
         maybe_close_locked(lock);
         return;
     }
-    remove_locked(id, "left", lock);
+    remove_locked(id, lock);
 }
 
-void Review::remove_locked(ParticipantId id, const char* event, Lock& lock) {
+void Review::remove_locked(ParticipantId id, Lock& lock) {
     auto it = std::ranges::find_if(participants_, [&](const auto& p) { return p.id == id; });
     if (it == participants_.end())
         return;
-    const json who = participant_json(*it);
-    const std::string user = it->who.user;
+    const protocol::ParticipantInfo who = participant_info(*it);
     participants_.erase(it);
     const auto changes = floor_.drop(id);
-    broadcast_locked(
-        json{{"type", "participant"}, {"session", id_}, {"event", event}, {"participant", who}});
+    broadcast_participant_locked(protocol::ParticipantChange::left, who);
     broadcast_floor_locked(changes);
-    log_info("session {}: participant {} ({}) {}", id_, id, user, event);
+    log_info("session {}: participant {} ({}) left", id_, id, who.user);
     maybe_close_locked(lock);
 }
 
@@ -314,7 +265,7 @@ void Review::on_grace_timer() {
             expired.push_back(p.id);
     }
     for (auto id : expired) {
-        remove_locked(id, "left", lock);
+        remove_locked(id, lock);
         if (closed_)
             return;
     }
@@ -416,11 +367,8 @@ std::expected<void, ProtocolError> Review::update(ParticipantId id, const protoc
     scene_ = std::move(patched->scene);
     p->last_seq = u.seq;
     state_seq_ = u.seq;
-    broadcast_locked(json{{"type", "scene"},
-                          {"session", id_},
-                          {"by", id},
-                          {"state_seq", u.seq},
-                          {"patch", u.scene}},
+    broadcast_locked(protocol::to_json(protocol::SceneChange{
+                         .session = id_, .by = id, .state_seq = u.seq, .patch = u.scene}),
                      id);
     changed_locked(Clock::now());
     return {};
@@ -539,10 +487,7 @@ std::expected<void, ProtocolError> Review::view(ParticipantId id, const protocol
         p->tier = *v.tier;
     if (v.lossless)
         p->lossless = *v.lossless;
-    broadcast_locked(json{{"type", "participant"},
-                          {"session", id_},
-                          {"event", "changed"},
-                          {"participant", participant_json(*p)}});
+    broadcast_participant_locked(protocol::ParticipantChange::changed, participant_info(*p));
     if (auto m = p->member.lock(); m && !p->following) {
         m->review_scene(snapshot_locked(), std::make_shared<const json>(doc_));
     } else if (p->following) {
@@ -574,17 +519,11 @@ void Review::pointer(ParticipantId id, const protocol::Pointer& ptr) {
     Participant* p = find_locked(id);
     if (!p || closed_)
         return;
-    json j = place_to_json(ptr.place);
-    j["type"] = "pointer";
-    j["session"] = id_;
-    j["from"] = id;
-    j["user"] = p->who.user;
-    j["visible"] = ptr.place.screen.has_value() || ptr.place.world.has_value();
-    if (!ptr.label.empty())
-        j["label"] = ptr.label;
+    const bool visible = ptr.place.screen.has_value() || ptr.place.world.has_value();
+    const protocol::PointerEvent e{id_, id, p->who.user, visible, ptr.place, ptr.label};
     // Only the newest pointer of a participant matters: one still queued for a peer is
     // replaced, so a burst of pointers never piles up in the others' queues.
-    broadcast_locked(j, id, /*replaces=*/(std::uint64_t{1} << 63) | id);
+    broadcast_locked(protocol::to_json(e), id, /*replaces=*/(std::uint64_t{1} << 63) | id);
 }
 
 std::expected<void, ProtocolError> Review::annotate(ParticipantId id, const protocol::Annotate& a) {
@@ -600,17 +539,10 @@ std::expected<void, ProtocolError> Review::annotate(ParticipantId id, const prot
     }
     Annotation n{next_annotation_++, id, p->who.user, a.place, a.label};
     annotations_.push_back(n);
-    json j = place_to_json(n.place);
-    j["type"] = "annotation";
-    j["session"] = id_;
-    j["id"] = n.id;
-    j["by"] = id;
-    j["user"] = n.user;
-    j["label"] = n.label;
-    broadcast_locked(j, id);
-    if (a.seq)
-        j["seq"] = *a.seq;
-    send_to(*p, text_of(j));
+    protocol::AnnotationEvent e{id_, n, std::nullopt};
+    broadcast_locked(protocol::to_json(e), id);
+    e.seq = a.seq;
+    send_to(*p, text_of(protocol::to_json(e)));
     return {};
 }
 
@@ -631,11 +563,10 @@ std::expected<void, ProtocolError> Review::remove_annotation(ParticipantId id,
                       "id");
     }
     annotations_.erase(it);
-    json j{{"type", "annotation_removed"}, {"session", id_}, {"id", a.id}, {"by", id}};
-    broadcast_locked(j, id);
-    if (a.seq)
-        j["seq"] = *a.seq;
-    send_to(*p, text_of(j));
+    protocol::AnnotationRemoved e{id_, a.id, id, std::nullopt};
+    broadcast_locked(protocol::to_json(e), id);
+    e.seq = a.seq;
+    send_to(*p, text_of(protocol::to_json(e)));
     return {};
 }
 
@@ -688,12 +619,11 @@ std::expected<void, ProtocolError> Review::save_bookmark(ParticipantId id,
                 self->send_to(*who, text_of(protocol::to_json(e)));
             return;
         }
-        json j{{"type", "bookmark"}, {"session", self->id_}, {"bookmark", bookmark_json(*r)}};
-        self->broadcast_locked(j, id);
+        protocol::BookmarkSaved saved{self->id_, bookmark_item(*r), std::nullopt};
+        self->broadcast_locked(protocol::to_json(saved), id);
         if (who) {
-            if (seq)
-                j["seq"] = *seq;
-            self->send_to(*who, text_of(j));
+            saved.seq = seq;
+            self->send_to(*who, text_of(protocol::to_json(saved)));
         }
     });
     return {};
@@ -759,13 +689,14 @@ std::expected<void, ProtocolError> Review::restore_bookmark(ParticipantId id,
         }
         self->doc_ = std::move(doc);
         self->scene_ = std::move(*scene);
-        json j{{"type", "scene"},   {"session", self->id_},
-               {"by", id},          {"state_seq", self->state_seq_},
-               {"restored", bm.id}, {"scene", self->doc_}};
-        self->broadcast_locked(j, id);
-        if (b.seq)
-            j["seq"] = *b.seq;
-        self->send_to(*who, text_of(j));
+        protocol::SceneChange restored{.session = self->id_,
+                                       .by = id,
+                                       .state_seq = self->state_seq_,
+                                       .restored = bm.id,
+                                       .scene = self->doc_};
+        self->broadcast_locked(protocol::to_json(restored), id);
+        restored.seq = b.seq;
+        self->send_to(*who, text_of(protocol::to_json(restored)));
         self->changed_locked(Clock::now());
     });
     return {};

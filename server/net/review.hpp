@@ -33,13 +33,14 @@
 #include "net/ladder.hpp"
 #include "render/render_service.hpp"
 #include "tensorcast/protocol/messages.hpp"
+#include "tensorcast/protocol/server_messages.hpp"
 
 namespace tc {
 
 class BookmarkStore;
 struct Bookmark;
-/// A bookmark as the protocol shows it (without its scene).
-nlohmann::json bookmark_json(const Bookmark& b);
+/// A bookmark as the protocol lists it (without its scene).
+protocol::BookmarkItem bookmark_item(const Bookmark& b);
 
 /// A frame of a review session as rendered and encoded once, shared by every follower it goes
 /// to: each connection numbers its own copy of the 64-byte header and sends the payload as is.
@@ -177,26 +178,24 @@ class Review : public std::enable_shared_from_this<Review> {
         bool lossless = false;
         std::uint64_t last_seq = 0;  // the newest update seq it sent
     };
-    struct Annotation {
-        std::uint64_t id = 0;
-        ParticipantId by = 0;
-        std::string user;
-        protocol::Place place;
-        std::string label;
-    };
+    using Annotation = protocol::AnnotationItem;
     using Lock = std::unique_lock<std::mutex>;
 
     Participant* find_locked(ParticipantId id);
-    nlohmann::json participant_json(const Participant& p) const;
-    nlohmann::json floor_json() const;
-    nlohmann::json state_json_locked(ParticipantId you, bool rejoined,
-                                     std::optional<std::uint64_t> seq) const;
+    protocol::ParticipantInfo participant_info(const Participant& p) const;
+    protocol::FloorStatus floor_status() const;
+    protocol::SessionDescription state_locked(ParticipantId you, bool rejoined,
+                                              std::optional<std::uint64_t> seq) const;
+    /// Tells everyone but `except` that `p` changed (joined, left, away, back, changed).
+    void broadcast_participant_locked(protocol::ParticipantChange event,
+                                      const protocol::ParticipantInfo& p,
+                                      ParticipantId except = 0) const;
     void send_to(const Participant& p, const std::shared_ptr<const std::string>& text,
                  std::uint64_t replaces = 0) const;
     void broadcast_locked(const nlohmann::json& j, ParticipantId except = 0,
                           std::uint64_t replaces = 0) const;
     void broadcast_floor_locked(const std::vector<FloorChange>& changes);
-    void remove_locked(ParticipantId id, const char* event, Lock& lock);
+    void remove_locked(ParticipantId id, Lock& lock);
     void arm_grace_locked();
     void on_grace_timer();
     void maybe_close_locked(Lock& lock);

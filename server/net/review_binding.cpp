@@ -300,10 +300,7 @@ void ReviewBinding::on_message(const protocol::SessionLeave& m) {
     const std::string id = review_->id();
     review_->leave(member_id_, /*vanished=*/false);
     exit_review();
-    json j{{"type", "session_left"}, {"session", id}};
-    if (m.seq)
-        j["seq"] = *m.seq;
-    host_.send_json(j);
+    host_.send_json(protocol::to_json(protocol::SessionLeft{id, m.seq}));
 }
 
 // ---- what only a session handles ---------------------------------------------------------------

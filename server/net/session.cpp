@@ -44,27 +44,6 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-/// The seq a client message carries, if any (for the errors that answer it).
-std::optional<std::uint64_t> seq_of(const protocol::ClientMessage& m) {
-    return std::visit(
-        [](const auto& msg) -> std::optional<std::uint64_t> {
-            if constexpr (requires { msg.seq; })
-                return msg.seq;
-            else
-                return std::nullopt;
-        },
-        m);
-}
-
-std::string_view message_type(const protocol::ClientMessage& m) {
-    static constexpr std::string_view names[] = {
-#define TC_X(name, type) #name,
-        TC_CLIENT_MESSAGES(TC_X)
-#undef TC_X
-            "none"};
-    return names[m.index()];
-}
-
 /// What a connection offers: the encodings its hello accepts, TLS.
 struct Offers {
     bool png = true;
@@ -354,7 +333,8 @@ class Session : public Connection,
             return;
         }
         if (config_.metrics)
-            config_.metrics->messages_in_total.with(std::string(message_type(*parsed))).inc();
+            config_.metrics->messages_in_total.with(std::string(protocol::type_name(*parsed)))
+                .inc();
         // The messages only a review session handles go to the review binding.
         std::visit(
             [this](auto& m) {
@@ -778,11 +758,10 @@ class Session : public Connection,
                 return;
             json j;
             if (r) {
-                j = json{{"type", "bookmarks"}, {"items", json::array()}};
+                protocol::BookmarkListing listing{{}, seq};
                 for (const auto& b : *r)
-                    j["items"].push_back(bookmark_json(b));
-                if (seq)
-                    j["seq"] = *seq;
+                    listing.items.push_back(bookmark_item(b));
+                j = protocol::to_json(listing);
             } else {
                 j = protocol::to_json(
                     protocol::ProtocolError{protocol::ErrorCode::storage_failed,

@@ -34,6 +34,7 @@ set(proto "${PROJECT_SOURCE_DIR}/protocol")
 add_library(tensorcast_fuzz_protocol STATIC
     ${proto}/src/frame.cpp
     ${proto}/src/messages.cpp
+    ${proto}/src/server_messages.cpp
     ${proto}/src/scene.cpp)
 target_include_directories(tensorcast_fuzz_protocol PUBLIC "${proto}/include")
 target_compile_options(tensorcast_fuzz_protocol PUBLIC ${fuzz_compile})

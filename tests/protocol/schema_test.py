@@ -12,9 +12,11 @@ what both sides must do:
                  descriptions list as checked by the server only
   LENIENT        the schema rejects, the C++ accepts (documented below and in the report)
 
-Server messages: those the protocol library encodes (scene_check server) and samples of the
-review-session messages in the shapes server/net/review.cpp and server.cpp write (SERVER_OK)
-must pass the schema, SERVER_BAD must not. The schema's client_message list must equal
+Server messages: those the protocol library encodes (scene_check server, every type of
+TC_SERVER_MESSAGES) and hand-written samples (SERVER_OK) must pass the schema, SERVER_BAD must
+not; every encoded message and every sample must come back unchanged through the client's
+decoder and the encoder (scene_check decode), and the schema's server_message list must equal
+TC_SERVER_MESSAGES. The schema's client_message list must equal
 TC_CLIENT_MESSAGES, and every client message needs accepted and refused cases in the corpus.
 
 Exit status 77 (ctest: skipped) when jsonschema cannot be imported.
@@ -616,9 +618,8 @@ SESSION_CLIENT = [
 ]
 CLIENT += SESSION_CLIENT
 
-# Review-session server messages, in the exact shapes of server/net/review.cpp and
-# server/net/server.cpp (their encoders are the server's, not the protocol library's, so
-# scene_check cannot print them).
+# Review-session server messages written by hand (scene_check server prints the encoders' own;
+# these add the edge cases: a U64 state seq, 200 bookmarks, a patch with a null).
 
 
 def participant(id_, **over):
@@ -812,6 +813,12 @@ def header_client_types(header):
     return re.findall(r"X\((\w+),\s*\w+\)", body)
 
 
+def header_server_types(header):
+    body = header[header.index("#define TC_SERVER_MESSAGES(X)"):]
+    body = body[:body.index("\n\n")]
+    return re.findall(r"X\((\w+),\s*\w+\)", body)
+
+
 def def_types(schema, union):
     """The "type" consts of the messages listed in $defs[union], in order."""
     defs = schema["$defs"]
@@ -894,6 +901,7 @@ def main():
     # every client message of the header is in the schema and in the corpus, accepted and
     # refused
     header = (pdir / "include/tensorcast/protocol/messages.hpp").read_text()
+    header_server_messages = (pdir / "include/tensorcast/protocol/server_messages.hpp").read_text()
     header_types = header_client_types(header)
     if def_types(msg_schema, "client_message") != header_types:
         fails.add(f"client_message {def_types(msg_schema, 'client_message')} != header "
@@ -917,9 +925,18 @@ def main():
             fails.add(f"server message {json.dumps(doc)[:80]}: {e}")
         for e in schema_errors(msg_v, doc)[:1]:
             fails.add(f"server message {json.dumps(doc)[:80]} (root schema): {e}")
-    missing = server_types - {d["type"] for d in server_docs + SERVER_OK}
+    missing = server_types - {d["type"] for d in server_docs}
     if missing:
-        fails.add(f"server messages without a sample: {sorted(missing)}")
+        fails.add(f"server messages the encoders never wrote: {sorted(missing)}")
+    header_server = header_server_types(header_server_messages)
+    if set(header_server) != server_types:
+        fails.add(f"schema server_message types {sorted(server_types)} != "
+                  f"TC_SERVER_MESSAGES {sorted(header_server)}")
+    # the client's decoder and the encoder give every message back unchanged
+    round_trips = server_docs + SERVER_OK
+    for doc, out in zip(round_trips, run_check(args.scene_check, "decode", round_trips)):
+        if out.startswith("error ") or json.loads(out) != doc:
+            fails.add(f"decode then encode of {json.dumps(doc)[:120]} gave {out[:200]}")
     for doc in SERVER_BAD:
         if not schema_errors(server_v, doc):
             fails.add(f"server message schema accepts {json.dumps(doc)[:200]}")

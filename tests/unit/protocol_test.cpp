@@ -1,6 +1,7 @@
 // Message codec and scene validation: every error names its code and field.
 #include "tensorcast/protocol/messages.hpp"
 #include "tensorcast/protocol/scene.hpp"
+#include "tensorcast/protocol/server_messages.hpp"
 
 #include <gtest/gtest.h>
 
@@ -986,3 +987,31 @@ TEST(SceneNeeds, WhatAFrameReadsIsDecidedOnce) {
 
 }  // namespace
 }  // namespace tc::protocol
+
+namespace {
+
+TEST(MessageLists, TypeNamesAndSeqsComeFromTheDeclaredLists) {
+    namespace tp = tc::protocol;
+    // Every client message's name is its "type" on the wire.
+#define TC_X(name, type)                                            \
+    EXPECT_EQ(tp::type_name(tp::ClientMessage(tp::type{})), #name); \
+    EXPECT_EQ(tp::to_json(tp::ClientMessage(tp::type{})).value("type", ""), #name);
+    TC_CLIENT_MESSAGES(TC_X)
+#undef TC_X
+    EXPECT_EQ(tp::type_name(tp::ClientMessage(std::monostate{})), "none");
+    // And every server message's, and each decodes to the alternative it was encoded from.
+#define TC_X(name, type)                                         \
+    {                                                            \
+        const tp::ServerMessage m(std::in_place_type<tp::type>); \
+        EXPECT_EQ(tp::type_name(m), #name);                      \
+        EXPECT_EQ(tp::to_json(m).value("type", ""), #name);      \
+    }
+    TC_SERVER_MESSAGES(TC_X)
+#undef TC_X
+    EXPECT_EQ(tp::seq_of(tp::ClientMessage(tp::Render{.seq = 7})), 7u);
+    EXPECT_EQ(tp::seq_of(tp::ClientMessage(tp::Ack{9})), std::nullopt);
+    EXPECT_EQ(tp::seq_of(tp::ServerMessage(tp::SessionLeft{"s", 3})), 3u);
+    EXPECT_EQ(tp::seq_of(tp::ServerMessage(tp::Welcome{})), std::nullopt);
+}
+
+}  // namespace

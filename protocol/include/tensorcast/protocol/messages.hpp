@@ -101,13 +101,13 @@ std::optional<Encoding> encoding_from_string(std::string_view s);
 struct Hello {
     int protocol = kProtocolVersion;
     std::string client;
-    std::optional<std::string> token;
+    std::optional<std::string> token = std::nullopt;
     /// Encodings the client decodes (absent: both).
-    std::optional<std::vector<Encoding>> accept;
+    std::optional<std::vector<Encoding>> accept = std::nullopt;
 };
 struct Load {
     std::string dataset;
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     /// Ask for "progress" messages while the dataset is being loaded.
     bool progress = false;
 };
@@ -116,17 +116,17 @@ struct Update {
     nlohmann::json scene;  // a merge patch, validated when applied
 };
 struct Render {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     /// A ladder step: sets the quality preset and the encoding (see PROTOCOL.md).
-    std::optional<Level> level;
+    std::optional<Level> level = std::nullopt;
     /// Explicit encoding (overrides the level's). Neither: PNG.
-    std::optional<Encoding> encoding;
+    std::optional<Encoding> encoding = std::nullopt;
     /// JPEG quality 1..100 (ignored for PNG); absent: the level's, or 90.
-    std::optional<int> quality;
+    std::optional<int> quality = std::nullopt;
 };
 /// Turns the continuous stream of frames on or off.
 struct Stream {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     bool enabled = true;
     /// After the full-quality frame of a still scene, also send a lossless PNG.
     bool lossless = false;
@@ -141,40 +141,40 @@ struct Ack {
 /// Creates a review session (presenter or admin) on `dataset`, or, forking, from a bookmark's
 /// scene; the creator joins it holding the floor.
 struct SessionCreate {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     std::string dataset;  // may be empty with from_bookmark
     std::string name;
-    std::optional<std::int64_t> from_bookmark;
+    std::optional<std::int64_t> from_bookmark = std::nullopt;
     Tier tier = Tier::full;
 };
 struct SessionJoin {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     std::string id;
     Tier tier = Tier::full;
 };
 struct SessionLeave {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
 };
 enum class FloorAction { request, cancel, release, grant, deny, take };
 std::string_view to_string(FloorAction a);
 struct FloorRequest {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     FloorAction action = FloorAction::request;
-    std::optional<std::uint64_t> participant;  // grant: to whom; deny: whose request
+    std::optional<std::uint64_t> participant = std::nullopt;  // grant: to whom; deny: whose request
 };
 /// How this participant views the session: following the shared stream or detached to a
 /// private camera, its tier, and whether a still scene is also sent lossless.
 struct View {
-    std::optional<std::uint64_t> seq;
-    std::optional<bool> follow;
-    std::optional<Tier> tier;
-    std::optional<bool> lossless;
+    std::optional<std::uint64_t> seq = std::nullopt;
+    std::optional<bool> follow = std::nullopt;
+    std::optional<Tier> tier = std::nullopt;
+    std::optional<bool> lossless = std::nullopt;
 };
 /// A position to point at: normalised screen coordinates ([0,1]^2, origin top left) or world
 /// millimetres.
 struct Place {
-    std::optional<std::array<double, 2>> screen;
-    std::optional<std::array<double, 3>> world;
+    std::optional<std::array<double, 2>> screen = std::nullopt;
+    std::optional<std::array<double, 3>> world = std::nullopt;
 };
 /// An ephemeral pointer (neither screen nor world: the pointer is hidden).
 struct Pointer {
@@ -182,25 +182,25 @@ struct Pointer {
     std::string label;
 };
 struct Annotate {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     Place place;
     std::string label;
 };
 struct AnnotationRemove {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     std::uint64_t id = 0;
 };
 struct BookmarkSave {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     std::string name;
 };
 struct BookmarkList {
-    std::optional<std::uint64_t> seq;
-    std::optional<std::string> session;
-    std::optional<std::string> dataset;
+    std::optional<std::uint64_t> seq = std::nullopt;
+    std::optional<std::string> session = std::nullopt;
+    std::optional<std::string> dataset = std::nullopt;
 };
 struct BookmarkRestore {
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     std::int64_t id = 0;
 };
 
@@ -235,7 +235,7 @@ using ClientMessage = std::variant<
 struct ProtocolError {
     ErrorCode code = ErrorCode::internal;
     std::string message;
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
     std::string field;
     /// Set by the server from the code; in a reply, "fatal": true means the server closes.
     bool fatal() const { return is_fatal(code); }
@@ -260,6 +260,11 @@ std::expected<ClientMessage, ProtocolError> parse_client_message(std::string_vie
 
 /// Encodes a client message (used by the client and by tests).
 nlohmann::json to_json(const ClientMessage& message);
+
+/// The message's `seq` (what an error answering it echoes), when it has one.
+std::optional<std::uint64_t> seq_of(const ClientMessage& message);
+/// The wire "type" of a client message ("none" for the empty alternative).
+std::string_view type_name(const ClientMessage& message);
 
 // ---- server -> client -------------------------------------------------------------------
 
@@ -314,13 +319,14 @@ struct Loaded {
     std::array<int, 3> dims{0, 0, 0};
     glm::vec3 spacing_mm{0.0f};
     Camera default_camera;
-    std::optional<std::uint64_t> seq;
-    std::optional<std::array<int, 3>> mri_dims;  // when the dataset has a structural MRI
-    std::vector<std::string> warnings;           // suspicious but loadable input
-    std::uint64_t non_finite_voxels = 0;         // loaded as empty space
-    std::uint64_t cpu_bytes = 0;                 // resident memory of its volumes
-    std::uint64_t gpu_bytes = 0;                 // its textures on the GPU
-    double midsagittal_x_mm = 0.0;               // world x of the mirroring plane
+    std::optional<std::uint64_t> seq = std::nullopt;
+    std::optional<std::array<int, 3>> mri_dims =
+        std::nullopt;                     // when the dataset has a structural MRI
+    std::vector<std::string> warnings;    // suspicious but loadable input
+    std::uint64_t non_finite_voxels = 0;  // loaded as empty space
+    std::uint64_t cpu_bytes = 0;          // resident memory of its volumes
+    std::uint64_t gpu_bytes = 0;          // its textures on the GPU
+    double midsagittal_x_mm = 0.0;        // world x of the mirroring plane
 };
 
 /// Sent while a load runs, to the connections whose load asked for it.
@@ -328,7 +334,7 @@ struct Progress {
     std::string dataset;
     std::string stage;  // "generate", "read tensors", "fit", "read mri", "upload"
     double fraction = 0.0;
-    std::optional<std::uint64_t> seq;
+    std::optional<std::uint64_t> seq = std::nullopt;
 };
 
 nlohmann::json to_json(const Welcome& w);
