@@ -24,6 +24,7 @@ add_library(tensorcast_core STATIC
     codec/image_files.cpp
     core/log.cpp
     core/work_queue.cpp
+    data/catalog.cpp
     data/datasets.cpp
     raycast/camera.cpp
     raycast/cpu_raycast.cpp

@@ -1,6 +1,6 @@
 #pragma once
-// The datasets a server offers: the built-in phantom plus those of a catalogue file, whose
-// volumes live under one data root. Clients name datasets by id only.
+// The datasets a server offers, loaded: the built-in phantom plus those of a catalogue file
+// (data/catalog.hpp), whose volumes live under one data root. Clients name datasets by id only.
 //
 // Loading runs on the store's own loader thread (never a network or the render thread). A
 // dataset loaded once is shared by every session that uses it (sessions hold leases); when the
@@ -23,26 +23,12 @@
 #include <vector>
 
 #include "core/work_queue.hpp"
+#include "data/catalog.hpp"
 #include "tensorcast/protocol/messages.hpp"
 #include "volume/phantom.hpp"
 #include "volume/volume_loader.hpp"
 
 namespace tc {
-
-struct DatasetEntry {
-    enum class Kind { phantom, files };
-    std::string id;
-    std::string title;
-    Kind kind = Kind::phantom;
-    PhantomParams phantom;  // kind phantom
-    TensorSource tensors;   // kind files: absolute paths, checked to lie inside the data root
-    std::string mri;        // optional structural MRI (absolute path)
-    /// The catalogue's data root (canonical): files may refer to others (NRRD detached data)
-    /// only inside it.
-    std::string data_root;
-    /// World x of the mid-sagittal plane (mirroring); default 0 (scanner and MNI convention).
-    double midsagittal_x_mm = 0.0;
-};
 
 struct Dataset {
     std::uint64_t serial = 0;  // unique per load, so a reload of the same id is a new dataset
@@ -68,19 +54,6 @@ inline constexpr double kContentFa = 0.1;
 
 /// World box of the voxel cells of `volume` whose FA is at least `min_fa`; false when none.
 bool anisotropic_bounds(const TensorVolume& volume, double min_fa, glm::dvec3& lo, glm::dvec3& hi);
-
-/// The built-in default dataset.
-DatasetEntry builtin_phantom_entry();
-
-/// Reads a catalogue (JSON, see docs/server.md "Catalogue"). Relative data roots are relative to
-/// the catalogue's folder. Every path must name an existing file inside the data root: absolute
-/// paths, ".." and symlinks that lead outside are refused. Errors name the file and the entry.
-std::expected<std::vector<DatasetEntry>, std::string> read_catalog(const std::string& path);
-
-/// Checks that `relative` is a relative path without "..", that root/relative exists, and that
-/// it resolves (following symlinks) inside `root`. Returns the resolved absolute path.
-std::expected<std::string, std::string> resolve_inside(const std::string& root,
-                                                       const std::string& relative);
 
 /// Builds a dataset from its entry in the calling thread (generates the phantom or loads the
 /// files). Used by the store and by tools.

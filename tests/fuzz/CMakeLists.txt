@@ -62,6 +62,7 @@ set(render "${server}/render")
 add_library(tensorcast_fuzz_server STATIC
     ${server}/raycast/camera.cpp
     ${server}/raycast/cpu_raycast.cpp
+    ${server}/data/catalog.cpp
     ${server}/data/datasets.cpp
     ${server}/core/work_queue.cpp
     ${server}/codec/encoder.cpp
