@@ -118,9 +118,9 @@ class Driver final : public DriveControl {
     }
     const std::optional<SessionState>& session() const { return session_; }
     /// A session message: told (one line), and the camera followed while others drive.
-    void session_message(const protocol::ServerMessage& m) {
+    Next session_message(const protocol::ServerMessage& m) {
         if (!session_)
-            return;
+            return Next::go_on;
         const std::string line = session_->apply(m);
         if (!line.empty())
             log(line, true);
@@ -131,6 +131,7 @@ class Driver final : public DriveControl {
         }
         if (session_->driving())
             refused_ = false;
+        return Next::go_on;
     }
     /// A SpaceMouse button asked for a snapshot: a lossless render of the view, saved.
     void request_snapshot() {
@@ -169,7 +170,7 @@ class Driver final : public DriveControl {
         return view_.flush(now, session_ ? session_->state_seq() : 0);
     }
     /// One frame: acknowledge, measure, show or save, status.
-    std::expected<void, Failure> frame(const client::Message& m, FrameWindow* window) {
+    std::expected<Next, Failure> frame(const client::Message& m, FrameWindow* window) {
         const auto now = Clock::now();
         auto f = decode(m);
         if (!f)
@@ -185,7 +186,7 @@ class Driver final : public DriveControl {
             log(fmt::format("snapshot: {} ({}x{}, {})", path, h.width, h.height,
                             describe_quality(h)),
                 true);
-            return {};
+            return Next::go_on;
         }
         const bool settled_frame = h.level != protocol::Level::interactive;
         auto shown = view_.frame(*f, now, window, opt_.out_dir, opt_.pattern,
@@ -205,7 +206,7 @@ class Driver final : public DriveControl {
         }
         if (window)
             window->set_title("tensorcast drive - " + status(now, true));
-        return {};
+        return Next::go_on;
     }
     /// The status line: fps, latency, level, lossy or lossless, and the scene's toggles.
     std::string status(Clock::time_point now, bool brief = false) {
@@ -460,29 +461,12 @@ int drive_main(int argc, char** argv) {
     handle_quit_signals();  // from here on Ctrl-C ends the loop, which restores the terminal
 
     // The window, or where frames go instead.
-    std::unique_ptr<FrameWindow> window;
-    if (!opt.no_window) {
-        auto w = FrameWindow::open(fmt::format("tensorcast drive - {}", scene_flags.dataset), width,
-                                   height);
-        if (w) {
-            window = std::move(*w);
-            std::cerr << fmt::format("tensorcast drive: showing frames in a window ({}, {}x{})\n",
-                                     window->driver(), width, height);
-        } else {
-            std::cerr << "tensorcast drive: no window: " << w.error() << "\n";
-        }
-    }
-    if (!window && opt.out_dir.empty())
-        opt.out_dir = "tensorcast-frames";
-    if (!opt.out_dir.empty()) {
-        std::error_code ec;
-        fs::create_directories(opt.out_dir, ec);
-        if (ec)
-            return report(kCmd, {kExitOutput,
-                                 fmt::format("cannot create {}: {}", opt.out_dir, ec.message())});
-        std::cerr << fmt::format("tensorcast drive: saving {} frames into {} as {}\n", opt.save,
-                                 fs::absolute(opt.out_dir).string(), opt.pattern);
-    }
+    auto output =
+        open_frame_output(kCmd, fmt::format("tensorcast drive - {}", scene_flags.dataset), width,
+                          height, opt.no_window, opt.out_dir, opt.pattern, opt.save);
+    if (!output)
+        return report(kCmd, output.error());
+    std::unique_ptr<FrameWindow> window = std::move(*output);
 
     // The starting view: the flags' camera, else the dataset's default view (fitted to the
     // viewport), which the server also shows while no camera has been sent.
@@ -599,23 +583,10 @@ int drive_main(int argc, char** argv) {
         }
         return std::nullopt;
     };
-    loop.flush = [&](Clock::time_point now) { return driver.flush(now); };
-    loop.on_frame = [&](const client::Message& m) -> std::expected<Next, Failure> {
-        if (auto ok = driver.frame(m, window.get()); !ok)
-            return std::unexpected(ok.error());
-        return Next::go_on;
+    bind_stream_side(loop, driver, window.get());
+    loop.tell = [](const std::string& line) {
+        std::cerr << "\ntensorcast drive: " << line << "\n";
     };
-    loop.on_message = [&](const protocol::ServerMessage& m) {
-        if (const auto* e = std::get_if<protocol::ProtocolError>(&m))
-            std::cerr << "\ntensorcast drive: the server answered: " << describe_error(*e) << "\n";
-        else if (std::holds_alternative<protocol::Shutdown>(m))
-            std::cerr << "\ntensorcast drive: the server is shutting down\n";
-        else
-            driver.session_message(m);
-        return Next::go_on;
-    };
-    loop.on_failure = [&](const DrainFailure& f) { return report(kCmd, f.failure); };
-    loop.status = [&](Clock::time_point now) { return driver.status(now); };
     const int rc = run_stream_loop(cn.ws(), kCmd, tty_out, loop);
     raw.reset();  // the terminal back as it was
     window.reset();

@@ -144,7 +144,7 @@ class Joiner final : public DriveControl {
 
     /// A session message: told, and the shared camera followed (when not detached and not
     /// driving: then the camera is this participant's).
-    void session_message(const protocol::ServerMessage& m) {
+    Next session_message(const protocol::ServerMessage& m) {
         const std::string line = session_.apply(m);
         if (!line.empty())
             log(line, true);
@@ -159,6 +159,7 @@ class Joiner final : public DriveControl {
             refused_ = false;
             had_floor_ = true;
         }
+        return session_.left ? Next::end : Next::go_on;
     }
 
     std::expected<void, Failure> flush(Clock::time_point now) {
@@ -166,7 +167,8 @@ class Joiner final : public DriveControl {
         return view_.flush(now, session_.state_seq());
     }
 
-    std::expected<void, Failure> frame(const client::Message& m, FrameWindow* window) {
+    /// Pauses the drain once --frames frames have come (the loop then ends).
+    std::expected<Next, Failure> frame(const client::Message& m, FrameWindow* window) {
         const auto now = Clock::now();
         auto f = decode(m);
         if (!f)
@@ -192,7 +194,7 @@ class Joiner final : public DriveControl {
         if (window)
             window->set_title(fmt::format("tensorcast {} {} - {}", opt_.watch ? "watch" : "join",
                                           session_.id(), status(now)));
-        return {};
+        return opt_.frames > 0 && view_.frames() >= opt_.frames ? Next::pause : Next::go_on;
     }
 
     std::string status(Clock::time_point now) {
@@ -406,27 +408,11 @@ int join_or_watch(int argc, char** argv, bool watch) {
         width = vp.value("width", width);
         height = vp.value("height", height);
     }
-    std::unique_ptr<FrameWindow> window;
-    if (!opt.no_window) {
-        auto w =
-            FrameWindow::open(fmt::format("tensorcast {} {}", cmd, opt.session), width, height);
-        if (w) {
-            window = std::move(*w);
-        } else {
-            std::cerr << "tensorcast " << cmd << ": no window: " << w.error() << "\n";
-        }
-    }
-    if (!window && opt.out_dir.empty())
-        opt.out_dir = "tensorcast-frames";
-    if (!opt.out_dir.empty()) {
-        std::error_code ec;
-        fs::create_directories(opt.out_dir, ec);
-        if (ec)
-            return report(
-                cmd, {kExitOutput, fmt::format("cannot create {}: {}", opt.out_dir, ec.message())});
-        std::cerr << fmt::format("tensorcast {}: saving frames into {} as {}\n", cmd,
-                                 fs::absolute(opt.out_dir).string(), opt.pattern);
-    }
+    auto output = open_frame_output(cmd, fmt::format("tensorcast {} {}", cmd, opt.session), width,
+                                    height, opt.no_window, opt.out_dir, opt.pattern, "");
+    if (!output)
+        return report(cmd, output.error());
+    std::unique_ptr<FrameWindow> window = std::move(*output);
     Joiner joiner(cn, opt, session, !tty_out);
     joiner.log(fmt::format("joined {}{}", joiner.session().describe(),
                            session.rejoined ? " (rejoined: your place was kept)" : ""),
@@ -450,7 +436,6 @@ int join_or_watch(int argc, char** argv, bool watch) {
     }
     KeyboardInput keyboard(STDIN_FILENO, !tty_in);
 
-    bool shutting_down = false;
     const auto start = Clock::now();
     StreamLoop loop;
     loop.before = [&](Clock::time_point now) -> std::optional<int> {
@@ -476,30 +461,8 @@ int join_or_watch(int argc, char** argv, bool watch) {
         }
         return std::nullopt;
     };
-    loop.flush = [&](Clock::time_point now) { return joiner.flush(now); };
-    loop.on_frame = [&](const client::Message& m) -> std::expected<Next, Failure> {
-        if (auto ok = joiner.frame(m, window.get()); !ok)
-            return std::unexpected(ok.error());
-        return opt.frames > 0 && joiner.frames() >= opt.frames ? Next::pause : Next::go_on;
-    };
-    loop.on_message = [&](const protocol::ServerMessage& m) {
-        if (const auto* e = std::get_if<protocol::ProtocolError>(&m)) {
-            joiner.log("the server answered: " + describe_error(*e), true);
-        } else if (std::holds_alternative<protocol::Shutdown>(m)) {
-            joiner.log("the server is shutting down", true);
-            shutting_down = true;
-        } else {
-            joiner.session_message(m);
-            if (joiner.session().left)
-                return Next::end;
-        }
-        return Next::go_on;
-    };
-    loop.on_failure = [&](const DrainFailure& f) {
-        // A connection the server closes while shutting down ends the join normally.
-        return f.connection_lost && shutting_down ? kExitOk : report(cmd, f.failure);
-    };
-    loop.status = [&](Clock::time_point now) { return joiner.status(now); };
+    bind_stream_side(loop, joiner, window.get());
+    loop.tell = [&](const std::string& line) { joiner.log(line, true); };
     const int rc = run_stream_loop(cn.ws(), cmd, tty_out, loop);
     raw.reset();
     window.reset();

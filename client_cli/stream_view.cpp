@@ -3,6 +3,7 @@
 #include <fmt/format.h>
 
 #include <cmath>
+#include <filesystem>
 #include <iostream>
 
 #include "codec/encoder.hpp"
@@ -72,6 +73,35 @@ std::expected<StreamView::Shown, Failure> StreamView::frame(const protocol::Deco
     return shown;
 }
 
+std::expected<std::unique_ptr<FrameWindow>, Failure> open_frame_output(
+    std::string_view command, const std::string& title, int width, int height, bool no_window,
+    std::string& out_dir, const std::string& pattern, std::string_view which) {
+    std::unique_ptr<FrameWindow> window;
+    if (!no_window) {
+        auto w = FrameWindow::open(title, width, height);
+        if (w) {
+            window = std::move(*w);
+            std::cerr << fmt::format("tensorcast {}: showing frames in a window ({}, {}x{})\n",
+                                     command, window->driver(), width, height);
+        } else {
+            std::cerr << "tensorcast " << command << ": no window: " << w.error() << "\n";
+        }
+    }
+    if (!window && out_dir.empty())
+        out_dir = "tensorcast-frames";
+    if (!out_dir.empty()) {
+        std::error_code ec;
+        std::filesystem::create_directories(out_dir, ec);
+        if (ec)
+            return std::unexpected(
+                Failure{kExitOutput, fmt::format("cannot create {}: {}", out_dir, ec.message())});
+        std::cerr << fmt::format("tensorcast {}: saving {}{}frames into {} as {}\n", command, which,
+                                 which.empty() ? "" : " ",
+                                 std::filesystem::absolute(out_dir).string(), pattern);
+    }
+    return window;
+}
+
 WindowEvents apply_window_events(FrameWindow& window, DriveControl& control, double zoom_step,
                                  bool view_only) {
     WindowEvents ev = window.poll();
@@ -127,6 +157,19 @@ int run_stream_loop(client::WsClient& ws, std::string_view command, bool tty_out
     using Clock = StreamLoop::Clock;
     int rc = kExitOk;
     auto last_status = Clock::now();
+    bool shutting_down = false;
+    const auto on_message = [&](const protocol::ServerMessage& m) {
+        if (const auto* e = std::get_if<protocol::ProtocolError>(&m)) {
+            loop.tell("the server answered: " + describe_error(*e));
+            return Next::go_on;
+        }
+        if (std::holds_alternative<protocol::Shutdown>(m)) {
+            loop.tell("the server is shutting down");
+            shutting_down = true;
+            return Next::go_on;
+        }
+        return loop.on_message ? loop.on_message(m) : Next::go_on;
+    };
     while (g_quit_signal.load() == 0) {
         const auto now = Clock::now();
         if (auto stop = loop.before(now)) {
@@ -137,10 +180,11 @@ int run_stream_loop(client::WsClient& ws, std::string_view command, bool tty_out
             rc = report(command, ok.error());
             break;
         }
-        auto drained =
-            drain_messages(ws, std::chrono::milliseconds(5), loop.on_frame, loop.on_message);
+        auto drained = drain_messages(ws, std::chrono::milliseconds(5), loop.on_frame, on_message);
         if (!drained) {
-            rc = loop.on_failure(drained.error());
+            // A connection the server closes while shutting down ends the loop normally.
+            const DrainFailure& f = drained.error();
+            rc = f.connection_lost && shutting_down ? kExitOk : report(command, f.failure);
             break;
         }
         if (*drained == Next::end)

@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <expected>
 #include <functional>
+#include <memory>
 #include <optional>
 #include <string>
 #include <vector>
@@ -31,6 +32,14 @@ class DriveControl;
 /// `zoom_step` a notch). The caller handles resizing and closing from what is returned.
 WindowEvents apply_window_events(FrameWindow& window, DriveControl& control, double zoom_step,
                                  bool view_only);
+
+/// Where a stream's frames go: a window `title` of width x height (unless `no_window`, or when
+/// none can open), else numbered files in `out_dir` ("tensorcast-frames" when it is empty);
+/// `out_dir`, when set, is created. Says which on stderr (`which`: the frames saved, "all",
+/// "settled" or ""). No window: a null pointer; a folder that cannot be made: the failure.
+std::expected<std::unique_ptr<FrameWindow>, Failure> open_frame_output(
+    std::string_view command, const std::string& title, int width, int height, bool no_window,
+    std::string& out_dir, const std::string& pattern, std::string_view which);
 
 /// What a handler of drain_messages wants next.
 enum class Next {
@@ -55,20 +64,31 @@ std::expected<Next, DrainFailure> drain_messages(
 /// until `before` returns an exit code, each turn: `before` (the inputs, the window's events,
 /// the command's own ends), `flush` (what is due to be sent), the frames and messages that came
 /// (drain_messages, waiting up to 5 ms; a handler's Next::end ends the loop), and on a terminal
-/// the status line every 200 ms. The status line is written once more at the end. Returns the
-/// exit code: `before`'s, report()'s for a failed flush, `on_failure`'s for a failed drain, else
-/// kExitOk.
+/// the status line every 200 ms. The status line is written once more at the end. An error
+/// reply and the server's shutdown are told (`tell`); every other control message goes to
+/// `on_message`. Returns the exit code: `before`'s, report()'s for a failed flush or drain
+/// (after a shutdown, a connection the server closes ends the loop with kExitOk), else kExitOk.
 struct StreamLoop {
     using Clock = std::chrono::steady_clock;
     std::function<std::optional<int>(Clock::time_point now)> before;
     std::function<std::expected<void, Failure>(Clock::time_point now)> flush;
     std::function<std::expected<Next, Failure>(const client::Message&)> on_frame;
     std::function<Next(const protocol::ServerMessage&)> on_message;
-    std::function<int(const DrainFailure&)> on_failure;
+    std::function<void(const std::string& line)> tell;
     std::function<std::string(Clock::time_point now)> status;
 };
 int run_stream_loop(client::WsClient& ws, std::string_view command, bool tty_out,
                     const StreamLoop& loop);
+/// `loop`'s flush, on_frame, on_message and status from a command's side of the stream (drive's
+/// Driver, join's Joiner): `side.flush(now)`, `side.frame(message, window)` and
+/// `side.session_message(message)` (each saying what comes next), `side.status(now)`.
+template <class Side>
+void bind_stream_side(StreamLoop& loop, Side& side, FrameWindow* window) {
+    loop.flush = [&side](StreamLoop::Clock::time_point now) { return side.flush(now); };
+    loop.on_frame = [&side, window](const client::Message& m) { return side.frame(m, window); };
+    loop.on_message = [&side](const protocol::ServerMessage& m) { return side.session_message(m); };
+    loop.status = [&side](StreamLoop::Clock::time_point now) { return side.status(now); };
+}
 
 class StreamView {
   public:
