@@ -66,6 +66,7 @@ add_library(tensorcast_net STATIC
     net/bookmarks.cpp
     net/floor.cpp
     net/frame_cost.cpp
+    net/frame_spec.cpp
     net/http_front.cpp
     net/http_session.cpp
     net/metrics.cpp

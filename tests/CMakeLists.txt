@@ -65,6 +65,7 @@ if(TENSORCAST_GL_FREE_TESTS)
             net/auth_test.cpp
             net/bookmarks_test.cpp
             net/floor_test.cpp
+            net/frame_spec_test.cpp
             net/http_front_test.cpp
             net/ladder_test.cpp
             net/metrics_test.cpp

@@ -22,6 +22,7 @@
 #include "net/bookmarks.hpp"
 #include "net/connection.hpp"
 #include "net/frame_cost.hpp"
+#include "net/frame_spec.hpp"
 #include "net/metrics.hpp"
 #include "net/rate_limit.hpp"
 #include "net/review.hpp"
@@ -528,21 +529,7 @@ class Session : public Connection,
     // ---- render on demand ----------------------------------------------------------------------
 
     RenderService::FrameSpec level_spec(protocol::Level level) const override {
-        RenderService::FrameSpec spec;
-        spec.level = level;
-        if (level == protocol::Level::interactive)
-            spec.preset = config_.interactive_preset;
-        if (level == protocol::Level::lossless || !accept_jpeg_) {
-            spec.encode.encoding = protocol::Encoding::png;
-        } else {
-            spec.encode.encoding = protocol::Encoding::jpeg;
-            const bool moving = level == protocol::Level::interactive;
-            spec.encode.jpeg_quality =
-                moving ? config_.interactive_jpeg_quality : config_.full_jpeg_quality;
-            spec.encode.subsampling =
-                moving && config_.interactive_subsampled ? Subsampling::s420 : Subsampling::s444;
-        }
-        return spec;
+        return tc::level_spec(config_, level, accept_jpeg_);
     }
 
     void on_message(protocol::Render& r) {
@@ -560,27 +547,9 @@ class Session : public Connection,
                         {}});
             return;
         }
-        // Without a level: the scene's own quality, labelled by the encoding (PNG unless asked).
-        const protocol::Level level =
-            r.level.value_or(r.encoding == protocol::Encoding::jpeg ? protocol::Level::full
-                                                                    : protocol::Level::lossless);
-        RenderService::FrameSpec spec = level_spec(level);
-        if (!r.level)
-            spec.encode.jpeg_quality = 90;
-        if (r.encoding && *r.encoding != spec.encode.encoding) {
-            spec.encode.encoding = *r.encoding;
-            spec.encode.subsampling = Subsampling::s444;
-            if (*r.encoding == protocol::Encoding::jpeg && spec.level == protocol::Level::lossless)
-                spec.level = protocol::Level::full;  // a JPEG is never labelled lossless
-        }
-        if (r.quality)
-            spec.encode.jpeg_quality = *r.quality;
-        const bool png = spec.encode.encoding == protocol::Encoding::png;
-        if ((png && !accept_png_) || (!png && !accept_jpeg_)) {
-            send_error({protocol::ErrorCode::bad_field,
-                        fmt::format("this connection's hello.accept does not include {}",
-                                    protocol::to_string(spec.encode.encoding)),
-                        r.seq, r.encoding ? "encoding" : "level"});
+        auto spec = render_spec(config_, r, {.png = accept_png_, .jpeg = accept_jpeg_});
+        if (!spec) {
+            send_error(spec.error());
             return;
         }
         if (renders_in_flight_ >= config_.max_renders_in_flight) {
@@ -595,17 +564,16 @@ class Session : public Connection,
         RenderService::Snapshot state = shared_state ? std::move(*shared_state) : snapshot();
         if (state.dataset) {
             if (auto e =
-                    cost_error(*state.dataset, state.scene, spec.preset, r.seq, "this frame")) {
+                    cost_error(*state.dataset, state.scene, spec->preset, r.seq, "this frame")) {
                 send_error(*e);
                 return;
             }
         }
         ++renders_in_flight_;
-        spec.request_seq = r.seq.value_or(0);
         RenderService::FrameRequest req;
         req.state = std::move(state);
         req.state.arrival = Clock::now();  // the render request is the input it answers
-        req.spec = spec;
+        req.spec = *spec;
         req.owner = this->weak_from_this();
         renderer_.render(std::move(req), [weak = this->weak_from_this(), seq = r.seq](auto result) {
             auto self = weak.lock();
