@@ -329,6 +329,43 @@ void ReviewBinding::on_message(const protocol::BookmarkRestore& m) {
     forward<&Review::restore_bookmark>(m);
 }
 
+void ReviewBinding::on_message(const protocol::BookmarkList& m) {
+    // In a session or not: without a filter, a session's participant lists its session's.
+    if (!host_.require_hello(m.seq))
+        return;
+    const ServerConfig& config = shared_->config;
+    if (!config.bookmarks) {
+        host_.send_error({protocol::ErrorCode::storage_failed,
+                          "this server keeps no bookmarks (no database)",
+                          m.seq,
+                          {}});
+        return;
+    }
+    BookmarkQuery q;
+    q.session = m.session;
+    q.dataset = m.dataset;
+    if (!q.session && !q.dataset)
+        q.session = id();
+    config.bookmarks->list(q, [this, weak = host_.weak(), seq = m.seq](auto r) {
+        auto keep = weak.lock();
+        if (!keep)
+            return;
+        json j;
+        if (r) {
+            protocol::BookmarkListing listing{{}, seq};
+            for (const auto& b : *r)
+                listing.items.push_back(bookmark_item(b));
+            j = protocol::to_json(listing);
+        } else {
+            j = protocol::to_json(protocol::ProtocolError{protocol::ErrorCode::storage_failed,
+                                                          "listing bookmarks failed: " + r.error(),
+                                                          seq,
+                                                          {}});
+        }
+        asio::post(host_.executor(), [this, keep, j = std::move(j)] { host_.send_json(j); });
+    });
+}
+
 void ReviewBinding::on_message(const protocol::Pointer& m) {
     if (in_review(std::nullopt))
         review_->pointer(member_id_, m);

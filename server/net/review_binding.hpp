@@ -1,6 +1,7 @@
 #pragma once
 // A connection's part in a review session (net/review.hpp): creating and joining one, leaving,
-// the messages that only a session handles (floor, annotations, pointers, bookmarks, view), the
+// the messages that only a session handles (floor, annotations, pointers, bookmarks, view), and
+// bookmark_list (also outside a session), the
 // shared stream's frames for a follower (newest wins, within the connection's flow control) and
 // a detached participant's own view of the shared scene. The protocol session (session.cpp)
 // owns one and hands it the review messages; the binding reaches the connection back only
@@ -106,6 +107,7 @@ class ReviewBinding {
     void on_message(const protocol::AnnotationRemove& m);
     void on_message(const protocol::BookmarkSave& m);
     void on_message(const protocol::BookmarkRestore& m);
+    void on_message(const protocol::BookmarkList& m);
     void on_message(const protocol::View& m);
     void on_message(const protocol::Pointer& m);
 

@@ -705,43 +705,6 @@ class Session : public Connection,
 
     // ---- review sessions (net/review_binding.hpp) ---------------------------------------------
 
-    void on_message(protocol::BookmarkList& m) {
-        if (!require_hello(m.seq))
-            return;
-        if (!config_.bookmarks) {
-            send_error({protocol::ErrorCode::storage_failed,
-                        "this server keeps no bookmarks (no database)",
-                        m.seq,
-                        {}});
-            return;
-        }
-        BookmarkQuery q;
-        q.session = m.session;
-        q.dataset = m.dataset;
-        if (!q.session && !q.dataset)
-            q.session = review_.id();  // in a session: its own bookmarks
-        config_.bookmarks->list(q, [weak = this->weak_from_this(), seq = m.seq](auto r) {
-            auto self = weak.lock();
-            if (!self)
-                return;
-            json j;
-            if (r) {
-                protocol::BookmarkListing listing{{}, seq};
-                for (const auto& b : *r)
-                    listing.items.push_back(bookmark_item(b));
-                j = protocol::to_json(listing);
-            } else {
-                j = protocol::to_json(
-                    protocol::ProtocolError{protocol::ErrorCode::storage_failed,
-                                            "listing bookmarks failed: " + r.error(),
-                                            seq,
-                                            {}});
-            }
-            asio::post(self->transport_.executor(),
-                       [self, j = std::move(j)] { self->send_json(j); });
-        });
-    }
-
     // ---- shutdown ----------------------------------------------------------------------------
 
     void on_shutdown(std::chrono::milliseconds grace) {
