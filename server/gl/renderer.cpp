@@ -6,6 +6,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <iterator>
 #include <memory>
 #include <type_traits>
 #include <vector>
@@ -114,33 +115,34 @@ std::uint64_t GpuDataset::bytes() const {
 }
 
 std::string Variant::key() const {
-    return fmt::format("d{}m{}p{}M{}s{}b{}f{}c{}F{}k{}S{}l{}L{}j{}e{}g{}", layer_dti, layer_mri,
-                       pass, measure, solver, brightness, filters, clip_planes, fa_clip, mri_kind,
-                       shading, lens, lens_model, jitter, ess, gradients);
+    std::string k;
+#define TC_X(type, member, init, define, letter) \
+    fmt::format_to(std::back_inserter(k), "{}{}", letter, member);
+    TC_VARIANT_FEATURES(TC_X)
+#undef TC_X
+    return k;
+}
+
+std::vector<ShaderDefine> Variant::defines() const {
+    const auto value = [](auto x) {
+        if constexpr (std::is_same_v<decltype(x), bool>)
+            return std::string(x ? "1" : "0");
+        else
+            return std::to_string(x);
+    };
+    return {
+#define TC_X(type, member, init, define, letter) {define, value(member)},
+        TC_VARIANT_FEATURES(TC_X)
+#undef TC_X
+    };
 }
 
 namespace {
 
 std::vector<ShaderDefine> defines_of(const Variant& v) {
-    auto b = [](bool x) { return std::string(x ? "1" : "0"); };
-    auto i = [](int x) { return std::to_string(x); };
     std::vector<ShaderDefine> d = interface_defines();
-    d.insert(d.end(), {{"LAYER_DTI", b(v.layer_dti)},
-                       {"LAYER_MRI", b(v.layer_mri)},
-                       {"PASS", i(v.pass)},
-                       {"MEASURE", i(v.measure)},
-                       {"SOLVER", i(v.solver)},
-                       {"BRIGHTNESS", b(v.brightness)},
-                       {"NUM_FILTERS", i(v.filters)},
-                       {"NUM_CLIP", i(v.clip_planes)},
-                       {"FA_CLIP", b(v.fa_clip)},
-                       {"MRI_KIND", i(v.mri_kind)},
-                       {"SHADING", b(v.shading)},
-                       {"LENS", b(v.lens)},
-                       {"LENS_MODEL", i(v.lens_model)},
-                       {"JITTER", b(v.jitter)},
-                       {"ESS", b(v.ess)},
-                       {"MRI_GRADIENTS", b(v.gradients)}});
+    const auto features = v.defines();
+    d.insert(d.end(), features.begin(), features.end());
     return d;
 }
 

@@ -158,23 +158,40 @@ struct FrameTimings {
     bool deferred = false;
 };
 
-/// The features a scene enables, as the program variant sees them.
+// The features a scene enables that make a different ray-casting program, declared once:
+// X(type, member, default, GLSL define, key letter). The Variant struct, its cache key and the
+// #defines handed to raycast.frag all come from this list; Renderer::variant_for says how a
+// scene sets each one. A new feature that changes the program is one row here, its line in
+// variant_for and its #if in the shader.
+#define TC_VARIANT_FEATURES(X)                              \
+    X(bool, layer_dti, true, "LAYER_DTI", "d")              \
+    X(bool, layer_mri, false, "LAYER_MRI", "m")             \
+    X(int, pass, 0, "PASS", "p")                            \
+    X(int, measure, 0, "MEASURE", "M")                      \
+    X(int, solver, 0, "SOLVER", "s")                        \
+    X(bool, brightness, false, "BRIGHTNESS", "b")           \
+    X(int, filters, 0, "NUM_FILTERS", "f")                  \
+    X(int, clip_planes, 0, "NUM_CLIP", "c")                 \
+    X(bool, fa_clip, false, "FA_CLIP", "F")                 \
+    X(int, mri_kind, 0, "MRI_KIND", "k")                    \
+    X(bool, shading, false, "SHADING", "S")                 \
+    X(bool, lens, false, "LENS", "l")                       \
+    X(int, lens_model, 0, "LENS_MODEL", "L")                \
+    X(bool, jitter, false, "JITTER", "j")                   \
+    X(bool, ess, false, "ESS", "e")                         \
+    /* the MRI's gradients are read (protocol::scene_needs: \
+       a function of the fields above) */                   \
+    X(bool, gradients, false, "MRI_GRADIENTS", "g")
+
+/// The features a scene enables, as the program variant sees them (TC_VARIANT_FEATURES).
 struct Variant {
-    bool layer_dti = true, layer_mri = false;
-    int pass = 0;
-    int measure = 0, solver = 0;
-    bool brightness = false;
-    int filters = 0, clip_planes = 0;
-    bool fa_clip = false;
-    int mri_kind = 0;
-    bool shading = false;
-    bool lens = false;
-    int lens_model = 0;
-    bool jitter = false, ess = false;
-    /// The MRI's gradients are read (protocol::scene_needs; a function of the fields above, so
-    /// no variant of its own).
-    bool gradients = false;
+#define TC_X(type, member, init, define, letter) type member = init;
+    TC_VARIANT_FEATURES(TC_X)
+#undef TC_X
+    /// The program cache's key: every feature's letter and value.
     std::string key() const;
+    /// The #defines of this variant's features (the shader interface's names not included).
+    std::vector<ShaderDefine> defines() const;
 };
 
 /// Bounds of the cache of ray-casting program variants; the least recently used go first. On

@@ -14,7 +14,9 @@
 
 #include <cstdio>
 #include <cstdlib>
+#include <set>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "gl/gl_world.hpp"
@@ -159,6 +161,40 @@ TEST(GlProgramCache, NeverHoldsMoreThanItsByteBound) {
         EXPECT_LE(st.programs, 2u);
     }
     EXPECT_EQ(r.program_cache_stats().evictions, 4u);
+}
+
+TEST(GlProgramCache, TheFeatureListMakesEveryVariantsKeyAndDefines) {
+    // Each feature of TC_VARIANT_FEATURES changed alone gives another key, and its #define
+    // (named once, with the value) follows it.
+    const Variant base;
+    const auto base_defines = base.defines();
+    std::set<std::string> names;
+    for (const auto& d : base_defines)
+        EXPECT_TRUE(names.insert(d.name).second) << d.name << " is defined twice";
+    std::size_t features = 0;
+#define TC_X(type, member, init, define, letter)                                    \
+    {                                                                               \
+        ++features;                                                                 \
+        Variant v;                                                                  \
+        if constexpr (std::is_same_v<type, bool>)                                   \
+            v.member = !v.member;                                                   \
+        else                                                                        \
+            v.member = v.member + 2;                                                \
+        EXPECT_NE(v.key(), base.key()) << #member;                                  \
+        std::string value;                                                          \
+        for (const auto& d : v.defines())                                           \
+            if (d.name == define)                                                   \
+                value = d.value;                                                    \
+        const bool is_bool = std::is_same_v<type, bool>;                            \
+        const std::string want =                                                    \
+            is_bool ? std::string(v.member ? "1" : "0") : std::to_string(v.member); \
+        EXPECT_EQ(value, want) << define;                                           \
+    }
+    TC_VARIANT_FEATURES(TC_X)
+#undef TC_X
+    EXPECT_EQ(base_defines.size(), features);
+    // The key names every feature: the default variant's, spelled out.
+    EXPECT_EQ(base.key(), "dtruemfalsep0M0s0bfalsef0c0Ffalsek0SfalselfalseL0jfalseefalsegfalse");
 }
 
 TEST(GlProgramCache, EvictsTheLeastRecentlyUsedAndAnEvictedVariantDrawsTheSameImageAgain) {
