@@ -123,7 +123,8 @@ WindowEvents apply_window_events(FrameWindow& window, DriveControl& control, dou
 std::expected<Next, DrainFailure> drain_messages(
     client::WsClient& ws, std::chrono::milliseconds wait,
     const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
-    const std::function<Next(const protocol::ServerMessage&)>& on_message) {
+    const std::function<Next(const protocol::ServerMessage&)>& on_message,
+    const std::function<void(const std::string& why)>& on_unreadable) {
     for (;;) {
         auto m = ws.poll(wait);
         wait = std::chrono::milliseconds(0);
@@ -140,10 +141,16 @@ std::expected<Next, DrainFailure> drain_messages(
             next = *r;
         } else {
             auto decoded = decode_control(**m);
-            if (!decoded)
-                return std::unexpected(DrainFailure{decoded.error(), false});
+            if (!decoded) {
+                on_unreadable(decoded.error().message + "; skipped");
+                continue;
+            }
             const auto* e = std::get_if<protocol::ProtocolError>(&*decoded);
-            if (e && e->fatal())
+            // The code says whether it is fatal; a newer server's code (read as internal) has
+            // the "fatal" member to say so.
+            if (e &&
+                (e->fatal() || json::parse((*m)->data.begin(), (*m)->data.end(), nullptr, false)
+                                   .value("fatal", false)))
                 return std::unexpected(DrainFailure{server_failure(*e), false});
             next = on_message(*decoded);
         }
@@ -180,7 +187,8 @@ int run_stream_loop(client::WsClient& ws, std::string_view command, bool tty_out
             rc = report(command, ok.error());
             break;
         }
-        auto drained = drain_messages(ws, std::chrono::milliseconds(5), loop.on_frame, on_message);
+        auto drained =
+            drain_messages(ws, std::chrono::milliseconds(5), loop.on_frame, on_message, loop.tell);
         if (!drained) {
             // A connection the server closes while shutting down ends the loop normally.
             const DrainFailure& f = drained.error();

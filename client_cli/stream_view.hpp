@@ -53,21 +53,25 @@ struct DrainFailure {
 };
 /// The messages that have arrived on `ws`: the first poll waits up to `wait`, the rest take only
 /// what is there. Frames go to `on_frame`; control messages, decoded, to `on_message`
-/// (non-fatal errors and shutdown included); a fatal error reply or a lost connection is the
-/// failure. Returns go_on once nothing is left, or what a handler returned.
+/// (non-fatal errors and shutdown included); one this client cannot decode (a newer server's
+/// event, say) is told to `on_unreadable` and skipped; a fatal error reply (by its code or its
+/// "fatal" member) or a lost connection is the failure. Returns go_on once nothing is left, or
+/// what a handler returned.
 std::expected<Next, DrainFailure> drain_messages(
     client::WsClient& ws, std::chrono::milliseconds wait,
     const std::function<std::expected<Next, Failure>(const client::Message&)>& on_frame,
-    const std::function<Next(const protocol::ServerMessage&)>& on_message);
+    const std::function<Next(const protocol::ServerMessage&)>& on_message,
+    const std::function<void(const std::string& why)>& on_unreadable);
 
 /// The loop of a command that shows a stream (drive, join, watch). Until the quit signal, or
 /// until `before` returns an exit code, each turn: `before` (the inputs, the window's events,
 /// the command's own ends), `flush` (what is due to be sent), the frames and messages that came
 /// (drain_messages, waiting up to 5 ms; a handler's Next::end ends the loop), and on a terminal
 /// the status line every 200 ms. The status line is written once more at the end. An error
-/// reply and the server's shutdown are told (`tell`); every other control message goes to
-/// `on_message`. Returns the exit code: `before`'s, report()'s for a failed flush or drain
-/// (after a shutdown, a connection the server closes ends the loop with kExitOk), else kExitOk.
+/// reply, the server's shutdown and a message this client cannot read (skipped) are told
+/// (`tell`); every other control message goes to `on_message`. Returns the exit code: `before`'s,
+/// report()'s for a failed flush or drain (after a shutdown, a connection the server closes ends
+/// the loop with kExitOk), else kExitOk.
 struct StreamLoop {
     using Clock = std::chrono::steady_clock;
     std::function<std::optional<int>(Clock::time_point now)> before;
